@@ -1,1 +1,8 @@
-//! wip
+//! Shared vocabulary of forceact: the fixed-size ring records of every stream, the clock
+//! conventions, the ROS 2 messages written to MCAP (CDR-encoded) with their `ros2msg`
+//! schema texts, and the topic table.
+
+pub mod clock;
+pub mod samples;
+
+pub use samples::*;
