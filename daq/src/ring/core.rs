@@ -1,0 +1,142 @@
+//! The publication protocol, shared by sample rings and frame pools.
+//!
+//! Producer, for sample `n` in slot `n % capacity`:
+//! stamp := 2n+1 (relaxed), release fence, payload words (relaxed), stamp := 2n+2
+//! (release), head := n+1 (release).
+//!
+//! Reader, for sample `n`: s1 := stamp (acquire); payload words (relaxed); acquire
+//! fence; s2 := stamp (relaxed). The copy is whole iff s1 == s2 == 2n+2: if any payload
+//! load saw a store of a later write, the fences order that write's odd stamp before
+//! the second stamp load, so s2 differs. This is the seqlock of Boehm, "Can seqlocks
+//! get along with programming language memory models?" (MSPC 2012), one per slot.
+
+use super::layout::{Geometry, HEADER_WORDS, STATE_CLOSED, W_HEAD, W_HEARTBEAT, W_STATE};
+use super::region::Region;
+use super::sync::{fence, AtomicU64, Ordering};
+use std::sync::Arc;
+
+pub(crate) struct Core {
+    pub(crate) region: Arc<Region>,
+    pub(crate) geo: Geometry,
+    mask: u64,
+}
+
+impl Core {
+    pub(crate) fn new(region: Arc<Region>, geo: Geometry) -> Self {
+        debug_assert!(geo.capacity.is_power_of_two());
+        debug_assert!(region.words().len() >= geo.total_words());
+        Core {
+            region,
+            geo,
+            mask: geo.capacity - 1,
+        }
+    }
+
+    #[inline]
+    fn word(&self, i: usize) -> &AtomicU64 {
+        &self.region.words()[i]
+    }
+
+    #[inline]
+    fn slot(&self, n: u64) -> &[AtomicU64] {
+        let start = HEADER_WORDS + ((n & self.mask) * self.geo.slot_words) as usize;
+        &self.region.words()[start..start + self.geo.slot_words as usize]
+    }
+
+    #[inline]
+    pub(crate) fn head(&self) -> u64 {
+        self.word(W_HEAD).load(Ordering::Acquire)
+    }
+
+    /// Writes sample `n` through `fill` (given the slot's payload words) and publishes
+    /// it. Only the single producer calls this, with `n` = the previous `n` + 1.
+    #[inline]
+    pub(crate) fn publish(&self, n: u64, fill: impl FnOnce(&[AtomicU64])) {
+        let slot = self.slot(n);
+        slot[0].store(2 * n + 1, Ordering::Relaxed);
+        fence(Ordering::Release);
+        fill(&slot[1..]);
+        slot[0].store(2 * n + 2, Ordering::Release);
+        self.word(W_HEAD).store(n + 1, Ordering::Release);
+    }
+
+    /// Copies sample `n` out through `copy`; false if the slot no longer (or not yet)
+    /// holds sample `n` or was overwritten during the copy, in which case whatever
+    /// `copy` produced must be thrown away.
+    #[inline]
+    pub(crate) fn read(&self, n: u64, copy: impl FnOnce(&[AtomicU64])) -> bool {
+        let slot = self.slot(n);
+        let want = 2 * n + 2;
+        if slot[0].load(Ordering::Acquire) != want {
+            return false;
+        }
+        copy(&slot[1..]);
+        fence(Ordering::Acquire);
+        slot[0].load(Ordering::Relaxed) == want
+    }
+
+    pub(crate) fn beat(&self, now_ns: u64) {
+        self.word(W_HEARTBEAT).store(now_ns, Ordering::Relaxed);
+    }
+
+    pub(crate) fn heartbeat(&self) -> u64 {
+        self.word(W_HEARTBEAT).load(Ordering::Relaxed)
+    }
+
+    pub(crate) fn close(&self) {
+        self.word(W_STATE).store(STATE_CLOSED, Ordering::Release);
+    }
+
+    pub(crate) fn is_closed(&self) -> bool {
+        self.word(W_STATE).load(Ordering::Acquire) == STATE_CLOSED
+    }
+}
+
+/// A reader's position: the next sample it wants and what it has lost.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Cursor {
+    pub(crate) next: u64,
+    /// Lost since the last sample handed out; reported with the next one.
+    pub(crate) pending_lost: u64,
+    pub(crate) lost_total: u64,
+}
+
+impl Cursor {
+    /// Reads the next sample with `copy`, skipping (and counting) whatever the producer
+    /// has overwritten. Returns the number of samples lost just before this one.
+    #[inline]
+    pub(crate) fn advance(
+        &mut self,
+        core: &Core,
+        mut copy: impl FnMut(&[AtomicU64]),
+    ) -> Option<u64> {
+        let cap = core.geo.capacity;
+        loop {
+            let head = core.head();
+            if self.next >= head {
+                // Nothing new. (`next > head` only with a corrupt header: wait it out.)
+                return None;
+            }
+            if head - self.next >= cap {
+                // Sample `next` is gone or is being overwritten by sample `head` right
+                // now; the `cap - 1` newest are intact at this instant.
+                self.skip(head - cap + 1 - self.next);
+            }
+            if core.read(self.next, &mut copy) {
+                self.next += 1;
+                return Some(std::mem::take(&mut self.pending_lost));
+            }
+            // The slot showed a later stamp: the head we saw made the stamp at least
+            // 2n+2 visible, so a mismatch means sample `next` was overwritten. It is
+            // gone; count it and look again.
+            self.skip(1);
+        }
+    }
+
+    #[inline]
+    fn skip(&mut self, n: u64) {
+        self.next += n;
+        self.pending_lost += n;
+        self.lost_total += n;
+    }
+}
