@@ -5,4 +5,11 @@
 pub mod clock;
 pub mod samples;
 
+pub mod cdr;
+pub mod convert;
+pub mod msgs;
+pub mod ros2msg;
+pub mod topics;
+
 pub use samples::*;
+pub use topics::Topic;

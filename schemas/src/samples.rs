@@ -413,7 +413,10 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(a.state(), None);
-        assert_eq!(OperatingState::from_crtk("ENABLED"), Some(OperatingState::Enabled));
+        assert_eq!(
+            OperatingState::from_crtk("ENABLED"),
+            Some(OperatingState::Enabled)
+        );
         assert_eq!(OperatingState::from_crtk("enabled"), None);
     }
 }
