@@ -50,7 +50,7 @@ impl Region {
     #[inline]
     pub(crate) fn words(&self) -> &[AtomicU64] {
         match &self.backing {
-            Backing::Heap(b) => b,
+            Backing::Heap(b) => &b[..self.len],
             #[cfg(not(loom))]
             Backing::Shm { map, .. } => {
                 // SAFETY: the mapping is page-aligned (so 8-aligned), at least `len * 8`
