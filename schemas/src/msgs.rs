@@ -74,7 +74,7 @@ pub mod std_msgs {
     }
 
     impl HeaderRef<'_> {
-        pub fn to_owned(self) -> Header {
+        pub fn into_owned(self) -> Header {
             Header {
                 stamp: self.stamp,
                 frame_id: self.frame_id.to_owned(),
@@ -184,9 +184,9 @@ pub mod sensor_msgs {
     }
 
     impl CompressedImageRef<'_> {
-        pub fn to_owned(self) -> CompressedImage {
+        pub fn into_owned(self) -> CompressedImage {
             CompressedImage {
-                header: self.header.to_owned(),
+                header: self.header.into_owned(),
                 format: self.format.to_owned(),
                 data: self.data.to_vec(),
             }
@@ -194,9 +194,9 @@ pub mod sensor_msgs {
     }
 
     impl ImageRef<'_> {
-        pub fn to_owned(self) -> Image {
+        pub fn into_owned(self) -> Image {
             Image {
-                header: self.header.to_owned(),
+                header: self.header.into_owned(),
                 height: self.height,
                 width: self.width,
                 encoding: self.encoding.to_owned(),

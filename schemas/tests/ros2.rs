@@ -349,7 +349,7 @@ fn borrowed_images_encode_like_owned() {
     };
     assert_eq!(
         cdr::to_vec(&c).unwrap(),
-        cdr::to_vec(&c.to_owned()).unwrap()
+        cdr::to_vec(&c.into_owned()).unwrap()
     );
     let owned: CompressedImage = cdr::decode(&cdr::to_vec(&c).unwrap()).unwrap();
     assert_eq!(owned.format, "jpeg");
@@ -372,7 +372,7 @@ fn borrowed_images_encode_like_owned() {
     };
     assert_eq!(
         cdr::to_vec(&r).unwrap(),
-        cdr::to_vec(&r.to_owned()).unwrap()
+        cdr::to_vec(&r.into_owned()).unwrap()
     );
     assert_eq!(
         (r.encoding, r.step, r.width, r.height),
