@@ -15,6 +15,17 @@ use super::region::Region;
 use super::sync::{fence, AtomicU64, Ordering};
 use std::sync::Arc;
 
+/// What a slot held when a reader looked for sample `n`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Slot {
+    /// Sample `n`, copied whole.
+    Read,
+    /// Sample `n` is not published yet.
+    NotYet,
+    /// Sample `n` was overwritten before or during the copy.
+    Overwritten,
+}
+
 pub(crate) struct Core {
     pub(crate) region: Arc<Region>,
     pub(crate) geo: Geometry,
@@ -60,19 +71,29 @@ impl Core {
         self.word(W_HEAD).store(n + 1, Ordering::Release);
     }
 
-    /// Copies sample `n` out through `copy`; false if the slot no longer (or not yet)
-    /// holds sample `n` or was overwritten during the copy, in which case whatever
+    /// Copies sample `n` out through `copy`. Anything but [`Slot::Read`] means what
     /// `copy` produced must be thrown away.
     #[inline]
-    pub(crate) fn read(&self, n: u64, copy: impl FnOnce(&[AtomicU64])) -> bool {
+    pub(crate) fn read(&self, n: u64, copy: impl FnOnce(&[AtomicU64])) -> Slot {
         let slot = self.slot(n);
         let want = 2 * n + 2;
-        if slot[0].load(Ordering::Acquire) != want {
-            return false;
+        let s1 = slot[0].load(Ordering::Acquire);
+        if s1 != want {
+            // Stamps only grow: below `want` the slot still holds an older sample (or
+            // sample `n` is being written); above, a later lap overwrote it.
+            return if s1 < want {
+                Slot::NotYet
+            } else {
+                Slot::Overwritten
+            };
         }
         copy(&slot[1..]);
         fence(Ordering::Acquire);
-        slot[0].load(Ordering::Relaxed) == want
+        if slot[0].load(Ordering::Relaxed) == want {
+            Slot::Read
+        } else {
+            Slot::Overwritten
+        }
     }
 
     pub(crate) fn beat(&self, now_ns: u64) {
@@ -104,6 +125,9 @@ pub(crate) struct Cursor {
 impl Cursor {
     /// Reads the next sample with `copy`, skipping (and counting) whatever the producer
     /// has overwritten. Returns the number of samples lost just before this one.
+    ///
+    /// The fast path reads only the slot's stamp, never the shared head, so a reader
+    /// that has caught up does not pull the producer's head cache line on every push.
     #[inline]
     pub(crate) fn advance(
         &mut self,
@@ -112,24 +136,25 @@ impl Cursor {
     ) -> Option<u64> {
         let cap = core.geo.capacity;
         loop {
-            let head = core.head();
-            if self.next >= head {
-                // Nothing new. (`next > head` only with a corrupt header: wait it out.)
-                return None;
+            match core.read(self.next, &mut copy) {
+                Slot::Read => {
+                    self.next += 1;
+                    return Some(std::mem::take(&mut self.pending_lost));
+                }
+                Slot::NotYet => return None,
+                Slot::Overwritten => {
+                    // Lapped. Samples head-cap+1 .. head-1 are intact at this instant
+                    // (sample `head` may be overwriting the oldest slot right now). If
+                    // our view of the head lags the stamp we saw, sample `next` is
+                    // still gone: skip just it and look again.
+                    let head = core.head();
+                    if head.saturating_sub(self.next) >= cap {
+                        self.skip(head - cap + 1 - self.next);
+                    } else {
+                        self.skip(1);
+                    }
+                }
             }
-            if head - self.next >= cap {
-                // Sample `next` is gone or is being overwritten by sample `head` right
-                // now; the `cap - 1` newest are intact at this instant.
-                self.skip(head - cap + 1 - self.next);
-            }
-            if core.read(self.next, &mut copy) {
-                self.next += 1;
-                return Some(std::mem::take(&mut self.pending_lost));
-            }
-            // The slot showed a later stamp: the head we saw made the stamp at least
-            // 2n+2 visible, so a mismatch means sample `next` was overwritten. It is
-            // gone; count it and look again.
-            self.skip(1);
         }
     }
 

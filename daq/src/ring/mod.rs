@@ -260,7 +260,8 @@ impl<T: Sample> Reader<T> {
             let mut value = T::zeroed();
             if self.core.read(n, |words| {
                 load_bytes(words, bytemuck::bytes_of_mut(&mut value))
-            }) {
+            }) == self::core::Slot::Read
+            {
                 return Some(value);
             }
         }
