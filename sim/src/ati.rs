@@ -195,7 +195,9 @@ pub fn effective_rate(rate_hz: f64, quantize: bool) -> (f64, Option<u32>) {
         800.0
     };
     if quantize {
-        let n = (INTERNAL_HZ / r).round().max(1.0) as u32;
+        // floor: the one data point (150 Hz requested → 152 Hz, ati_ft.md §1.5) says the
+        // box rounds the divider down, i.e. the rate up (800 Hz → N = 8 → 875 Hz).
+        let n = (INTERNAL_HZ / r + 1e-9).floor().max(1.0) as u32;
         (INTERNAL_HZ / n as f64, Some(n))
     } else {
         (r, None)
@@ -584,4 +586,27 @@ pub fn netftapi2_xml(cfg: &AtiConfig, rate: f64, bsize: u32, bias: [i32; 6]) -> 
         m5 = RATED[5],
         rate = rate.round() as u32,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantisation_matches_the_fixture() {
+        assert_eq!(effective_rate(800.0, true).1, Some(8));
+        assert!((effective_rate(150.0, true).0 - 152.17).abs() < 0.01);
+        assert_eq!(effective_rate(7000.0, true), (7000.0, Some(1)));
+        assert_eq!(effective_rate(9000.0, false).0, 7000.0);
+    }
+
+    #[test]
+    fn request_round_trip() {
+        assert_eq!(encode_request(0x0002, 0), [0x12, 0x34, 0, 2, 0, 0, 0, 0]);
+        assert_eq!(
+            parse_request(&encode_request(0x0042, 1)),
+            Some((RdtCommand::SetBias, 1))
+        );
+        assert_eq!(parse_request(&[0x12, 0x34, 0, 2]), None);
+    }
 }
