@@ -1,1 +1,5 @@
-//! wip
+//! ACT in `tch` (libtorch): the model, training with and without the force input,
+//! TorchScript import, and the closed-loop runner. This is the only crate of forceact
+//! that links libtorch.
+
+pub mod device;
