@@ -149,6 +149,11 @@ pub struct WorldConfig {
     /// Flap hinge stiffness of the seen material, N·m/rad; scaled by the modulus ratio
     /// for the unseen one.
     pub hinge_stiffness_seen: f64,
+    /// Extra pull needed to peel the flap off the pad at the start of a lift, N (decays
+    /// with the flap angle over `peel_angle_deg`): silicone sticks to its bed.
+    pub peel_force_n: f64,
+    /// Angle over which the peel force decays, degrees.
+    pub peel_angle_deg: f64,
     /// Flap length hinge → tip, mm.
     pub flap_length_mm: f64,
     /// Flap base width along the hinge, mm.
@@ -193,6 +198,8 @@ impl Default for WorldConfig {
             contact_damping: 2.0,
             friction: 0.3,
             hinge_stiffness_seen: 0.012,
+            peel_force_n: 1.0,
+            peel_angle_deg: 8.0,
             flap_length_mm: 22.0,
             flap_base_mm: 24.0,
             flap_thickness_mm: 3.0,
@@ -957,7 +964,10 @@ impl World {
                 let l = self.cfg.flap_length_mm * 1e-3;
                 let (s, c) = theta.sin_cos();
                 let tangent = [-s * u[0], -s * u[1], c];
-                let tau = self.hinge_k * theta + self.flap_mass * G * (l / 3.0) * c;
+                let peel = self.cfg.peel_force_n
+                    * l
+                    * (-theta / self.cfg.peel_angle_deg.max(0.1).to_radians()).exp();
+                let tau = self.hinge_k * theta + self.flap_mass * G * (l / 3.0) * c + peel;
                 let grip = [
                     self.cfg.grip_stiffness * e[0] + tau / l * tangent[0],
                     self.cfg.grip_stiffness * e[1] + tau / l * tangent[1],
