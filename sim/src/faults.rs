@@ -128,7 +128,7 @@ impl Injector {
             self.generation = gen;
             self.rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ fnv(self.device));
             self.next_stall = if cfg.stall_ms > 0 {
-                Some(now + Duration::from_secs_f64(cfg.stall_at_s.max(0.0)))
+                now.checked_add(secs(cfg.stall_at_s))
             } else {
                 None
             };
@@ -150,13 +150,14 @@ impl Injector {
         }
         if let Some(at) = self.next_stall {
             if now >= at {
-                self.stall_until = Some(at + Duration::from_millis(self.cfg.stall_ms));
+                let until = at.checked_add(Duration::from_millis(self.cfg.stall_ms.min(1 << 40)));
+                self.stall_until = until;
                 self.next_stall = if self.cfg.stall_every_s > 0.0 {
-                    Some(at + Duration::from_secs_f64(self.cfg.stall_every_s))
+                    at.checked_add(secs(self.cfg.stall_every_s))
                 } else {
                     None
                 };
-                return now < at + Duration::from_millis(self.cfg.stall_ms);
+                return until.is_none_or(|u| now < u);
             }
         }
         false
@@ -198,6 +199,15 @@ impl Injector {
         if let Some((b, d)) = self.held.take() {
             let _ = sock.send_to(&b, d);
         }
+    }
+}
+
+/// Seconds from an untrusted number: NaN and negatives → 0, capped at ~11 days.
+fn secs(v: f64) -> Duration {
+    if v > 0.0 {
+        Duration::from_secs_f64(v.min(1e6))
+    } else {
+        Duration::ZERO
     }
 }
 

@@ -255,7 +255,9 @@ impl TissuePose {
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
         let r = &spec.ranges;
         let mut u = |lo: f64, hi: f64| {
-            if hi > lo {
+            if !lo.is_finite() || !hi.is_finite() {
+                0.0
+            } else if hi > lo {
                 rng.random_range(lo..hi)
             } else {
                 lo
