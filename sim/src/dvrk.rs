@@ -382,10 +382,12 @@ mod tests {
                 .unwrap()
                 .as_object()
                 .unwrap();
-            let keys: Vec<_> = inner.keys().cloned().collect();
-            let mut sorted = keys.clone();
-            sorted.sort();
-            assert_eq!(keys, sorted);
+            // Members appear on the wire in sorted order (as JsonCpp writes them).
+            let at: Vec<usize> = inner
+                .keys()
+                .map(|k| o.find(&format!("\"{k}\":")).unwrap())
+                .collect();
+            assert!(at.windows(2).all(|w| w[0] < w[1]), "{o}");
         }
     }
 }
