@@ -1,0 +1,87 @@
+//! Device drivers: one thread per device, each stamping a sample on arrival with
+//! `CLOCK_MONOTONIC` ([`schemas::clock::mono_now_ns`]), parsing it and pushing it into
+//! its ring. The hot loop (receive → stamp → parse → push) does not allocate, lock or
+//! log; counters live in atomics ([`ati_rdt::AtiStats`], [`dvrk::PsmStats`]) that any
+//! thread can read, and warnings are logged from a once-a-second path.
+//!
+//! - [`ati_rdt`]: ATI Net F/T over UDP (RDT), calibration from `netftapi2.xml`.
+//! - [`dvrk`]: one dVRK PSM through sawSocketStreamer (UDP JSON), telemetry in and
+//!   commands out through the same socket.
+
+pub mod ati_rdt;
+pub mod dvrk;
+pub mod http;
+mod net;
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+/// Why a driver could not start or stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum DriverError {
+    /// The local UDP address could not be bound.
+    #[error(
+        "{device}: cannot bind UDP {addr}: {source}; check that the address belongs to this \
+         host and that no other program (another daq?) uses the port"
+    )]
+    Bind {
+        device: String,
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A socket option or operation failed.
+    #[error("{device}: socket {what} failed: {source}; check the network configuration")]
+    Socket {
+        device: String,
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A request to the device could not be sent.
+    #[error(
+        "{device}: cannot send to {addr}: {source}; check the address and that the route \
+         to the device is up"
+    )]
+    Send {
+        device: String,
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The ATI calibration could not be read and none was configured.
+    #[error(
+        "ATI Net F/T at {sensor}: cannot read the calibration from http://{http}/netftapi2.xml \
+         ({reason}); check the sensor's web server address, or give counts_per_force, \
+         counts_per_torque and units in the rig file to run offline"
+    )]
+    Calibration {
+        sensor: SocketAddr,
+        http: SocketAddr,
+        reason: String,
+    },
+    /// The device accepted the start request but sent nothing.
+    #[error(
+        "ATI Net F/T at {sensor}: no data for {after:?} after start; check the address, that \
+         RDT is enabled (comrdte) and that UDP 49152 is not filtered"
+    )]
+    NoData { sensor: SocketAddr, after: Duration },
+    /// The configuration is inconsistent.
+    #[error("{device}: invalid configuration: {msg}; fix the rig file")]
+    Config { device: String, msg: String },
+    /// The driver thread could not be started.
+    #[error("{device}: cannot start the driver thread: {source}; the system is out of resources")]
+    Spawn {
+        device: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The driver thread panicked (a bug: please report it with the log).
+    #[error("{device}: the driver thread panicked; this is a bug, report it with the log")]
+    Panicked { device: String },
+}
+
+/// A time span as whole nanoseconds (saturating).
+pub(crate) fn nanos(d: Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
