@@ -123,7 +123,7 @@ fn read(path: PathBuf, pause_us: u64, every: u64) -> Result<()> {
                 rep.gaps_reported += got.lost_before;
                 rep.next_seq = s.seq + 1;
                 rep.received += 1;
-                if pause_us > 0 && rep.received % every == 0 {
+                if pause_us > 0 && rep.received.is_multiple_of(every) {
                     std::thread::sleep(std::time::Duration::from_micros(pause_us));
                 }
             }
