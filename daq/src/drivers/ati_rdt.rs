@@ -85,6 +85,8 @@ pub fn decode_record(b: &[u8]) -> Option<RdtRecord> {
 
 /// The records of one datagram, or `None` if its length is not a positive multiple of
 /// 36 bytes (at most [`MAX_RECORDS`]).
+// `is_multiple_of` is newer (1.87) than the workspace's declared Rust 1.85.
+#[allow(clippy::manual_is_multiple_of)]
 pub fn records(datagram: &[u8]) -> Option<impl Iterator<Item = RdtRecord> + '_> {
     let n = datagram.len();
     if n == 0 || n % RECORD_LEN != 0 || n / RECORD_LEN > MAX_RECORDS {
@@ -500,6 +502,8 @@ impl RdtDecoder {
 
     /// Handles one datagram that arrived at `t_ns` from the sensor; returns the number
     /// of samples pushed. Never allocates, never panics on any input.
+    // Six axes in parallel arrays (counts, scale, bias, sums): indexing is clearer.
+    #[allow(clippy::needless_range_loop)]
     #[inline]
     pub fn datagram(&mut self, buf: &[u8], t_ns: u64, out: &mut Producer<WrenchSample>) -> u32 {
         let s = &*self.stats;
