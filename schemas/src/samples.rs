@@ -23,14 +23,15 @@ pub trait Sample: Pod + Send + Sync + 'static {
 /// Number of joints per PSM in every record: 6 arm joints plus the jaw.
 pub const PSM_JOINTS: usize = 7;
 
-/// Joint names of a PSM as the dVRK 2.x `measured_js` reports them, plus the jaw.
+/// Joint names of a PSM as dVRK ≥ 2.3 `measured_js` reports them with a tool engaged
+/// (2.2 prefixed them with `outer_`), plus the jaw from `jaw/measured_js`.
 pub const PSM_JOINT_NAMES: [&str; PSM_JOINTS] = [
-    "outer_yaw",
-    "outer_pitch",
-    "outer_insertion",
-    "outer_roll",
-    "outer_wrist_pitch",
-    "outer_wrist_yaw",
+    "yaw",
+    "pitch",
+    "insertion",
+    "roll",
+    "wrist_pitch",
+    "wrist_yaw",
     "jaw",
 ];
 
