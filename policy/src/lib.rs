@@ -2,4 +2,7 @@
 //! TorchScript import, and the closed-loop runner. This is the only crate of forceact
 //! that links libtorch.
 
+pub mod act;
+pub mod config;
 pub mod device;
+pub mod ensemble;

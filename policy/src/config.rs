@@ -1,0 +1,154 @@
+//! ACT hyper-parameters, with the paper's preset and a `tiny` one for CPUs, as TOML.
+
+use serde::{Deserialize, Serialize};
+
+/// Everything that shapes an ACT model and its training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActConfig {
+    /// Feed the 6-axis wrench as its own encoder token (the force policy); `false` is
+    /// the paper's no-force baseline, which drops that token.
+    pub use_force: bool,
+    pub hidden_dim: i64,
+    pub dim_feedforward: i64,
+    pub n_heads: i64,
+    pub enc_layers: i64,
+    /// All of them are used (original ACT only ever used its first decoder layer).
+    pub dec_layers: i64,
+    pub cvae_enc_layers: i64,
+    pub latent_dim: i64,
+    pub chunk_size: i64,
+    pub dropout: f64,
+    pub kl_weight: f64,
+    /// ResNet18 channel width of the first stage (64 is torchvision's; the tiny preset
+    /// narrows every stage by the same factor to train on a CPU).
+    pub backbone_width: i64,
+    /// Images are resized to this (height, width) before the model sees them.
+    pub image_height: i64,
+    pub image_width: i64,
+    pub state_dim: i64,
+    pub force_dim: i64,
+    pub lr: f64,
+    pub lr_backbone: f64,
+    pub weight_decay: f64,
+    pub batch_size: i64,
+}
+
+impl ActConfig {
+    /// The paper's and original ACT's settings (4/7 layers, hidden 512, ff 3200, 8 heads,
+    /// chunk 100, lr 1e-5, batch 8, KL weight 10), at 480×640 stereo.
+    pub fn paper() -> Self {
+        ActConfig {
+            use_force: true,
+            hidden_dim: 512,
+            dim_feedforward: 3200,
+            n_heads: 8,
+            enc_layers: 4,
+            dec_layers: 7,
+            cvae_enc_layers: 4,
+            latent_dim: 32,
+            chunk_size: 100,
+            dropout: 0.1,
+            kl_weight: 10.0,
+            backbone_width: 64,
+            image_height: 480,
+            image_width: 640,
+            state_dim: 14,
+            force_dim: 6,
+            lr: 1e-5,
+            lr_backbone: 1e-5,
+            weight_decay: 1e-4,
+            batch_size: 8,
+        }
+    }
+
+    /// Small enough to train on a 2-core CPU in minutes, same structure.
+    pub fn tiny() -> Self {
+        ActConfig {
+            hidden_dim: 64,
+            dim_feedforward: 256,
+            n_heads: 4,
+            enc_layers: 2,
+            dec_layers: 2,
+            cvae_enc_layers: 2,
+            latent_dim: 16,
+            chunk_size: 20,
+            backbone_width: 16,
+            image_height: 96,
+            image_width: 128,
+            lr: 1e-4,
+            lr_backbone: 1e-4,
+            batch_size: 8,
+            ..Self::paper()
+        }
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::paper()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    /// Checks the combinations a model cannot be built from.
+    pub fn validate(&self) -> Result<(), String> {
+        let pos = |v: i64, n: &str| {
+            if v > 0 {
+                Ok(())
+            } else {
+                Err(format!("{n} must be > 0, is {v}"))
+            }
+        };
+        pos(self.hidden_dim, "hidden_dim")?;
+        pos(self.n_heads, "n_heads")?;
+        pos(self.chunk_size, "chunk_size")?;
+        pos(self.enc_layers, "enc_layers")?;
+        pos(self.dec_layers, "dec_layers")?;
+        pos(self.cvae_enc_layers, "cvae_enc_layers")?;
+        pos(self.latent_dim, "latent_dim")?;
+        pos(self.backbone_width, "backbone_width")?;
+        if self.hidden_dim % self.n_heads != 0 {
+            return Err(format!(
+                "hidden_dim {} is not a multiple of n_heads {}",
+                self.hidden_dim, self.n_heads
+            ));
+        }
+        if self.hidden_dim % 2 != 0 {
+            return Err("hidden_dim must be even (2-D sine position embedding)".into());
+        }
+        if self.image_height < 32 || self.image_width < 32 {
+            return Err("images must be at least 32×32 (the backbone's stride)".into());
+        }
+        Ok(())
+    }
+}
+
+impl Default for ActConfig {
+    fn default() -> Self {
+        Self::tiny()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_round_trip_through_toml() {
+        for c in [ActConfig::paper(), ActConfig::tiny()] {
+            c.validate().unwrap();
+            let text = toml::to_string(&c).unwrap();
+            assert_eq!(toml::from_str::<ActConfig>(&text).unwrap(), c);
+        }
+        let partial: ActConfig = toml::from_str("use_force = false\nchunk_size = 10").unwrap();
+        assert_eq!(partial.chunk_size, 10);
+        assert!(!partial.use_force);
+        assert!(toml::from_str::<ActConfig>("hiden_dim = 3").is_err());
+        let bad = ActConfig {
+            n_heads: 3,
+            ..ActConfig::tiny()
+        };
+        assert!(bad.validate().is_err());
+    }
+}
