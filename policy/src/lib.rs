@@ -3,6 +3,11 @@
 //! that links libtorch.
 
 pub mod act;
+pub mod checkpoint;
 pub mod config;
+pub mod dataset;
 pub mod device;
 pub mod ensemble;
+pub mod plot;
+pub mod stats;
+pub mod train;

@@ -1,0 +1,146 @@
+//! A checkpoint is one folder: `model.safetensors` (weights), `config.toml` (the model
+//! and its training), `stats.json` (normalisation) and `train_state.json` (progress
+//! and loss history, for resuming and plotting).
+
+use crate::act::Act;
+use crate::config::ActConfig;
+use crate::stats::NormStats;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use tch::{nn, Device};
+
+pub const WEIGHTS: &str = "model.safetensors";
+pub const CONFIG: &str = "config.toml";
+pub const STATS: &str = "stats.json";
+pub const STATE: &str = "train_state.json";
+
+/// One point of the loss history.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossPoint {
+    pub step: u64,
+    pub train_loss: f64,
+    pub train_l1: f64,
+    pub val_loss: Option<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    pub step: u64,
+    pub seed: u64,
+    pub dataset: PathBuf,
+    pub cameras: Vec<String>,
+    pub history: Vec<LossPoint>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("checkpoint {dir}: {what}: {source}")]
+    Io {
+        dir: PathBuf,
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("checkpoint {dir}: {what} is malformed: {why}")]
+    Parse {
+        dir: PathBuf,
+        what: &'static str,
+        why: String,
+    },
+    #[error("checkpoint {dir}: weights do not fit the config: {source}")]
+    Weights {
+        dir: PathBuf,
+        #[source]
+        source: tch::TchError,
+    },
+    #[error("checkpoint {dir}: config: {0}", dir = .1.display())]
+    Config(String, PathBuf),
+}
+
+fn io<'a>(
+    dir: &'a Path,
+    what: &'static str,
+) -> impl FnOnce(std::io::Error) -> CheckpointError + 'a {
+    move |source| CheckpointError::Io {
+        dir: dir.to_owned(),
+        what,
+        source,
+    }
+}
+
+/// Writes a file atomically (tmp + rename) so a crash never leaves half a checkpoint.
+fn write_atomic(dir: &Path, name: &'static str, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let tmp = dir.join(format!(".{name}.tmp"));
+    std::fs::write(&tmp, bytes).map_err(io(dir, name))?;
+    std::fs::rename(&tmp, dir.join(name)).map_err(io(dir, name))
+}
+
+pub fn save(
+    dir: &Path,
+    vs: &nn::VarStore,
+    cfg: &ActConfig,
+    stats: &NormStats,
+    state: &TrainState,
+) -> Result<(), CheckpointError> {
+    std::fs::create_dir_all(dir).map_err(io(dir, "create folder"))?;
+    let tmp = dir.join(format!(".{WEIGHTS}.tmp.safetensors"));
+    vs.save(&tmp).map_err(|source| CheckpointError::Weights {
+        dir: dir.to_owned(),
+        source,
+    })?;
+    std::fs::rename(&tmp, dir.join(WEIGHTS)).map_err(io(dir, WEIGHTS))?;
+    let cfg_text = toml::to_string(cfg).expect("config serialises");
+    write_atomic(dir, CONFIG, cfg_text.as_bytes())?;
+    write_atomic(
+        dir,
+        STATS,
+        &serde_json::to_vec_pretty(stats).expect("stats serialise"),
+    )?;
+    write_atomic(
+        dir,
+        STATE,
+        &serde_json::to_vec_pretty(state).expect("state serialises"),
+    )
+}
+
+/// A loaded policy: the model on `device`, its config and statistics.
+pub struct Loaded {
+    pub vs: nn::VarStore,
+    pub act: Act,
+    pub config: ActConfig,
+    pub stats: NormStats,
+    pub state: Option<TrainState>,
+}
+
+pub fn load(dir: &Path, device: Device) -> Result<Loaded, CheckpointError> {
+    let parse = |what: &'static str, why: String| CheckpointError::Parse {
+        dir: dir.to_owned(),
+        what,
+        why,
+    };
+    let text = std::fs::read_to_string(dir.join(CONFIG)).map_err(io(dir, CONFIG))?;
+    let config: ActConfig = toml::from_str(&text).map_err(|e| parse(CONFIG, e.to_string()))?;
+    let stats: NormStats =
+        serde_json::from_slice(&std::fs::read(dir.join(STATS)).map_err(io(dir, STATS))?)
+            .map_err(|e| parse(STATS, e.to_string()))?;
+    let state = match std::fs::read(dir.join(STATE)) {
+        Ok(b) => Some(serde_json::from_slice(&b).map_err(|e| parse(STATE, e.to_string()))?),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(io(dir, STATE)(e)),
+    };
+    let mut vs = nn::VarStore::new(device);
+    let act =
+        Act::new(&vs.root(), &config).map_err(|e| CheckpointError::Config(e, dir.to_owned()))?;
+    vs.load(dir.join(WEIGHTS))
+        .map_err(|source| CheckpointError::Weights {
+            dir: dir.to_owned(),
+            source,
+        })?;
+    Ok(Loaded {
+        vs,
+        act,
+        config,
+        stats,
+        state,
+    })
+}

@@ -1,0 +1,253 @@
+//! ACT HDF5 datasets (`episode_N.hdf5`, as `host build` writes them and original ACT
+//! reads them), sampled as ACT samples them: a random episode, a random start step,
+//! the action chunk from there, zero-padded with a mask past the episode's end.
+
+use crate::stats::{MeanStd, NormStats};
+use std::path::{Path, PathBuf};
+use tch::{Device, Kind, Tensor};
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("dataset {dir}: no episode_*.hdf5 files; point --data at the folder `host build --format act` wrote")]
+    Empty { dir: PathBuf },
+    #[error("dataset {dir}: cannot list it: {source}")]
+    List {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{file}: {what}: {source}; is this an ACT HDF5 episode?")]
+    Hdf5 {
+        file: PathBuf,
+        what: String,
+        #[source]
+        source: hdf5::Error,
+    },
+    #[error("{file}: {0}", file = .1.display())]
+    Shape(String, PathBuf),
+}
+
+/// One episode: low-dimensional arrays in memory, images read from the file on demand.
+pub struct Episode {
+    pub path: PathBuf,
+    pub len: usize,
+    /// (len × 14), (len × 14), (len × 6), row-major.
+    pub qpos: Vec<f32>,
+    pub action: Vec<f32>,
+    pub force: Vec<f32>,
+    file: hdf5::File,
+    /// (height, width) of the stored images.
+    pub image_hw: (usize, usize),
+}
+
+pub struct ActDataset {
+    pub dir: PathBuf,
+    pub cameras: Vec<String>,
+    pub episodes: Vec<Episode>,
+}
+
+const STATE: usize = 14;
+const FORCE: usize = 6;
+
+fn h5<T>(file: &Path, what: &str, r: hdf5::Result<T>) -> Result<T, DatasetError> {
+    r.map_err(|source| DatasetError::Hdf5 {
+        file: file.to_owned(),
+        what: what.to_owned(),
+        source,
+    })
+}
+
+impl Episode {
+    fn open(path: &Path, cameras: &[String]) -> Result<Self, DatasetError> {
+        let file = h5(path, "open", hdf5::File::open(path))?;
+        let read = |name: &str, dim: usize| -> Result<Vec<f32>, DatasetError> {
+            let ds = h5(path, name, file.dataset(name))?;
+            let shape = ds.shape();
+            if shape.len() != 2 || shape[1] != dim {
+                return Err(DatasetError::Shape(
+                    format!("{name} has shape {shape:?}, expected (T, {dim})"),
+                    path.to_owned(),
+                ));
+            }
+            h5(path, name, ds.read_raw::<f32>())
+        };
+        let qpos = read("observations/qpos", STATE)?;
+        let action = read("action", STATE)?;
+        let force = read("observations/force", FORCE)?;
+        let len = qpos.len() / STATE;
+        if action.len() / STATE != len || force.len() / FORCE != len {
+            return Err(DatasetError::Shape(
+                "qpos, action and force differ in length".into(),
+                path.to_owned(),
+            ));
+        }
+        let mut image_hw = None;
+        for cam in cameras {
+            let name = format!("observations/images/{cam}");
+            let ds = h5(path, &name, file.dataset(&name))?;
+            let s = ds.shape();
+            if s.len() != 4 || s[0] != len || s[3] != 3 {
+                return Err(DatasetError::Shape(
+                    format!("{name} has shape {s:?}, expected ({len}, H, W, 3)"),
+                    path.to_owned(),
+                ));
+            }
+            if image_hw.is_some_and(|hw| hw != (s[1], s[2])) {
+                return Err(DatasetError::Shape(
+                    "cameras differ in size".into(),
+                    path.to_owned(),
+                ));
+            }
+            image_hw = Some((s[1], s[2]));
+        }
+        Ok(Episode {
+            path: path.to_owned(),
+            len,
+            qpos,
+            action,
+            force,
+            file,
+            image_hw: image_hw.unwrap_or((0, 0)),
+        })
+    }
+
+    /// Camera `cam`'s frame `t` as (3, H, W) floats in [0, 1].
+    pub fn image(&self, cam: &str, t: usize) -> Result<Tensor, DatasetError> {
+        let name = format!("observations/images/{cam}");
+        let ds = h5(&self.path, &name, self.file.dataset(&name))?;
+        let (h, w) = self.image_hw;
+        let frame: ndarray::Array3<u8> =
+            h5(&self.path, &name, ds.read_slice(ndarray::s![t, .., .., ..]))?;
+        let bytes = frame.as_standard_layout();
+        let raw = bytes.as_slice().expect("standard layout is contiguous");
+        Ok(Tensor::from_slice(raw)
+            .view([h as i64, w as i64, 3])
+            .permute([2, 0, 1])
+            .to_kind(Kind::Float)
+            / 255.0)
+    }
+}
+
+impl ActDataset {
+    /// Opens every `episode_<n>.hdf5` in `dir` (sorted by n). `cameras`: the image
+    /// keys to read, e.g. `["left", "right"]`.
+    pub fn open(dir: &Path, cameras: &[String]) -> Result<Self, DatasetError> {
+        let rd = std::fs::read_dir(dir).map_err(|source| DatasetError::List {
+            dir: dir.to_owned(),
+            source,
+        })?;
+        let mut files: Vec<(u64, PathBuf)> = rd
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let name = e.file_name().into_string().ok()?;
+                let n = name
+                    .strip_prefix("episode_")?
+                    .strip_suffix(".hdf5")?
+                    .parse()
+                    .ok()?;
+                Some((n, e.path()))
+            })
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(DatasetError::Empty {
+                dir: dir.to_owned(),
+            });
+        }
+        let episodes = files
+            .iter()
+            .map(|(_, p)| Episode::open(p, cameras))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(ActDataset {
+            dir: dir.to_owned(),
+            cameras: cameras.to_vec(),
+            episodes,
+        })
+    }
+
+    /// Statistics over every episode and step (ACT computes them over all episodes).
+    pub fn stats(&self) -> NormStats {
+        let cat = |f: fn(&Episode) -> &Vec<f32>| -> Vec<f32> {
+            self.episodes
+                .iter()
+                .flat_map(|e| f(e).iter().copied())
+                .collect()
+        };
+        NormStats {
+            qpos: MeanStd::of(&cat(|e| &e.qpos), STATE),
+            action: MeanStd::of(&cat(|e| &e.action), STATE),
+            force: MeanStd::of(&cat(|e| &e.force), FORCE),
+        }
+    }
+}
+
+/// One training batch on a device.
+pub struct Batch {
+    pub images: Tensor,
+    pub qpos: Tensor,
+    pub force: Tensor,
+    pub actions: Tensor,
+    pub is_pad: Tensor,
+}
+
+/// Builds a batch from (episode, start) pairs: images resized to `hw`, everything
+/// normalised with `stats`, chunks of `chunk` actions from `start` on.
+pub fn make_batch(
+    ds: &ActDataset,
+    picks: &[(usize, usize)],
+    chunk: usize,
+    hw: (i64, i64),
+    stats: &NormStats,
+    device: Device,
+) -> Result<Batch, DatasetError> {
+    let mut images = Vec::new();
+    let mut qpos = Vec::with_capacity(picks.len() * STATE);
+    let mut force = Vec::with_capacity(picks.len() * FORCE);
+    let mut actions = vec![0f32; picks.len() * chunk * STATE];
+    let mut is_pad = vec![true; picks.len() * chunk];
+    for (b, &(e, t)) in picks.iter().enumerate() {
+        let ep = &ds.episodes[e];
+        let cams = ds
+            .cameras
+            .iter()
+            .map(|c| ep.image(c, t))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut cams = Tensor::stack(&cams, 0);
+        if (cams.size()[2], cams.size()[3]) != hw {
+            cams = cams.upsample_bilinear2d([hw.0, hw.1], false, None, None);
+        }
+        images.push(cams);
+        let mut q = ep.qpos[t * STATE..][..STATE].to_vec();
+        stats.qpos.normalize(&mut q);
+        qpos.extend(q);
+        let mut f = ep.force[t * FORCE..][..FORCE].to_vec();
+        stats.force.normalize(&mut f);
+        force.extend(f);
+        let n = (ep.len - t).min(chunk);
+        for k in 0..chunk {
+            let row = &mut actions[(b * chunk + k) * STATE..][..STATE];
+            if k < n {
+                row.copy_from_slice(&ep.action[(t + k) * STATE..][..STATE]);
+                is_pad[b * chunk + k] = false;
+            }
+            // Padded rows are normalised zeros, as ACT (masked out of the loss).
+            stats.action.normalize(row);
+        }
+    }
+    let b = picks.len() as i64;
+    Ok(Batch {
+        images: Tensor::stack(&images, 0).to_device(device),
+        qpos: Tensor::from_slice(&qpos)
+            .view([b, STATE as i64])
+            .to_device(device),
+        force: Tensor::from_slice(&force)
+            .view([b, FORCE as i64])
+            .to_device(device),
+        actions: Tensor::from_slice(&actions)
+            .view([b, chunk as i64, STATE as i64])
+            .to_device(device),
+        is_pad: Tensor::from_slice(&is_pad)
+            .view([b, chunk as i64])
+            .to_device(device),
+    })
+}

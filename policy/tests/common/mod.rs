@@ -1,0 +1,83 @@
+//! A small synthetic ACT HDF5 dataset and training options for the policy tests.
+#![allow(dead_code)]
+
+use policy::checkpoint;
+use policy::config::ActConfig;
+use policy::train::TrainOptions;
+use std::path::Path;
+use tch::Device;
+
+pub fn write_episode(path: &Path, t_len: usize, phase: f32) {
+    let f = hdf5::File::create(path).unwrap();
+    f.new_attr::<bool>()
+        .create("sim")
+        .unwrap()
+        .write_scalar(&true)
+        .unwrap();
+    let row = |t: usize, k: usize| ((t as f32) * 0.1 + phase + k as f32).sin();
+    let qpos: Vec<f32> = (0..t_len * 14).map(|i| row(i / 14, i % 14)).collect();
+    let action: Vec<f32> = (0..t_len * 14).map(|i| row(i / 14 + 1, i % 14)).collect();
+    let force: Vec<f32> = (0..t_len * 6).map(|i| 0.1 * row(i / 6, i % 6)).collect();
+    let put = |name: &str, v: &[f32], dim: usize| {
+        f.new_dataset_builder()
+            .with_data(&ndarray::Array2::from_shape_vec((t_len, dim), v.to_vec()).unwrap())
+            .create(name)
+            .unwrap();
+    };
+    f.create_group("observations").unwrap();
+    f.create_group("observations/images").unwrap();
+    put("observations/qpos", &qpos, 14);
+    put("observations/qvel", &vec![0.0; t_len * 14], 14);
+    put("observations/force", &force, 6);
+    put("action", &action, 14);
+    for (c, cam) in ["left", "right"].iter().enumerate() {
+        let img = ndarray::Array4::from_shape_fn((t_len, 24, 32, 3), |(t, y, x, ch)| {
+            ((t * 7 + y * 3 + x * 5 + ch * 40 + c * 11) % 256) as u8
+        });
+        f.new_dataset_builder()
+            .with_data(&img)
+            .create(format!("observations/images/{cam}").as_str())
+            .unwrap();
+    }
+}
+
+pub fn dataset(dir: &Path) {
+    std::fs::create_dir_all(dir).unwrap();
+    for e in 0..3 {
+        write_episode(&dir.join(format!("episode_{e}.hdf5")), 12 + e * 3, e as f32);
+    }
+}
+
+pub fn cfg(use_force: bool) -> ActConfig {
+    ActConfig {
+        use_force,
+        image_height: 32,
+        image_width: 32,
+        chunk_size: 6,
+        batch_size: 2,
+        hidden_dim: 32,
+        dim_feedforward: 64,
+        backbone_width: 8,
+        ..ActConfig::tiny()
+    }
+}
+
+pub fn opts(data: &Path, out: &Path, use_force: bool, steps: u64) -> TrainOptions {
+    TrainOptions {
+        data: data.to_owned(),
+        cameras: vec!["left".into(), "right".into()],
+        out: out.to_owned(),
+        config: cfg(use_force),
+        steps,
+        seed: 42,
+        device: Device::Cpu,
+        eval_every: 2,
+        val_batches: 1,
+        resume: false,
+        progress: false,
+    }
+}
+
+pub fn weights(dir: &Path) -> Vec<u8> {
+    std::fs::read(dir.join(checkpoint::WEIGHTS)).unwrap()
+}
