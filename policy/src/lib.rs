@@ -8,6 +8,8 @@ pub mod config;
 pub mod dataset;
 pub mod device;
 pub mod ensemble;
+pub mod interp;
 pub mod plot;
+pub mod safety;
 pub mod stats;
 pub mod train;
