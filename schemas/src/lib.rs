@@ -8,6 +8,7 @@ pub mod samples;
 pub mod cdr;
 pub mod convert;
 pub mod msgs;
+pub mod preprocess;
 pub mod recording;
 pub mod ros2msg;
 pub mod topics;

@@ -1,0 +1,366 @@
+//! `inspect` (what is in a recording) and `validate` (is it what a recording must be).
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use schemas::preprocess::{observations_batch, PreprocessConfig};
+use schemas::recording as rec;
+use schemas::Topic;
+use serde::Serialize;
+
+use crate::read::{self, Scan};
+
+/// `inspect` as text: a header and a table of channels.
+pub fn inspect_text(s: &Scan) -> String {
+    let mut o = String::new();
+    let _ = writeln!(o, "file:      {} ({} bytes)", s.path.display(), s.size);
+    let _ = writeln!(
+        o,
+        "profile:   {}   library: {}",
+        if s.profile.is_empty() {
+            "-"
+        } else {
+            &s.profile
+        },
+        s.library
+    );
+    let _ = writeln!(
+        o,
+        "state:     {}{}",
+        if s.finished {
+            "finished"
+        } else {
+            "UNFINISHED (no footer; try `host recover`)"
+        },
+        s.error
+            .as_ref()
+            .map(|e| format!("; {e}"))
+            .unwrap_or_default()
+    );
+    let _ = writeln!(
+        o,
+        "duration:  {:.3} s   chunks: {}   attachments: {}",
+        s.duration_s(),
+        s.chunks,
+        s.attachments
+    );
+    let _ = writeln!(o);
+    let _ = writeln!(
+        o,
+        "{:<32} {:<36} {:>8} {:>9} {:>11} {:>6} {:>7} {:>10}",
+        "topic", "type", "count", "rate Hz", "max gap ms", "gaps", "drops", "bytes"
+    );
+    for c in s.channels.values() {
+        let drops = s
+            .meta(rec::META_EPISODE, &format!("dropped:{}", c.topic))
+            .unwrap_or("0");
+        let _ = writeln!(
+            o,
+            "{:<32} {:<36} {:>8} {:>9.2} {:>11.2} {:>6} {:>7} {:>10}",
+            c.topic,
+            c.schema,
+            c.count,
+            c.rate_hz,
+            c.max_gap_ns as f64 * 1e-6,
+            c.gaps,
+            drops,
+            c.bytes
+        );
+    }
+    if !s.metadata.is_empty() {
+        let _ = writeln!(o, "\nmetadata:");
+        for (name, kv) in &s.metadata {
+            let _ = writeln!(o, "  {name}");
+            for (k, v) in kv {
+                let v = if v.len() > 60 {
+                    format!("{}… ({} bytes)", &v[..v.floor_char_boundary(57)], v.len())
+                } else {
+                    v.clone()
+                };
+                let _ = writeln!(o, "    {k} = {v}");
+            }
+        }
+    }
+    o
+}
+
+/// Expected nominal rates and tolerances of `validate`.
+#[derive(Clone, Debug)]
+pub struct Expect {
+    /// F/T rate range, Hz.
+    pub ft_hz: (f64, f64),
+    pub joint_hz: f64,
+    pub camera_hz: f64,
+    /// Allowed relative deviation of joint and camera rates.
+    pub rate_tolerance: f64,
+    /// Largest gap, in nominal periods.
+    pub max_gap_periods: f64,
+    pub stereo_tolerance_ns: u64,
+    /// Smallest share of left frames with a right partner.
+    pub min_paired: f64,
+    /// Unlabelled episodes are errors (not warnings).
+    pub require_label: bool,
+}
+
+impl Default for Expect {
+    fn default() -> Self {
+        Expect {
+            ft_hz: (100.0, 7500.0),
+            joint_hz: 100.0,
+            camera_hz: 30.0,
+            rate_tolerance: 0.2,
+            max_gap_periods: 10.0,
+            stereo_tolerance_ns: 10_000_000,
+            min_paired: 0.95,
+            require_label: false,
+        }
+    }
+}
+
+/// Findings about one file (or a session).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Findings {
+    pub path: PathBuf,
+    pub errors: Vec<String>,
+    pub warnings: Vec<String>,
+}
+
+/// Validates one recording.
+pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) -> Findings {
+    let mut f = Findings {
+        path: path.to_owned(),
+        ..Findings::default()
+    };
+    let buf = match read::read_bytes(path) {
+        Ok(b) => b,
+        Err(e) => {
+            f.errors.push(format!("{e:#}"));
+            return f;
+        }
+    };
+    let mut st = read::Streams::default();
+    let s = read::scan(path, &buf, Some(&mut st));
+    if let Some(e) = &s.error {
+        f.errors.push(e.clone());
+        if s.channels.is_empty() {
+            return f;
+        }
+    }
+    if !s.finished {
+        f.errors
+            .push("unfinished: no summary or footer (run `host recover`)".into());
+    }
+    if s.profile != schemas::topics::PROFILE {
+        f.warnings.push(format!(
+            "profile is {:?}, expected {:?}",
+            s.profile,
+            schemas::topics::PROFILE
+        ));
+    }
+    let need: [(&str, &[Topic], (f64, f64)); 5] = [
+        ("F/T", &[Topic::AtiWrench], ex.ft_hz),
+        (
+            "PSM1",
+            &[Topic::Psm1MeasuredJs],
+            band(ex.joint_hz, ex.rate_tolerance),
+        ),
+        (
+            "PSM2",
+            &[Topic::Psm2MeasuredJs],
+            band(ex.joint_hz, ex.rate_tolerance),
+        ),
+        (
+            "left camera",
+            &[Topic::CameraLeftCompressed, Topic::CameraLeftRaw],
+            band(ex.camera_hz, ex.rate_tolerance),
+        ),
+        (
+            "right camera",
+            &[Topic::CameraRightCompressed, Topic::CameraRightRaw],
+            band(ex.camera_hz, ex.rate_tolerance),
+        ),
+    ];
+    for (what, topics, (lo, hi)) in need {
+        let Some(c) = topics.iter().find_map(|t| s.channel(*t)) else {
+            f.errors.push(format!(
+                "missing stream: {what} ({})",
+                topics
+                    .iter()
+                    .map(|t| t.name())
+                    .collect::<Vec<_>>()
+                    .join(" or ")
+            ));
+            continue;
+        };
+        if c.count < 2 {
+            f.errors.push(format!(
+                "{}: {} messages, too few for a rate",
+                c.topic, c.count
+            ));
+            continue;
+        }
+        if c.rate_hz < lo || c.rate_hz > hi {
+            f.errors.push(format!(
+                "{}: rate {:.2} Hz outside [{lo:.1}, {hi:.1}] Hz",
+                c.topic, c.rate_hz
+            ));
+        }
+        let period_ns = 1e9 / c.rate_hz.max(1e-9);
+        if c.max_gap_ns as f64 > ex.max_gap_periods * period_ns {
+            f.warnings.push(format!(
+                "{}: gap of {:.1} ms ({:.0} periods)",
+                c.topic,
+                c.max_gap_ns as f64 * 1e-6,
+                c.max_gap_ns as f64 / period_ns
+            ));
+        }
+    }
+    for c in s.channels.values() {
+        if c.non_monotonic > 0 {
+            f.errors.push(format!(
+                "{}: log_time goes backwards {} times",
+                c.topic, c.non_monotonic
+            ));
+        }
+        if c.stamp_mismatch > 0 {
+            f.warnings.push(format!(
+                "{}: header stamp differs from log_time in {} messages",
+                c.topic, c.stamp_mismatch
+            ));
+        }
+        if c.decode_errors > 0 {
+            f.errors.push(format!(
+                "{}: {} messages do not decode as {}",
+                c.topic, c.decode_errors, c.schema
+            ));
+        }
+    }
+    if s.channel(Topic::Episode).is_none() {
+        f.warnings.push("no /episode events".into());
+    }
+    if !s.metadata.contains_key(rec::META_SESSION) {
+        f.warnings
+            .push(format!("no {} metadata record", rec::META_SESSION));
+    }
+    if let Some(m) = s.metadata.get(rec::META_EPISODE) {
+        for (k, v) in m {
+            if let Some(topic) = k.strip_prefix("dropped:") {
+                if v.parse::<u64>().unwrap_or(0) > 0 {
+                    f.warnings
+                        .push(format!("{topic}: the recorder dropped {v} samples"));
+                }
+            }
+        }
+    }
+    // Labels.
+    let label = read::label_of(&s, Some(&st));
+    match s.meta(rec::META_EPISODE, rec::KEY_LABEL) {
+        Some(l) if rec::Label::parse(l).is_none() => {
+            f.errors.push(format!("label {l:?} is not a label"))
+        }
+        None => f.warnings.push(format!(
+            "no {} metadata record with a label",
+            rec::META_EPISODE
+        )),
+        _ => {}
+    }
+    if let Some(il) = index_label {
+        if il != label {
+            f.errors.push(format!(
+                "label in session.json ({}) differs from the file's ({})",
+                il.as_str(),
+                label.as_str()
+            ));
+        }
+    }
+    if label == rec::Label::Unlabelled {
+        let m = "episode is unlabelled".to_string();
+        if ex.require_label {
+            f.errors.push(m);
+        } else {
+            f.warnings.push(m);
+        }
+    }
+    // Stereo pairing.
+    if !st.input.left.is_empty() && !st.input.right.is_empty() {
+        let cfg = PreprocessConfig {
+            stereo_tolerance_ns: ex.stereo_tolerance_ns,
+            ..PreprocessConfig::default()
+        };
+        let (_, stats) = observations_batch(&st.input, &cfg);
+        let considered = stats.left_frames - stats.warmup;
+        if considered > 0 {
+            let share = 1.0 - stats.unpaired as f64 / considered as f64;
+            if share < ex.min_paired {
+                f.errors.push(format!(
+                    "stereo pairing: {} of {} left frames have no right frame within {:.1} ms",
+                    stats.unpaired,
+                    considered,
+                    ex.stereo_tolerance_ns as f64 * 1e-6
+                ));
+            } else if stats.unpaired > 0 {
+                f.warnings.push(format!(
+                    "stereo pairing: {} of {considered} left frames unpaired",
+                    stats.unpaired
+                ));
+            }
+        }
+    }
+    f
+}
+
+fn band(nominal: f64, tol: f64) -> (f64, f64) {
+    (nominal * (1.0 - tol), nominal * (1.0 + tol))
+}
+
+/// Validates files and folders. A session folder's `session.json` is checked too: every
+/// listed file exists and every file is listed.
+pub fn validate_paths(inputs: &[PathBuf], ex: &Expect) -> Result<Vec<Findings>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            let idx = p.join(rec::SESSION_INDEX);
+            if idx.exists() {
+                let mut f = Findings {
+                    path: idx.clone(),
+                    ..Findings::default()
+                };
+                match std::fs::read(&idx)
+                    .map_err(anyhow::Error::from)
+                    .and_then(|b| Ok(serde_json::from_slice::<rec::SessionIndex>(&b)?))
+                {
+                    Ok(si) => {
+                        for ep in &si.episodes {
+                            if !p.join(&ep.file).exists() {
+                                f.errors.push(format!(
+                                    "episode {} lists {}, which does not exist",
+                                    ep.episode, ep.file
+                                ));
+                            }
+                        }
+                        if let Ok(rd) = std::fs::read_dir(p) {
+                            let mut names: Vec<String> = rd
+                                .filter_map(|e| e.ok())
+                                .map(|e| e.file_name().to_string_lossy().into_owned())
+                                .filter(|n| n.ends_with(".mcap"))
+                                .collect();
+                            names.sort();
+                            for n in names {
+                                if !si.episodes.iter().any(|e| e.file == n) {
+                                    f.warnings.push(format!("{n} is not in session.json"));
+                                }
+                            }
+                        }
+                    }
+                    Err(e) => f.errors.push(format!("not a session index: {e:#}")),
+                }
+                out.push(f);
+            }
+        }
+    }
+    for found in read::discover(inputs)? {
+        out.push(validate_file(&found.path, ex, found.index_label));
+    }
+    Ok(out)
+}

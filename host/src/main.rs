@@ -1,0 +1,359 @@
+//! `host`: inspect, validate, recover, build, report. See `host --help`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use host::build::{BuildOpts, Format};
+use host::check::Expect;
+use schemas::preprocess::{FtWindow, PreprocessConfig};
+use schemas::recording::Label;
+
+/// The data engineer's tool for forceact recordings (MCAP, ros2 profile).
+///
+/// Typical flow: `host validate SESSION/` after recording, `host recover FILE` for a file
+/// left unfinished by a crash, `host build SESSION/ --out ds/` for training sets, and
+/// `host report --policy force=ROLLOUTS_A --policy "no force"=ROLLOUTS_B --out report/`
+/// for the paper's tables and figures.
+#[derive(Parser, Debug)]
+#[command(name = "host", version, about, long_about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Channels, counts, rates, duration, gaps, drops and metadata of recordings.
+    Inspect {
+        /// MCAP files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// One JSON document per file instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check recordings or session folders; exit status 1 if any check fails.
+    ///
+    /// Checks: the file is finished and decodes; F/T, both PSMs and both cameras are
+    /// present at their rates; log_time never goes backwards; header stamps equal
+    /// log_time; stereo frames pair; the episode is labelled (and agrees with
+    /// session.json); session.json lists exactly the files present.
+    Validate {
+        /// MCAP files or session folders.
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+        /// Nominal PSM joint rate, Hz.
+        #[arg(long, default_value_t = 100.0)]
+        joint_hz: f64,
+        /// Nominal camera rate, Hz.
+        #[arg(long, default_value_t = 30.0)]
+        camera_hz: f64,
+        /// Accepted F/T rate range, Hz, as MIN:MAX.
+        #[arg(long, default_value = "100:7500")]
+        ft_hz: String,
+        /// Allowed relative deviation of joint and camera rates.
+        #[arg(long, default_value_t = 0.2)]
+        rate_tolerance: f64,
+        /// Stereo pairing tolerance, milliseconds.
+        #[arg(long, default_value_t = 10.0)]
+        stereo_tolerance_ms: f64,
+        /// Treat unlabelled episodes as errors.
+        #[arg(long)]
+        require_label: bool,
+        /// Print findings as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Turn an unfinished or damaged MCAP into a valid one with every complete chunk.
+    ///
+    /// Exit status 0 when nothing was lost, 3 when something was (the report says what).
+    Recover {
+        input: PathBuf,
+        /// Output file (default: INPUT with `.recovered.mcap`).
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Build training sets (ACT HDF5 and/or LeRobot v2.1) from recordings.
+    Build {
+        /// MCAP files or folders (searched recursively; session.json labels are used).
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// Output folder (act/, lerobot/, build_report.json).
+        #[arg(short, long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value_t = Format::Both)]
+        format: Format,
+        /// F/T moving-average window: `50ms`, `0.05s` (seconds) or `40` (samples).
+        #[arg(long, default_value = "50ms")]
+        ft_window: String,
+        /// Stereo pairing tolerance, milliseconds.
+        #[arg(long, default_value_t = 10.0)]
+        stereo_tolerance_ms: f64,
+        /// Resize images to WIDTHxHEIGHT (default: keep the camera's size).
+        #[arg(long)]
+        resize: Option<String>,
+        /// Only episodes labelled success.
+        #[arg(long)]
+        success_only: bool,
+        /// Only these sessions (repeatable).
+        #[arg(long = "session")]
+        sessions: Vec<String>,
+        /// Only these labels (repeatable): success, failure, unlabelled, discarded.
+        #[arg(long = "label")]
+        labels: Vec<String>,
+        /// Build part I of N (0-based), e.g. `--shard $SLURM_ARRAY_TASK_ID/$N`.
+        #[arg(long)]
+        shard: Option<String>,
+        /// Dataset frame rate written to LeRobot metadata.
+        #[arg(long, default_value_t = 30)]
+        fps: u32,
+        /// Task string (LeRobot tasks).
+        #[arg(long, default_value = "tissue retraction")]
+        task: String,
+        /// Value of the ACT `sim` attribute. Default true: our action is already the next
+        /// frame's joints, which is what ACT's loader assumes when sim is true.
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        act_sim: bool,
+        /// Worker threads (default: all cores).
+        #[arg(short, long)]
+        jobs: Option<usize>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Rollouts to the paper's Tables I/II and Figures 3/4 (PNG, SVG, Markdown, CSV).
+    Report(host::report::ReportArgs),
+    /// Write a synthetic session (values are known functions of time), for tests and
+    /// benchmarks.
+    Synth {
+        /// Parent folder; the session folder is created inside.
+        #[arg(short, long)]
+        out: PathBuf,
+        #[arg(long, default_value = "synth")]
+        session: String,
+        #[arg(long, default_value_t = 2)]
+        episodes: u32,
+        /// Seconds per episode.
+        #[arg(long, default_value_t = 2.0)]
+        duration: f64,
+        /// Image size WIDTHxHEIGHT.
+        #[arg(long, default_value = "32x24")]
+        size: String,
+    },
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("host: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let (i, n) = s.split_once('/').context("--shard takes I/N, e.g. 0/4")?;
+    let (i, n): (usize, usize) = (i.trim().parse()?, n.trim().parse()?);
+    if n == 0 || i >= n {
+        bail!("--shard {s}: need 0 <= I < N");
+    }
+    Ok((i, n))
+}
+
+fn run() -> Result<ExitCode> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Inspect { files, json } => {
+            let mut bad = false;
+            for f in files {
+                let buf = host::read::read_bytes(&f)?;
+                let s = host::read::scan(&f, &buf, None);
+                bad |= s.error.is_some() && s.channels.is_empty();
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&s)?);
+                } else {
+                    println!("{}", host::check::inspect_text(&s));
+                }
+            }
+            Ok(if bad {
+                ExitCode::from(1)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+        Cmd::Validate {
+            paths,
+            joint_hz,
+            camera_hz,
+            ft_hz,
+            rate_tolerance,
+            stereo_tolerance_ms,
+            require_label,
+            json,
+        } => {
+            let (lo, hi) = ft_hz.split_once(':').context("--ft-hz takes MIN:MAX")?;
+            let ex = Expect {
+                ft_hz: (lo.parse()?, hi.parse()?),
+                joint_hz,
+                camera_hz,
+                rate_tolerance,
+                stereo_tolerance_ns: (stereo_tolerance_ms * 1e6) as u64,
+                require_label,
+                ..Expect::default()
+            };
+            let findings = host::check::validate_paths(&paths, &ex)?;
+            let failed = findings.iter().filter(|f| !f.errors.is_empty()).count();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&findings)?);
+            } else {
+                for f in &findings {
+                    let state = if f.errors.is_empty() { "ok" } else { "FAILED" };
+                    println!("{}: {state}", f.path.display());
+                    for e in &f.errors {
+                        println!("  error: {e}");
+                    }
+                    for w in &f.warnings {
+                        println!("  warning: {w}");
+                    }
+                }
+                println!("{} checked, {} failed", findings.len(), failed);
+            }
+            Ok(if failed > 0 {
+                ExitCode::from(1)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+        Cmd::Recover {
+            input,
+            output,
+            json,
+        } => {
+            let output = output.unwrap_or_else(|| input.with_extension("recovered.mcap"));
+            if output == input {
+                bail!("output would overwrite the input");
+            }
+            let rep = host::recover::recover_file(&input, &output)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rep)?);
+            } else {
+                print!("{}: ", output.display());
+                print!("{}", rep.text());
+            }
+            Ok(if rep.lossless() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(3)
+            })
+        }
+        Cmd::Build {
+            inputs,
+            out,
+            format,
+            ft_window,
+            stereo_tolerance_ms,
+            resize,
+            success_only,
+            sessions,
+            labels,
+            shard,
+            fps,
+            task,
+            act_sim,
+            jobs,
+            quiet,
+        } => {
+            let ft_window = FtWindow::parse(&ft_window)
+                .with_context(|| format!("--ft-window {ft_window:?}: use 50ms, 0.05s or 40"))?;
+            let resize = match resize {
+                None => None,
+                Some(s) => {
+                    let (w, h) = s.split_once('x').context("--resize takes WIDTHxHEIGHT")?;
+                    Some((w.parse()?, h.parse()?))
+                }
+            };
+            let labels = labels
+                .iter()
+                .map(|l| Label::parse(l).with_context(|| format!("--label {l:?} is not a label")))
+                .collect::<Result<Vec<_>>>()?;
+            if let Some(j) = jobs {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(j)
+                    .build_global()?;
+            }
+            let opts = BuildOpts {
+                inputs,
+                out,
+                format,
+                preprocess: PreprocessConfig {
+                    ft_window,
+                    stereo_tolerance_ns: (stereo_tolerance_ms * 1e6) as u64,
+                },
+                resize,
+                success_only,
+                sessions,
+                labels,
+                shard: shard.as_deref().map(parse_shard).transpose()?,
+                fps,
+                task,
+                act_sim,
+                progress: !quiet,
+            };
+            let s = host::build::build(&opts)?;
+            for o in &s.outcomes {
+                if let Some(e) = &o.error {
+                    eprintln!("host: failed: {e}");
+                }
+            }
+            println!(
+                "{} episodes converted ({} frames), {} failed, {} skipped by filters -> {}",
+                s.converted,
+                s.frames,
+                s.failed,
+                s.skipped_by_filter,
+                opts.out.display()
+            );
+            Ok(if s.failed > 0 {
+                ExitCode::from(1)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+        Cmd::Synth {
+            out,
+            session,
+            episodes,
+            duration,
+            size,
+        } => {
+            let (w, h) = size.split_once('x').context("--size takes WIDTHxHEIGHT")?;
+            let specs: Vec<host::synth::SynthSpec> = (0..episodes)
+                .map(|i| host::synth::SynthSpec {
+                    episode: i,
+                    t0_ns: 1_700_000_000_000_000_000 + i as u64 * 1_000_000_000_000,
+                    duration_s: duration,
+                    width: w.parse().unwrap_or(32),
+                    height: h.parse().unwrap_or(24),
+                    label: if i % 2 == 0 {
+                        Label::Success
+                    } else {
+                        Label::Failure
+                    },
+                    ..Default::default()
+                })
+                .collect();
+            let dir = host::synth::write_session(&out, &session, &specs)?;
+            println!("{}", dir.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Report(args) => {
+            host::report::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,430 @@
+//! Reading recordings: one linear pass over the records of an MCAP file (chunks opened
+//! one by one), tolerant of unfinished files, with per-channel statistics and the
+//! decoded streams the preprocessing needs.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use mcap::records::Record;
+use schemas::msgs::forceact_msgs::EpisodeEvent;
+use schemas::msgs::geometry_msgs::WrenchStamped;
+use schemas::msgs::sensor_msgs::{CompressedImage, JointState};
+use schemas::preprocess::{EpisodeInput, FrameIn, JointsIn, WrenchIn};
+use schemas::recording as rec;
+use schemas::{Topic, PSM_JOINTS};
+use serde::Serialize;
+
+/// One channel's statistics.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ChannelStats {
+    pub id: u16,
+    pub topic: String,
+    pub schema: String,
+    pub message_encoding: String,
+    pub count: u64,
+    pub bytes: u64,
+    pub first_ns: Option<u64>,
+    pub last_ns: Option<u64>,
+    /// Mean rate over the channel's span, Hz.
+    pub rate_hz: f64,
+    pub max_gap_ns: u64,
+    /// Gaps longer than 3x the median period.
+    pub gaps: u64,
+    /// Messages whose log_time is before the previous one's.
+    pub non_monotonic: u64,
+    /// Messages whose header stamp differs from log_time (decoded topics only).
+    pub stamp_mismatch: u64,
+    /// Messages that failed to decode.
+    pub decode_errors: u64,
+    #[serde(skip)]
+    times: Vec<u64>,
+}
+
+/// What a pass over a file found.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Scan {
+    pub path: PathBuf,
+    pub size: u64,
+    pub profile: String,
+    pub library: String,
+    pub chunks: u64,
+    /// A DataEnd or Footer record was reached: the file was finished.
+    pub finished: bool,
+    /// Where reading stopped early, if it did.
+    pub error: Option<String>,
+    pub channels: BTreeMap<u16, ChannelStats>,
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    pub attachments: u64,
+    pub start_ns: Option<u64>,
+    pub end_ns: Option<u64>,
+}
+
+impl Scan {
+    pub fn duration_s(&self) -> f64 {
+        match (self.start_ns, self.end_ns) {
+            (Some(a), Some(b)) => (b - a) as f64 * 1e-9,
+            _ => 0.0,
+        }
+    }
+
+    pub fn channel(&self, topic: Topic) -> Option<&ChannelStats> {
+        self.channels.values().find(|c| c.topic == topic.name())
+    }
+
+    pub fn meta(&self, record: &str, key: &str) -> Option<&str> {
+        self.metadata.get(record)?.get(key).map(|s| s.as_str())
+    }
+
+    /// The label: `forceact.episode` metadata, else the last label event.
+    pub fn label(&self) -> Option<rec::Label> {
+        self.meta(rec::META_EPISODE, rec::KEY_LABEL)
+            .and_then(rec::Label::parse)
+    }
+}
+
+/// The decoded streams of a recording (images still JPEG).
+#[derive(Clone, Debug, Default)]
+pub struct Streams {
+    pub input: EpisodeInput<Arc<[u8]>>,
+    /// (log_time, event word).
+    pub events: Vec<(u64, String)>,
+    /// Forces (fx, fy, fz) with their times, for reports.
+    pub wrench_raw: Vec<WrenchIn>,
+}
+
+/// Reads a whole file into memory.
+pub fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))
+}
+
+struct Decoder<'a> {
+    streams: Option<&'a mut Streams>,
+}
+
+/// Passes over `buf`. With `streams`, decodes the known topics into it.
+pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
+    let mut s = Scan {
+        path: path.to_owned(),
+        size: buf.len() as u64,
+        ..Scan::default()
+    };
+    let mut dec = Decoder { streams };
+    if buf.len() < 8 || &buf[..8] != mcap::MAGIC {
+        s.error = Some("not an MCAP file (no MCAP magic at the start)".into());
+        return s;
+    }
+    let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
+    let reader = match mcap::read::LinearReader::new_with_options(
+        buf,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    ) {
+        Ok(r) => r,
+        Err(e) => {
+            s.error = Some(format!("cannot start reading: {e}"));
+            return s;
+        }
+    };
+    for rec in reader {
+        let rec = match rec {
+            Ok(r) => r,
+            Err(e) => {
+                s.error = Some(format!("stopped after {} complete chunks: {e}", s.chunks));
+                break;
+            }
+        };
+        match rec {
+            Record::Chunk { header, data } => {
+                let inner = match mcap::read::ChunkReader::new(header, &data) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        s.error = Some(format!("chunk {}: {e}", s.chunks));
+                        break;
+                    }
+                };
+                let mut bad = None;
+                for r in inner {
+                    match r {
+                        Ok(r) => on_record(&mut s, &mut schemas, &mut dec, r),
+                        Err(e) => {
+                            bad = Some(e);
+                            break;
+                        }
+                    }
+                }
+                if let Some(e) = bad {
+                    s.error = Some(format!("chunk {} is damaged: {e}", s.chunks));
+                    break;
+                }
+                s.chunks += 1;
+            }
+            Record::DataEnd(_) | Record::Footer(_) => {
+                s.finished = true;
+                break;
+            }
+            r => on_record(&mut s, &mut schemas, &mut dec, r),
+        }
+    }
+    finish_stats(&mut s);
+    s
+}
+
+fn on_record(s: &mut Scan, schemas: &mut BTreeMap<u16, String>, dec: &mut Decoder, r: Record) {
+    match r {
+        Record::Header(h) => {
+            s.profile = h.profile;
+            s.library = h.library;
+        }
+        Record::Schema { header, .. } => {
+            schemas.insert(header.id, header.name);
+        }
+        Record::Channel(c) => {
+            let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
+            s.channels.entry(c.id).or_insert(ChannelStats {
+                id: c.id,
+                topic: c.topic,
+                schema,
+                message_encoding: c.message_encoding,
+                ..ChannelStats::default()
+            });
+        }
+        Record::Message { header, data } => {
+            let t = header.log_time;
+            s.start_ns = Some(s.start_ns.map_or(t, |a| a.min(t)));
+            s.end_ns = Some(s.end_ns.map_or(t, |a| a.max(t)));
+            let Some(c) = s.channels.get_mut(&header.channel_id) else {
+                return;
+            };
+            c.count += 1;
+            c.bytes += data.len() as u64;
+            if c.last_ns.is_some_and(|l| t < l) {
+                c.non_monotonic += 1;
+            }
+            c.first_ns.get_or_insert(t);
+            c.last_ns = Some(c.last_ns.map_or(t, |l| l.max(t)));
+            c.times.push(t);
+            if let Some(topic) = Topic::from_name(&c.topic) {
+                if c.schema == topic.schema_name() {
+                    match decode(topic, t, &data, dec.streams.as_deref_mut()) {
+                        Ok(Some(stamp)) if stamp != t => c.stamp_mismatch += 1,
+                        Ok(_) => {}
+                        Err(_) => c.decode_errors += 1,
+                    }
+                }
+            }
+        }
+        Record::Metadata(m) => {
+            s.metadata.insert(m.name, m.metadata);
+        }
+        Record::Attachment { .. } => s.attachments += 1,
+        _ => {}
+    }
+}
+
+/// Decodes one message; returns its header stamp.
+fn decode(topic: Topic, t: u64, data: &[u8], streams: Option<&mut Streams>) -> Result<Option<u64>> {
+    Ok(match topic {
+        Topic::AtiWrench => {
+            let m: WrenchStamped = schemas::cdr::decode(data)?;
+            if let Some(st) = streams {
+                let f = m.wrench.force;
+                let q = m.wrench.torque;
+                let w = WrenchIn {
+                    t_ns: t,
+                    wrench: [f.x, f.y, f.z, q.x, q.y, q.z],
+                };
+                st.input.wrench.push(w);
+            }
+            Some(m.header.stamp.to_ns())
+        }
+        Topic::Psm1MeasuredJs | Topic::Psm2MeasuredJs => {
+            let m: JointState = schemas::cdr::decode(data)?;
+            if m.position.len() != PSM_JOINTS {
+                bail!("{} positions, expected {PSM_JOINTS}", m.position.len());
+            }
+            if let Some(st) = streams {
+                let mut j = JointsIn {
+                    t_ns: t,
+                    position: [0.0; PSM_JOINTS],
+                    velocity: [0.0; PSM_JOINTS],
+                };
+                j.position.copy_from_slice(&m.position);
+                if m.velocity.len() == PSM_JOINTS {
+                    j.velocity.copy_from_slice(&m.velocity);
+                }
+                if topic == Topic::Psm1MeasuredJs {
+                    st.input.psm1.push(j);
+                } else {
+                    st.input.psm2.push(j);
+                }
+            }
+            Some(m.header.stamp.to_ns())
+        }
+        Topic::CameraLeftCompressed | Topic::CameraRightCompressed => {
+            let m: CompressedImage = schemas::cdr::decode(data)?;
+            if let Some(st) = streams {
+                let f = FrameIn {
+                    t_ns: t,
+                    image: Arc::<[u8]>::from(m.data.as_slice()),
+                };
+                if topic == Topic::CameraLeftCompressed {
+                    st.input.left.push(f);
+                } else {
+                    st.input.right.push(f);
+                }
+            }
+            Some(m.header.stamp.to_ns())
+        }
+        Topic::Episode => {
+            let m: EpisodeEvent = schemas::cdr::decode(data)?;
+            if let Some(st) = streams {
+                st.events.push((t, m.event.clone()));
+            }
+            Some(m.header.stamp.to_ns())
+        }
+        _ => None,
+    })
+}
+
+fn finish_stats(s: &mut Scan) {
+    for c in s.channels.values_mut() {
+        let mut t = std::mem::take(&mut c.times);
+        t.sort_unstable();
+        if t.len() >= 2 {
+            let span = (t[t.len() - 1] - t[0]) as f64 * 1e-9;
+            if span > 0.0 {
+                c.rate_hz = (t.len() - 1) as f64 / span;
+            }
+            let mut d: Vec<u64> = t.windows(2).map(|w| w[1] - w[0]).collect();
+            c.max_gap_ns = d.iter().copied().max().unwrap_or(0);
+            d.sort_unstable();
+            let median = d[d.len() / 2];
+            c.gaps = d.iter().filter(|g| **g > 3 * median.max(1)).count() as u64;
+        }
+    }
+}
+
+/// Reads and decodes a recording completely; an unfinished or damaged file is an error
+/// (naming the file) unless `allow_unfinished`.
+pub fn load(path: &Path, allow_unfinished: bool) -> Result<(Scan, Streams)> {
+    let buf = read_bytes(path)?;
+    let mut st = Streams::default();
+    let scan = scan(path, &buf, Some(&mut st));
+    if let Some(e) = &scan.error {
+        if !allow_unfinished || scan.channels.is_empty() {
+            bail!("{}: {e}", path.display());
+        }
+    }
+    if !scan.finished && !allow_unfinished {
+        bail!(
+            "{}: unfinished recording (no summary/footer); run `host recover` on it first",
+            path.display()
+        );
+    }
+    st.wrench_raw = st.input.wrench.clone();
+    Ok((scan, st))
+}
+
+/// The label of an episode: session.json entry if given, else the file's metadata, else
+/// the last label event.
+pub fn label_of(scan: &Scan, streams: Option<&Streams>) -> rec::Label {
+    if let Some(l) = scan.label() {
+        return l;
+    }
+    if let Some(st) = streams {
+        for (_, e) in st.events.iter().rev() {
+            match e.as_str() {
+                "success" => return rec::Label::Success,
+                "failure" => return rec::Label::Failure,
+                "discard" => return rec::Label::Discarded,
+                _ => {}
+            }
+        }
+    }
+    rec::Label::Unlabelled
+}
+
+/// One recording found among the inputs.
+#[derive(Clone, Debug)]
+pub struct Found {
+    pub path: PathBuf,
+    /// Session name: the session.json's, else the parent folder's name.
+    pub session: String,
+    /// Label from session.json, when there is one.
+    pub index_label: Option<rec::Label>,
+}
+
+/// Expands files and folders (session folders with `session.json`, or any folder of
+/// `.mcap` files, searched recursively) into a sorted list of recordings.
+pub fn discover(inputs: &[PathBuf]) -> Result<Vec<Found>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            walk(p, &mut out)?;
+        } else if p.exists() {
+            out.push(Found {
+                path: p.clone(),
+                session: p
+                    .parent()
+                    .and_then(|d| d.file_name())
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+                index_label: None,
+            });
+        } else {
+            bail!("{}: no such file or folder", p.display());
+        }
+    }
+    out.sort_by(|a, b| a.path.cmp(&b.path));
+    out.dedup_by(|a, b| a.path == b.path);
+    Ok(out)
+}
+
+fn walk(dir: &Path, out: &mut Vec<Found>) -> Result<()> {
+    let index: Option<rec::SessionIndex> = {
+        let p = dir.join(rec::SESSION_INDEX);
+        if p.exists() {
+            let text =
+                std::fs::read(&p).with_context(|| format!("{}: cannot read", p.display()))?;
+            Some(
+                serde_json::from_slice(&text)
+                    .with_context(|| format!("{}: not a session index", p.display()))?,
+            )
+        } else {
+            None
+        }
+    };
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot list", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    let session = index.as_ref().map_or_else(
+        || {
+            dir.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        },
+        |i| i.session.clone(),
+    );
+    for e in entries {
+        if e.is_dir() {
+            walk(&e, out)?;
+        } else if e.extension().is_some_and(|x| x == "mcap") {
+            let name = e.file_name().map(|n| n.to_string_lossy().into_owned());
+            let index_label = index.as_ref().and_then(|i| {
+                i.episodes
+                    .iter()
+                    .find(|ep| Some(&ep.file) == name.as_ref())
+                    .map(|ep| ep.label)
+            });
+            out.push(Found {
+                path: e,
+                session: session.clone(),
+                index_label,
+            });
+        }
+    }
+    Ok(())
+}

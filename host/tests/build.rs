@@ -1,0 +1,377 @@
+//! `host build` on synthetic recordings whose values are known functions of time: every
+//! dataset row is compared with the formula (smoothing, sampling at the frame, stereo
+//! pairing, next-frame action), outputs are byte-identical across runs and thread counts,
+//! a corrupt and a foreign file are reported by name while the others convert, and the
+//! Python check opens the ACT and LeRobot outputs.
+
+use std::path::{Path, PathBuf};
+
+use host::build::{build, BuildOpts, Format};
+use host::synth::{self, SynthSpec};
+use schemas::preprocess::{observations_batch, observations_streamed, FtWindow, PreprocessConfig};
+use schemas::recording::Label;
+
+fn spec(ep: u32, label: Label) -> SynthSpec {
+    SynthSpec {
+        episode: ep,
+        t0_ns: 1_700_000_000_000_000_000 + ep as u64 * 10_000_000_000,
+        duration_s: 2.0,
+        // every 7th right frame 15 ms late: beyond the 10 ms tolerance -> unpaired
+        late_right_every: 7,
+        late_right_ns: 15_000_000,
+        label,
+        ..SynthSpec::default()
+    }
+}
+
+fn opts(inputs: Vec<PathBuf>, out: &Path, w: FtWindow) -> BuildOpts {
+    BuildOpts {
+        inputs,
+        out: out.to_owned(),
+        format: Format::Both,
+        preprocess: PreprocessConfig {
+            ft_window: w,
+            stereo_tolerance_ns: 10_000_000,
+        },
+        resize: None,
+        success_only: false,
+        sessions: vec![],
+        labels: vec![],
+        shard: None,
+        fps: 30,
+        task: "tissue retraction".into(),
+        act_sim: true,
+        progress: false,
+    }
+}
+
+/// Expected rows, computed from the spec's formulas and sample times only.
+struct Row {
+    t: u64,
+    left_index: usize,
+    right_index: usize,
+    qpos: [f64; 14],
+    qvel: [f64; 14],
+    force: [f64; 6],
+    action: [f64; 14],
+}
+
+fn expected(s: &SynthSpec, w: FtWindow, tol: u64) -> Vec<Row> {
+    let tm = s.times();
+    let last_le = |v: &[u64], t: u64| v.iter().rposition(|x| *x <= t);
+    let joints = |t: u64| -> Option<([f64; 14], [f64; 14])> {
+        let mut q = [0.0; 14];
+        let mut v = [0.0; 14];
+        for (arm, ts) in [&tm.psm1, &tm.psm2].into_iter().enumerate() {
+            let i = last_le(ts, t)?;
+            let tau = s.tau(ts[i]);
+            for j in 0..7 {
+                q[arm * 7 + j] = synth::joint_at(arm, j, tau);
+                v[arm * 7 + j] = synth::joint_vel_at(arm, j, tau);
+            }
+        }
+        Some((q, v))
+    };
+    let mut rows = Vec::new();
+    for (li, &t) in tm.left.iter().enumerate() {
+        let Some(fi) = last_le(&tm.ft, t) else {
+            continue;
+        };
+        let Some((qpos, qvel)) = joints(t) else {
+            continue;
+        };
+        // window of raw samples ending at ft[fi]
+        let idx: Vec<usize> = (0..=fi)
+            .filter(|&i| match w {
+                FtWindow::Samples(n) => fi - i < n,
+                FtWindow::Seconds(sec) => tm.ft[fi] - tm.ft[i] < (sec * 1e9).round() as u64,
+            })
+            .collect();
+        let mut force = [0.0; 6];
+        for &i in &idx {
+            let v = synth::wrench_at(s.tau(tm.ft[i]));
+            for k in 0..6 {
+                force[k] += v[k] / idx.len() as f64;
+            }
+        }
+        // nearest right frame
+        let (ri, d) = tm
+            .right
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (i, r.abs_diff(t)))
+            .min_by_key(|x| x.1)
+            .unwrap();
+        if d > tol {
+            continue;
+        }
+        let Some(&tn) = tm.left.get(li + 1) else {
+            continue;
+        };
+        let (action, _) = joints(tn).unwrap();
+        rows.push(Row {
+            t,
+            left_index: li,
+            right_index: ri,
+            qpos,
+            qvel,
+            force,
+            action,
+        });
+    }
+    rows
+}
+
+fn close(a: f32, b: f64, what: &str, k: usize) {
+    let tol = 1e-5 * (1.0 + b.abs());
+    assert!(
+        (a as f64 - b).abs() <= tol,
+        "row {k} {what}: dataset {a}, formula {b}"
+    );
+}
+
+fn read2(f: &hdf5::File, name: &str) -> ndarray::Array2<f32> {
+    f.dataset(name).unwrap().read_2d::<f32>().unwrap()
+}
+
+#[test]
+fn every_row_matches_the_formula() {
+    let dir = tempfile::tempdir().unwrap();
+    for w in [FtWindow::Seconds(0.05), FtWindow::Samples(7)] {
+        let s = spec(0, Label::Success);
+        let file = dir.path().join("ep.mcap");
+        synth::write_episode(&file, &s).unwrap();
+        let out = dir
+            .path()
+            .join(format!("out-{}", w.describe().replace(' ', "")));
+        let sum = build(&opts(vec![file.clone()], &out, w)).unwrap();
+        assert_eq!(sum.converted, 1, "{:?}", sum.outcomes);
+        let rows = expected(&s, w, 10_000_000);
+        let f = hdf5::File::open(out.join("act/episode_0.hdf5")).unwrap();
+        let qpos = read2(&f, "observations/qpos");
+        let qvel = read2(&f, "observations/qvel");
+        let force = read2(&f, "observations/force");
+        let action = read2(&f, "action");
+        let t_ns = f
+            .dataset("observations/t_ns")
+            .unwrap()
+            .read_1d::<u64>()
+            .unwrap();
+        let left = f
+            .dataset("observations/images/left")
+            .unwrap()
+            .read_dyn::<u8>()
+            .unwrap();
+        let right = f
+            .dataset("observations/images/right")
+            .unwrap()
+            .read_dyn::<u8>()
+            .unwrap();
+        assert!(rows.len() > 40, "{}", rows.len());
+        assert_eq!(qpos.nrows(), rows.len());
+        assert_eq!(left.shape(), &[rows.len(), 24, 32, 3]);
+        let stats = sum.outcomes[0].align.unwrap();
+        assert!(stats.unpaired >= 7, "{stats:?}");
+        assert_eq!(stats.no_action, 1);
+        for (k, r) in rows.iter().enumerate() {
+            assert_eq!(t_ns[k], r.t, "row {k} time");
+            for i in 0..14 {
+                close(qpos[[k, i]], r.qpos[i], "qpos", k);
+                close(qvel[[k, i]], r.qvel[i], "qvel", k);
+                close(action[[k, i]], r.action[i], "action", k);
+            }
+            for i in 0..6 {
+                close(force[[k, i]], r.force[i], "force", k);
+            }
+            let lc = synth::frame_colour(0, r.left_index);
+            let rc = synth::frame_colour(1, r.right_index);
+            for c in 0..3 {
+                let lp = left[[k, 12, 16, c]] as i32;
+                let rp = right[[k, 12, 16, c]] as i32;
+                assert!(
+                    (lp - lc[c] as i32).abs() <= 4,
+                    "row {k} left colour {lp} vs {}",
+                    lc[c]
+                );
+                assert!(
+                    (rp - rc[c] as i32).abs() <= 4,
+                    "row {k} right colour {rp} vs {}",
+                    rc[c]
+                );
+            }
+        }
+        // LeRobot stats sanity: state mean equals the HDF5 mean.
+        let st: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("lerobot/meta/stats.json")).unwrap())
+                .unwrap();
+        let m0 = st["observation.state"]["mean"][0].as_f64().unwrap();
+        let col: f64 = qpos.column(0).iter().map(|v| *v as f64).sum::<f64>() / qpos.nrows() as f64;
+        assert!((m0 - col).abs() < 1e-9, "{m0} vs {col}");
+    }
+}
+
+#[test]
+fn streaming_equals_batch_on_a_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("ep.mcap");
+    let s = SynthSpec {
+        late_right_every: 5,
+        late_right_ns: 12_000_000,
+        ..spec(0, Label::Success)
+    };
+    synth::write_episode(&file, &s).unwrap();
+    let (_, st) = host::read::load(&file, false).unwrap();
+    for w in [
+        FtWindow::Seconds(0.05),
+        FtWindow::Samples(40),
+        FtWindow::Samples(1),
+    ] {
+        let cfg = PreprocessConfig {
+            ft_window: w,
+            ..PreprocessConfig::default()
+        };
+        let (b, bs) = observations_batch(&st.input, &cfg);
+        let (r, rs) = observations_streamed(&st.input, &cfg);
+        assert!(!b.is_empty());
+        assert_eq!(b, r);
+        assert_eq!(bs, rs);
+    }
+}
+
+fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_owned()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(dir).unwrap().to_owned(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn session(root: &Path) -> PathBuf {
+    let specs: Vec<SynthSpec> = (0..4)
+        .map(|i| {
+            spec(
+                i,
+                if i % 2 == 0 {
+                    Label::Success
+                } else {
+                    Label::Failure
+                },
+            )
+        })
+        .collect();
+    synth::write_session(root, "s1", &specs).unwrap()
+}
+
+#[test]
+fn byte_identical_filters_shards_and_bad_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let sess = session(dir.path());
+    // A foreign file and a truncated recording among the inputs.
+    std::fs::write(
+        sess.join("foreign.mcap"),
+        b"this is not an mcap file at all",
+    )
+    .unwrap();
+    let good = std::fs::read(sess.join("s1_ep0000.mcap")).unwrap();
+    std::fs::write(sess.join("zz_cut.mcap"), &good[..good.len() / 2]).unwrap();
+
+    let a = dir.path().join("a");
+    let b = dir.path().join("b");
+    let sa = build(&opts(vec![sess.clone()], &a, FtWindow::Seconds(0.05))).unwrap();
+    assert_eq!(sa.converted, 4, "{:#?}", sa.outcomes);
+    assert_eq!(sa.failed, 2);
+    let errs: Vec<String> = sa.outcomes.iter().filter_map(|o| o.error.clone()).collect();
+    assert!(
+        errs.iter()
+            .any(|e| e.contains("foreign.mcap") && e.contains("not an MCAP")),
+        "{errs:?}"
+    );
+    assert!(errs.iter().any(|e| e.contains("zz_cut.mcap")), "{errs:?}");
+    // Another run, on one thread: the same bytes.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    pool.install(|| build(&opts(vec![sess.clone()], &b, FtWindow::Seconds(0.05))).unwrap());
+    let (ta, tb) = (tree(&a), tree(&b));
+    assert_eq!(ta.len(), tb.len());
+    for (x, y) in ta.iter().zip(&tb) {
+        assert_eq!(x.0, y.0);
+        assert!(x.1 == y.1, "{} differs between runs", x.0.display());
+    }
+
+    // Filters: success only -> episodes 0 and 2 (session.json labels).
+    let c = dir.path().join("c");
+    let mut o = opts(vec![sess.clone()], &c, FtWindow::Seconds(0.05));
+    o.success_only = true;
+    let sc = build(&o).unwrap();
+    assert_eq!(sc.converted, 2);
+    assert_eq!(sc.skipped_by_filter, 4, "{:#?}", sc.outcomes);
+    // Shards 0/2 and 1/2 of the unfiltered set partition it.
+    let mut names = Vec::new();
+    for k in 0..2 {
+        let d = dir.path().join(format!("shard{k}"));
+        let mut o = opts(vec![sess.clone()], &d, FtWindow::Seconds(0.05));
+        o.format = Format::Act;
+        o.shard = Some((k, 2));
+        build(&o).unwrap();
+        for e in std::fs::read_dir(d.join("act")).unwrap() {
+            let n = e.unwrap().file_name().to_string_lossy().into_owned();
+            if n.starts_with("episode_") {
+                names.push(n);
+            }
+        }
+    }
+    names.sort();
+    let mut all: Vec<String> = std::fs::read_dir(a.join("act"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("episode_"))
+        .collect();
+    all.sort();
+    assert_eq!(names, all);
+}
+
+#[test]
+fn python_opens_act_and_lerobot() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let py = root.join(".venv/bin/python");
+    if !py.exists() {
+        eprintln!(
+            "SKIPPED: {} is absent (run scripts/setup to create the .venv with h5py and pyarrow)",
+            py.display()
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let sess = session(dir.path());
+    let out = dir.path().join("ds");
+    let s = build(&opts(vec![sess], &out, FtWindow::Seconds(0.05))).unwrap();
+    assert_eq!(s.converted, 4);
+    let o = std::process::Command::new(py)
+        .arg(root.join("tests/python/check_datasets.py"))
+        .arg(out.join("act"))
+        .arg(out.join("lerobot"))
+        .arg("4")
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{text}");
+    assert!(text.contains("check_datasets: ok"), "{text}");
+}
