@@ -9,6 +9,7 @@ pub mod dataset;
 pub mod device;
 pub mod ensemble;
 pub mod interp;
+pub mod model;
 pub mod plot;
 pub mod safety;
 pub mod stats;
