@@ -99,6 +99,11 @@ pub enum Verdict {
     Hold { reason: HoldReason, first: bool },
 }
 
+/// `value <= limit`, false for NaN: an unreadable input is never "within".
+fn within(value: f64, limit: f64) -> bool {
+    value <= limit
+}
+
 pub struct SafetyGate {
     cfg: SafetyConfig,
     last: Option<[f64; PSM_JOINTS]>,
@@ -152,22 +157,22 @@ impl SafetyGate {
             return self.trip(HoldReason::NonFinite);
         }
         let c = &self.cfg;
-        if !(inputs.force_n <= c.force_limit_n) {
+        if !within(inputs.force_n, c.force_limit_n) {
             return self.trip(HoldReason::Force {
                 newtons: inputs.force_n,
             });
         }
-        if !(inputs.joints_age_ms <= c.stale_joints_ms) {
+        if !within(inputs.joints_age_ms, c.stale_joints_ms) {
             return self.trip(HoldReason::StaleJoints {
                 age_ms: inputs.joints_age_ms,
             });
         }
-        if !(inputs.camera_age_ms <= c.stale_camera_ms) {
+        if !within(inputs.camera_age_ms, c.stale_camera_ms) {
             return self.trip(HoldReason::StaleCamera {
                 age_ms: inputs.camera_age_ms,
             });
         }
-        if !(inputs.force_age_ms <= c.stale_force_ms) {
+        if !within(inputs.force_age_ms, c.stale_force_ms) {
             return self.trip(HoldReason::StaleForce {
                 age_ms: inputs.force_age_ms,
             });
