@@ -182,14 +182,20 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
         ),
     ];
     for (what, topics, (lo, hi)) in need {
-        let Some(c) = topics.iter().find_map(|t| s.channel(*t)) else {
+        let present = topics.iter().find_map(|t| s.channel(*t));
+        let Some(c) = present.filter(|c| c.count > 0) else {
             f.errors.push(format!(
-                "missing stream: {what} ({})",
+                "missing stream: {what} ({}){}",
                 topics
                     .iter()
                     .map(|t| t.name())
                     .collect::<Vec<_>>()
-                    .join(" or ")
+                    .join(" or "),
+                if present.is_some() {
+                    ": the channel has no messages"
+                } else {
+                    ""
+                }
             ));
             continue;
         };

@@ -47,6 +47,8 @@ pub struct SynthSpec {
     pub forces: Option<Vec<[f64; 3]>>,
     /// MCAP chunk size target (bytes, uncompressed).
     pub chunk_size: u64,
+    /// Streams not written (to test validation).
+    pub omit: Vec<Topic>,
 }
 
 impl Default for SynthSpec {
@@ -71,6 +73,7 @@ impl Default for SynthSpec {
             tissue: "seen".into(),
             forces: None,
             chunk_size: 64 * 1024,
+            omit: Vec::new(),
         }
     }
 }
@@ -316,6 +319,9 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
                 Topic::Episode
             }
         };
+        if spec.omit.contains(&topic) {
+            continue;
+        }
         let cid = chans[&topic];
         let s = seq.entry(cid).or_insert(0);
         *s += 1;

@@ -1,0 +1,213 @@
+//! `validate` and `inspect` through the binary: a good session passes; missing streams,
+//! wrong rates, time going backwards, an unfinished file, a label that disagrees with
+//! session.json and a foreign file each fail with a message naming the problem.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+
+use host::synth::{self, SynthSpec};
+use schemas::msgs::builtin_interfaces::Time;
+use schemas::msgs::geometry_msgs::WrenchStamped;
+use schemas::msgs::std_msgs::Header;
+use schemas::recording::{self as rec, Label};
+use schemas::Topic;
+
+fn host(args: &[&str]) -> (i32, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_host"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        ),
+    )
+}
+
+fn p(x: &Path) -> &str {
+    x.to_str().unwrap()
+}
+
+#[test]
+fn good_session_passes_and_inspect_reports_rates() {
+    let dir = tempfile::tempdir().unwrap();
+    let specs: Vec<SynthSpec> = (0..2)
+        .map(|i| SynthSpec {
+            episode: i,
+            ..SynthSpec::default()
+        })
+        .collect();
+    let s = synth::write_session(dir.path(), "s", &specs).unwrap();
+    let (code, out) = host(&["validate", p(&s)]);
+    assert_eq!(code, 0, "{out}");
+    assert!(out.contains("3 checked, 0 failed"), "{out}");
+    let (code, out) = host(&["inspect", "--json", p(&s.join("s_ep0000.mcap"))]);
+    assert_eq!(code, 0, "{out}");
+    let j: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rate = |topic: &str| {
+        j["channels"]
+            .as_object()
+            .unwrap()
+            .values()
+            .find(|c| c["topic"] == topic)
+            .unwrap()["rate_hz"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!((rate("/ati/wrench") - 800.0).abs() < 0.5);
+    assert!((rate("/psm1/measured_js") - 100.0).abs() < 0.1);
+    assert!((rate("/camera/left/image/compressed") - 30.0).abs() < 0.1);
+    assert_eq!(j["metadata"]["forceact.episode"]["label"], "success");
+    let (code, out) = host(&["inspect", p(&s.join("s_ep0001.mcap"))]);
+    assert_eq!(code, 0);
+    assert!(
+        out.contains("/ati/wrench") && out.contains("800.00"),
+        "{out}"
+    );
+}
+
+#[test]
+fn failures_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Missing right camera.
+    synth::write_episode(
+        &d.join("noright.mcap"),
+        &SynthSpec {
+            omit: vec![Topic::CameraRightCompressed],
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let (code, out) = host(&["validate", p(&d.join("noright.mcap"))]);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("missing stream: right camera"), "{out}");
+
+    // Joints at 50 Hz.
+    synth::write_episode(
+        &d.join("slow.mcap"),
+        &SynthSpec {
+            joint_period_ns: 20_000_000,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let (code, out) = host(&["validate", p(&d.join("slow.mcap"))]);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("/psm1/measured_js: rate 50.00 Hz outside"),
+        "{out}"
+    );
+
+    // Stereo: every right frame 15 ms late.
+    synth::write_episode(
+        &d.join("stereo.mcap"),
+        &SynthSpec {
+            late_right_every: 1,
+            late_right_ns: 15_000_000,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let (code, out) = host(&["validate", p(&d.join("stereo.mcap"))]);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("stereo pairing"), "{out}");
+
+    // Unfinished.
+    let full = std::fs::read(d.join("slow.mcap")).unwrap();
+    std::fs::write(d.join("cut.mcap"), &full[..full.len() / 2]).unwrap();
+    let (code, out) = host(&["validate", p(&d.join("cut.mcap"))]);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("unfinished"), "{out}");
+
+    // Foreign.
+    std::fs::write(d.join("foreign.mcap"), b"PK\x03\x04 a zip file").unwrap();
+    let (code, out) = host(&["validate", p(&d.join("foreign.mcap"))]);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("foreign.mcap") && out.contains("not an MCAP file"),
+        "{out}"
+    );
+
+    // Time going backwards on /ati/wrench (written by hand).
+    let f = std::fs::File::create(d.join("back.mcap")).unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .profile("ros2")
+        .create(std::io::BufWriter::new(f))
+        .unwrap();
+    let t = Topic::AtiWrench;
+    let sid = w
+        .add_schema(
+            t.schema_name(),
+            t.schema_encoding(),
+            t.schema_text().as_bytes(),
+        )
+        .unwrap();
+    let cid = w
+        .add_channel(sid, t.name(), t.message_encoding(), &BTreeMap::new())
+        .unwrap();
+    for (i, ts) in [1_000u64, 2_000, 1_500, 3_000].into_iter().enumerate() {
+        let m = WrenchStamped {
+            header: Header {
+                stamp: Time::from_ns(ts),
+                frame_id: String::new(),
+            },
+            ..Default::default()
+        };
+        let data = schemas::cdr::to_vec(&m).unwrap();
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: cid,
+                sequence: i as u32,
+                log_time: ts,
+                publish_time: ts,
+            },
+            &data,
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+    drop(w);
+    let (code, out) = host(&["validate", p(&d.join("back.mcap"))]);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("/ati/wrench: log_time goes backwards 1 times"),
+        "{out}"
+    );
+    assert!(out.contains("missing stream: PSM1"), "{out}");
+}
+
+#[test]
+fn label_disagreeing_with_session_json_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = synth::write_session(
+        dir.path(),
+        "s",
+        &[SynthSpec {
+            label: Label::Failure,
+            ..SynthSpec::default()
+        }],
+    )
+    .unwrap();
+    let idx_path = s.join(rec::SESSION_INDEX);
+    let mut idx: rec::SessionIndex =
+        serde_json::from_slice(&std::fs::read(&idx_path).unwrap()).unwrap();
+    idx.episodes[0].label = Label::Success;
+    idx.episodes.push(rec::EpisodeEntry {
+        episode: 9,
+        file: "s_ep0009.mcap".into(),
+        ..idx.episodes[0].clone()
+    });
+    std::fs::write(&idx_path, serde_json::to_vec(&idx).unwrap()).unwrap();
+    let (code, out) = host(&["validate", p(&s)]);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("label in session.json (success) differs from the file's (failure)"),
+        "{out}"
+    );
+    assert!(out.contains("s_ep0009.mcap, which does not exist"), "{out}");
+}
