@@ -342,21 +342,30 @@ fn quick_label(path: &Path) -> Label {
     read::label_of(&s, Some(&st))
 }
 
-fn decode_image(
-    path: &Path,
-    what: &str,
+/// Decodes one recorded JPEG frame and resizes it exactly as `host build` does
+/// (triangle filter). `policy run` calls this on live frames, so the policy sees the
+/// pixels the dataset holds.
+pub fn decode_frame(
     bytes: &[u8],
     resize: Option<(u32, u32)>,
-) -> Result<image::RgbImage> {
-    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)
-        .with_context(|| format!("{}: {what} is not a decodable JPEG", path.display()))?
-        .to_rgb8();
+) -> image::ImageResult<image::RgbImage> {
+    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)?.to_rgb8();
     Ok(match resize {
         Some((w, h)) if (w, h) != img.dimensions() => {
             image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
         }
         _ => img,
     })
+}
+
+fn decode_image(
+    path: &Path,
+    what: &str,
+    bytes: &[u8],
+    resize: Option<(u32, u32)>,
+) -> Result<image::RgbImage> {
+    decode_frame(bytes, resize)
+        .with_context(|| format!("{}: {what} is not a decodable JPEG", path.display()))
 }
 
 fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
