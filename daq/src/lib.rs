@@ -3,3 +3,9 @@
 
 pub mod drivers;
 pub mod ring;
+pub mod cli;
+pub mod config;
+pub mod monitor;
+pub mod recorder;
+pub mod rig;
+pub mod session;

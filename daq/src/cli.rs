@@ -1,0 +1,291 @@
+//! The `daq` command line: `daq record`, `daq check`, `daq recover`.
+
+use crate::config::RigConfig;
+use crate::monitor::Live;
+use crate::rig::{Rig, SimOptions};
+use crate::session::{self, SessionOptions};
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::{Arc, Mutex};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "daq",
+    version,
+    about = "forceact acquisition: record force-aware demonstrations"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Record a session: one MCAP per episode, live monitor, keys / socket / stdin control.
+    ///
+    /// Keys (terminal): s start/stop, d discard, y success, n failure, q quit.
+    /// Lines (stdin when not a terminal, and <out>/<session>/control.sock): start, stop,
+    /// discard, success, failure, status, quit; one reply line each.
+    Record(RecordArgs),
+    /// Parse and check a rig file, print it with every default filled in.
+    Check {
+        #[arg(long)]
+        rig: PathBuf,
+    },
+    /// Rewrite the readable part of an unfinished MCAP (crash, kill, full disk) as a
+    /// complete one.
+    Recover { input: PathBuf, output: PathBuf },
+}
+
+#[derive(clap::Args, Debug)]
+struct RecordArgs {
+    /// The rig file (TOML), e.g. daq/rigs/stanford-dvrk.toml.
+    #[arg(long, conflicts_with = "sim", required_unless_present = "sim")]
+    rig: Option<PathBuf>,
+    /// The built-in simulated rig: starts the simulator in this process on loopback
+    /// (ephemeral ports) and records it through the real drivers. Implies the scripted
+    /// expert unless --no-expert.
+    #[arg(long)]
+    sim: bool,
+    /// With --sim: do not drive episodes with the scripted expert.
+    #[arg(long, requires = "sim")]
+    no_expert: bool,
+    /// With --sim: RDT rate of the simulated F/T sensor, Hz (up to 7000).
+    #[arg(long, default_value_t = 800.0, requires = "sim")]
+    sim_rate: f64,
+    /// With --sim: seed of the first simulated episode (episode k uses seed + k).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Unattended: record N episodes of --duration seconds, then quit.
+    #[arg(long)]
+    episodes: Option<u32>,
+    /// Unattended: seconds per episode.
+    #[arg(long, default_value_t = 10.0)]
+    duration: f64,
+    /// Unattended: seconds between episodes.
+    #[arg(long, default_value_t = 1.0)]
+    pause: f64,
+    /// Root folder of the recordings (overrides session.output_dir).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Session name (default: the date and time, YYYYMMDD-HHMMSS).
+    #[arg(long)]
+    session: Option<String>,
+    #[arg(long)]
+    operator: Option<String>,
+    #[arg(long)]
+    tissue: Option<String>,
+    /// Folder of the shared-memory rings (overrides session.ring_dir).
+    #[arg(long)]
+    ring_dir: Option<PathBuf>,
+    /// Plain status lines even when stdout is a terminal.
+    #[arg(long)]
+    no_tui: bool,
+}
+
+/// `daq` entry point: a one-line error and exit code 1 on failure.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the cause chain joined.
+            let mut msg = e.to_string();
+            for c in e.chain().skip(1) {
+                let s = c.to_string();
+                if !msg.contains(&s) {
+                    msg.push_str(": ");
+                    msg.push_str(&s);
+                }
+            }
+            eprintln!("daq: error: {}", msg.replace('\n', " "));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.cmd {
+        Cmd::Check { rig } => {
+            let (cfg, _) = RigConfig::load(&rig)?;
+            print!("{}", toml::to_string_pretty(&cfg)?);
+            eprintln!("daq: {} is a valid rig file", rig.display());
+            Ok(())
+        }
+        Cmd::Recover { input, output } => {
+            let r =
+                crate::recorder::recover::recover(&input, &output).map_err(anyhow::Error::msg)?;
+            println!(
+                "{} messages, {} metadata records -> {}{}",
+                r.messages,
+                r.metadata,
+                output.display(),
+                if r.lossy {
+                    " (the input was unfinished: its open chunk is lost)"
+                } else {
+                    ""
+                }
+            );
+            Ok(())
+        }
+        Cmd::Record(a) => record(a),
+    }
+}
+
+fn sim_rig_config() -> RigConfig {
+    RigConfig {
+        name: "sim".into(),
+        ..Default::default()
+    }
+}
+
+fn record(a: RecordArgs) -> anyhow::Result<()> {
+    let (mut cfg, rig_toml, cfg_path) = match &a.rig {
+        Some(p) => {
+            let (cfg, text) = RigConfig::load(p)?;
+            (cfg, text, p.clone())
+        }
+        None => {
+            let cfg = sim_rig_config();
+            let text = format!(
+                "# built-in simulated rig (daq record --sim): sim::rig::Sim in-process on \
+                 ephemeral loopback ports, RDT at {} Hz, PSM1/PSM2 streamers at 100 Hz, no \
+                 camera\n{}",
+                a.sim_rate,
+                toml::to_string(&cfg).unwrap_or_default()
+            );
+            (cfg, text, PathBuf::from("(built-in sim rig)"))
+        }
+    };
+    if a.sim && !(a.sim_rate > 0.0 && a.sim_rate <= 7000.0) {
+        anyhow::bail!("--sim-rate {} must be in (0, 7000]", a.sim_rate);
+    }
+    if let Some(o) = &a.out {
+        cfg.session.output_dir = o.clone();
+    }
+    if let Some(r) = &a.ring_dir {
+        cfg.session.ring_dir = r.clone();
+    }
+    let session = match &a.session {
+        Some(s) => {
+            if s.is_empty()
+                || !s
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+            {
+                anyhow::bail!(
+                    "--session {s:?}: use letters, digits, '-', '_' and '.' only (it names \
+                     files and rings)"
+                );
+            }
+            s.clone()
+        }
+        None => date_name(schemas::clock::wall_now_ns()),
+    };
+    let dir = cfg.session.output_dir.join(&session);
+    let tui = !a.no_tui && std::io::stdout().is_terminal() && std::io::stdin().is_terminal();
+    init_logging(tui, &dir)?;
+
+    let operator = a.operator.clone().unwrap_or(cfg.session.operator.clone());
+    let tissue = a.tissue.clone().unwrap_or(cfg.session.tissue.clone());
+    let expert = a.sim && !a.no_expert;
+    let rig = if a.sim {
+        Rig::start_sim(
+            &cfg,
+            &session,
+            &SimOptions {
+                ati_rate_hz: a.sim_rate,
+            },
+        )?
+    } else {
+        Rig::start(&cfg, &cfg_path, &session)?
+    };
+    let sim_control = rig.sim.as_ref().map(|s| s.control);
+    if let Some(c) = sim_control {
+        tracing::info!("simulator control endpoint http://{c}");
+    }
+    let opts = SessionOptions {
+        session,
+        dir,
+        operator,
+        tissue,
+        rig_name: cfg.name.clone(),
+        rig_toml,
+        episodes: a.episodes,
+        duration_s: a.duration,
+        pause_s: a.pause,
+        sim_control,
+        expert,
+        seed: a.seed,
+        tui,
+        stdin_commands: !std::io::stdin().is_terminal(),
+    };
+    let live = Arc::new(Mutex::new(Live::default()));
+    let idx = session::run(&cfg, rig, opts, live).context("the session ended with an error")?;
+    tracing::info!(
+        "session {}: {} episode(s) recorded",
+        idx.session,
+        idx.episodes.len()
+    );
+    Ok(())
+}
+
+fn init_logging(tui: bool, dir: &Path) -> anyhow::Result<()> {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    if tui {
+        // The terminal belongs to the monitor: log into the session folder.
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create the session folder {}", dir.display()))?;
+        let f = std::fs::File::create(dir.join("daq.log"))
+            .with_context(|| format!("cannot create {}/daq.log", dir.display()))?;
+        tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_ansi(false)
+            .with_writer(Mutex::new(f))
+            .init();
+    } else {
+        tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .init();
+    }
+    Ok(())
+}
+
+/// `YYYYMMDD-HHMMSS` (UTC) of a Unix time in ns.
+pub fn date_name(unix_ns: u64) -> String {
+    let secs = (unix_ns / 1_000_000_000) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil from days (H. Hinnant).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn date_names() {
+        assert_eq!(super::date_name(0), "19700101-000000");
+        assert_eq!(
+            super::date_name(1_765_700_000 * 1_000_000_000),
+            "20251214-081320"
+        );
+    }
+}

@@ -1,0 +1,842 @@
+//! The recorder: one writer thread reads every ring and writes one MCAP per episode.
+//!
+//! - It never slows a driver: it is one more ring reader. If it falls behind, the ring
+//!   tells it how many samples it lost (`lost_before`); those are counted per stream,
+//!   shown by the monitor, written to `/diagnostics` and into the episode's
+//!   `forceact.episode` metadata as `dropped:<topic>`.
+//! - Messages: CDR (`schemas::cdr`) into one reused buffer per message; `log_time` =
+//!   `publish_time` = header stamp = arrival stamp mapped onto wall time with the
+//!   session's one offset.
+//! - Crash safety: the open chunk is closed every `flush_interval_ms` (and the bytes
+//!   handed to the kernel), so a crash or `kill -9` loses at most that much; the file is
+//!   fsynced when the episode ends.
+//! - Every second, while recording: `/diagnostics` (DiagnosticArray: per stream rate,
+//!   expected rate, recorder drops, device losses, arrival jitter p50/p99/max).
+//! - A write error (a full disk) ends the episode as far as it can: the error is
+//!   reported, the file keeps its closed chunks, other episodes are untouched. The
+//!   recorder also ends an episode itself when free space falls under `min_free_mib`.
+
+pub mod episode;
+pub mod recover;
+pub mod stats;
+
+use crate::config::RecorderConfig;
+use crate::monitor::{Live, StreamLive};
+use crate::rig::Rig;
+use crate::ring::{Reader, Start};
+use episode::FileEpisode;
+use mcap::records::Metadata;
+use schemas::clock::{mono_now_ns, WallOffset};
+use schemas::msgs::diagnostic_msgs::{DiagnosticArray, DiagnosticStatus, KeyValue};
+use schemas::msgs::forceact_msgs::{AtiStatus, CommandSent};
+use schemas::msgs::geometry_msgs::WrenchStamped;
+use schemas::msgs::sensor_msgs::JointState;
+use schemas::recording as rec;
+use schemas::topics::Topic;
+use schemas::{Arm, ArmStateSample, CommandSample, EpisodeEvent, JointSample, WrenchSample};
+use stats::StreamCounters;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, Sender};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// How long after the stop stamp the recorder keeps reading, so samples stamped before
+/// the stop that were still in flight make it into the file.
+const STOP_GRACE_NS: u64 = 30_000_000;
+
+/// What the session asks of the recorder.
+pub enum Command {
+    /// Open `path` and record samples stamped at or after `start_mono_ns`.
+    Start {
+        episode: u32,
+        path: PathBuf,
+        start_mono_ns: u64,
+        metadata: Vec<Metadata>,
+        reply: Sender<Result<(), String>>,
+    },
+    /// Record samples stamped up to `stop_mono_ns`, then close the file.
+    Stop {
+        stop_mono_ns: u64,
+        label: rec::Label,
+    },
+    Shutdown,
+}
+
+/// What the recorder tells the session.
+#[derive(Debug)]
+pub enum Event {
+    /// An episode file was closed (possibly after an error).
+    Closed {
+        episode: u32,
+        file: String,
+        start_mono_ns: u64,
+        stop_mono_ns: u64,
+        messages: BTreeMap<String, u64>,
+        dropped: BTreeMap<String, u64>,
+        /// Per stream: `[p50, p99, max]` arrival jitter, µs.
+        jitter_us: BTreeMap<String, [f64; 3]>,
+        /// Device-reported losses during the episode (RDT sequence gaps), per stream.
+        device_lost: BTreeMap<String, u64>,
+        error: Option<String>,
+        /// The recorder ended the episode itself (write error, low disk).
+        forced: bool,
+    },
+}
+
+/// A running recorder thread.
+pub struct Recorder {
+    tx: Sender<Command>,
+    thread: Option<JoinHandle<()>>,
+    pub bytes: Arc<AtomicU64>,
+}
+
+impl Recorder {
+    /// Attaches readers to every ring of `rig` (at their next sample) and starts the
+    /// writer thread.
+    pub fn start(
+        rig: &Rig,
+        cfg: RecorderConfig,
+        wall: WallOffset,
+        out_dir: PathBuf,
+        live: Arc<Mutex<Live>>,
+        events: Sender<Event>,
+    ) -> std::io::Result<Recorder> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let bytes = Arc::new(AtomicU64::new(0));
+        let mut inputs = Inputs {
+            wrench: None,
+            arms: Vec::new(),
+            episode: rig.episode_handle.reader(Start::Next),
+        };
+        if let Some(w) = &rig.wrench {
+            inputs.wrench = Some(WrenchIn {
+                r: w.handle.reader(Start::Next),
+                c: StreamCounters::new("/ati/wrench", w.expected_hz),
+                stats: w.stats.clone(),
+                frame_id: w.frame_id.clone(),
+                hw: w.sensor.to_string(),
+                msg: WrenchStamped::default(),
+                status: AtiStatus::default(),
+                last: WrenchSample::default(),
+                lost_at_start: 0,
+                spark_next: 0,
+            });
+        }
+        for a in &rig.arms {
+            let n = a.arm.name().to_lowercase();
+            inputs.arms.push(ArmIn {
+                arm: a.arm,
+                measured: a.measured.reader(Start::Next),
+                setpoint: a.setpoint.reader(Start::Next),
+                state: a.state.reader(Start::Next),
+                sent: a.sent.reader(Start::Next),
+                c_measured: StreamCounters::new(&format!("/{n}/measured_js"), a.expected_hz),
+                c_setpoint: StreamCounters::new(&format!("/{n}/setpoint_js"), a.expected_hz),
+                c_state: StreamCounters::new(&format!("/{n}/operating_state"), 0.0),
+                c_sent: StreamCounters::new(&format!("/{n}/servo_jp"), 0.0),
+                stats: a.stats.clone(),
+                hw: a.local.to_string(),
+                js: JointState::default(),
+                cmd: CommandSent::default(),
+                last: JointSample::default(),
+                last_state: ArmStateSample::default(),
+            });
+        }
+        let thread = {
+            let bytes = bytes.clone();
+            std::thread::Builder::new()
+                .name("recorder".into())
+                .spawn(move || {
+                    let mut w = Worker {
+                        cfg,
+                        wall,
+                        out_dir,
+                        inputs,
+                        ep: None,
+                        bytes,
+                        live,
+                        events,
+                    };
+                    w.run(rx)
+                })?
+        };
+        Ok(Recorder {
+            tx,
+            thread: Some(thread),
+            bytes,
+        })
+    }
+
+    /// Opens an episode file; returns when it is open (or could not be).
+    pub fn start_episode(
+        &self,
+        episode: u32,
+        path: PathBuf,
+        start_mono_ns: u64,
+        metadata: Vec<Metadata>,
+    ) -> Result<(), String> {
+        let (reply, rx) = std::sync::mpsc::channel();
+        self.tx
+            .send(Command::Start {
+                episode,
+                path,
+                start_mono_ns,
+                metadata,
+                reply,
+            })
+            .map_err(|_| "the recorder thread is gone (see the log)".to_string())?;
+        rx.recv_timeout(Duration::from_secs(10))
+            .map_err(|_| "the recorder did not answer".to_string())?
+    }
+
+    /// Ends the episode at `stop_mono_ns`; an [`Event::Closed`] follows.
+    pub fn stop_episode(&self, stop_mono_ns: u64, label: rec::Label) {
+        let _ = self.tx.send(Command::Stop {
+            stop_mono_ns,
+            label,
+        });
+    }
+
+    /// Closes any open episode and joins the thread.
+    pub fn shutdown(&mut self) {
+        let _ = self.tx.send(Command::Shutdown);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+struct WrenchIn {
+    r: Reader<WrenchSample>,
+    c: StreamCounters,
+    stats: Arc<crate::drivers::ati_rdt::AtiStats>,
+    frame_id: String,
+    hw: String,
+    msg: WrenchStamped,
+    status: AtiStatus,
+    last: WrenchSample,
+    lost_at_start: u64,
+    spark_next: u64,
+}
+
+struct ArmIn {
+    arm: Arm,
+    measured: Reader<JointSample>,
+    setpoint: Reader<JointSample>,
+    state: Reader<ArmStateSample>,
+    sent: Reader<CommandSample>,
+    c_measured: StreamCounters,
+    c_setpoint: StreamCounters,
+    c_state: StreamCounters,
+    c_sent: StreamCounters,
+    stats: Arc<crate::drivers::dvrk::PsmStats>,
+    hw: String,
+    js: JointState,
+    cmd: CommandSent,
+    last: JointSample,
+    last_state: ArmStateSample,
+}
+
+struct Inputs {
+    wrench: Option<WrenchIn>,
+    arms: Vec<ArmIn>,
+    episode: Reader<EpisodeEvent>,
+}
+
+struct Open {
+    episode: u32,
+    w: FileEpisode,
+    start: u64,
+    stop: Option<(u64, rec::Label)>,
+    forced: bool,
+}
+
+struct Worker {
+    cfg: RecorderConfig,
+    wall: WallOffset,
+    out_dir: PathBuf,
+    inputs: Inputs,
+    ep: Option<Open>,
+    bytes: Arc<AtomicU64>,
+    live: Arc<Mutex<Live>>,
+    events: Sender<Event>,
+}
+
+/// Whether a sample stamped `t` belongs to the open episode.
+#[inline]
+fn in_episode(ep: &Option<Open>, t: u64) -> bool {
+    match ep {
+        Some(o) => t >= o.start && o.stop.is_none_or(|(s, _)| t <= s) && o.w.failed.is_none(),
+        None => false,
+    }
+}
+
+/// At most this many samples per ring per pass, so one busy ring cannot starve the
+/// others.
+const BATCH: usize = 4096;
+
+impl Worker {
+    fn run(&mut self, rx: Receiver<Command>) {
+        let flush_every = self.cfg.flush_interval_ms * 1_000_000;
+        let mut next_flush = mono_now_ns() + flush_every;
+        let mut window_start = mono_now_ns();
+        let mut next_live = window_start + 100_000_000;
+        loop {
+            loop {
+                match rx.try_recv() {
+                    Ok(Command::Start {
+                        episode,
+                        path,
+                        start_mono_ns,
+                        metadata,
+                        reply,
+                    }) => {
+                        let r = self.open(episode, path, start_mono_ns, &metadata);
+                        let _ = reply.send(r);
+                    }
+                    Ok(Command::Stop {
+                        stop_mono_ns,
+                        label,
+                    }) => {
+                        if let Some(o) = &mut self.ep {
+                            o.stop.get_or_insert((stop_mono_ns, label));
+                        }
+                    }
+                    Ok(Command::Shutdown) | Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                        if let Some(o) = &mut self.ep {
+                            o.stop
+                                .get_or_insert((mono_now_ns(), rec::Label::Unlabelled));
+                        }
+                        self.drain();
+                        self.close();
+                        return;
+                    }
+                    Err(std::sync::mpsc::TryRecvError::Empty) => break,
+                }
+            }
+            let n = self.drain();
+            let now = mono_now_ns();
+            if now >= next_flush {
+                next_flush = now + flush_every;
+                if let Some(o) = &mut self.ep {
+                    if let Err(e) = o.w.flush() {
+                        tracing::error!("{e}");
+                    }
+                }
+            }
+            if let Some(o) = &mut self.ep {
+                let failed = o.w.failed.is_some();
+                if failed && o.stop.is_none() {
+                    o.forced = true;
+                    o.stop = Some((now, rec::Label::Unlabelled));
+                }
+                if o.stop.is_some_and(|(s, _)| now >= s + STOP_GRACE_NS) || failed {
+                    self.close();
+                }
+            }
+            if now >= next_live {
+                next_live = now + 100_000_000;
+                self.update_live();
+            }
+            if now >= window_start + 1_000_000_000 {
+                let secs = (now - window_start) as f64 / 1e9;
+                window_start = now;
+                self.diagnostics(now);
+                self.check_disk(now);
+                self.each_counter(|c| c.close_window(secs));
+            }
+            if n == 0 {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+    }
+
+    fn each_counter(&mut self, mut f: impl FnMut(&mut StreamCounters)) {
+        if let Some(w) = &mut self.inputs.wrench {
+            f(&mut w.c);
+        }
+        for a in &mut self.inputs.arms {
+            f(&mut a.c_measured);
+            f(&mut a.c_setpoint);
+            f(&mut a.c_state);
+            f(&mut a.c_sent);
+        }
+    }
+
+    fn topics(&self) -> Vec<Topic> {
+        let mut t = vec![Topic::Episode, Topic::Diagnostics];
+        if self.inputs.wrench.is_some() {
+            t.extend([Topic::AtiWrench, Topic::AtiStatus]);
+        }
+        for a in &self.inputs.arms {
+            t.extend([
+                Topic::joints(a.arm, schemas::JointKind::Measured),
+                Topic::joints(a.arm, schemas::JointKind::Setpoint),
+                Topic::operating_state(a.arm),
+                Topic::commands(a.arm),
+            ]);
+        }
+        t
+    }
+
+    fn open(
+        &mut self,
+        episode: u32,
+        path: PathBuf,
+        start: u64,
+        metadata: &[Metadata],
+    ) -> Result<(), String> {
+        if self.ep.is_some() {
+            return Err("an episode is already being recorded".into());
+        }
+        let topics = self.topics();
+        let w = episode::create_file(&path, &self.cfg, &topics, metadata, self.bytes.clone())
+            .map_err(|e| e.to_string())?;
+        if let Some(wi) = &mut self.inputs.wrench {
+            wi.lost_at_start = wi.stats.lost.load(Ordering::Relaxed);
+        }
+        self.each_counter(|c| c.start_episode());
+        self.ep = Some(Open {
+            episode,
+            w,
+            start,
+            stop: None,
+            forced: false,
+        });
+        Ok(())
+    }
+
+    fn close(&mut self) {
+        let Some(o) = self.ep.take() else { return };
+        let (stop, label) = o.stop.unwrap_or((mono_now_ns(), rec::Label::Unlabelled));
+        let mut dropped = BTreeMap::new();
+        let mut jitter = BTreeMap::new();
+        let mut device_lost = BTreeMap::new();
+        let mut meta = BTreeMap::from([
+            (rec::KEY_EPISODE.to_owned(), o.episode.to_string()),
+            (rec::KEY_LABEL.to_owned(), label.as_str().to_owned()),
+            (
+                rec::KEY_START_NS.to_owned(),
+                self.wall.to_wall_ns(o.start).to_string(),
+            ),
+            (
+                rec::KEY_STOP_NS.to_owned(),
+                self.wall.to_wall_ns(stop).to_string(),
+            ),
+        ]);
+        let mut put = |c: &StreamCounters| {
+            dropped.insert(c.name.clone(), c.episode_lost);
+            meta.insert(format!("dropped:{}", c.name), c.episode_lost.to_string());
+            if c.jitter_episode.count() > 0 {
+                let s = c.jitter_episode.summary();
+                jitter.insert(c.name.clone(), s);
+                meta.insert(
+                    format!("jitter_us:{}", c.name),
+                    format!("p50={} p99={} max={}", s[0], s[1], s[2]),
+                );
+            }
+        };
+        if let Some(w) = &self.inputs.wrench {
+            put(&w.c);
+        }
+        for a in &self.inputs.arms {
+            put(&a.c_measured);
+            put(&a.c_setpoint);
+            put(&a.c_state);
+            put(&a.c_sent);
+        }
+        if let Some(w) = &self.inputs.wrench {
+            let lost = w.stats.lost.load(Ordering::Relaxed) - w.lost_at_start;
+            device_lost.insert(w.c.name.clone(), lost);
+            meta.insert("device_lost:/ati/wrench".into(), lost.to_string());
+        }
+        let messages = o.w.message_counts();
+        let file =
+            o.w.path()
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default();
+        let error = episode::finish_file(
+            o.w,
+            &[Metadata {
+                name: rec::META_EPISODE.into(),
+                metadata: meta,
+            }],
+        )
+        .err();
+        if let Some(e) = &error {
+            tracing::error!("episode {}: {e}", o.episode);
+        }
+        let _ = self.events.send(Event::Closed {
+            episode: o.episode,
+            file,
+            start_mono_ns: o.start,
+            stop_mono_ns: stop,
+            messages,
+            dropped,
+            jitter_us: jitter,
+            device_lost,
+            error,
+            forced: o.forced,
+        });
+    }
+
+    /// Reads every ring once (up to [`BATCH`] each); returns samples read.
+    fn drain(&mut self) -> usize {
+        let wall = self.wall;
+        let mut n = 0;
+        let ep = &mut self.ep;
+        if let Some(wi) = &mut self.inputs.wrench {
+            let mut prev_t = wi.last.t_mono_ns;
+            for _ in 0..BATCH {
+                let Some(x) = wi.r.try_next() else { break };
+                n += 1;
+                let s = x.sample;
+                let rec_on = in_episode(ep, s.t_mono_ns);
+                // Records of one datagram share their stamp: measure jitter per datagram.
+                wi.c.sample(s.t_mono_ns, x.lost_before, rec_on, s.t_mono_ns != prev_t);
+                prev_t = s.t_mono_ns;
+                wi.last = s;
+                if rec_on {
+                    let o = ep.as_mut().expect("in_episode checked");
+                    let t = wall.to_wall_ns(s.t_mono_ns);
+                    schemas::convert::wrench_stamped_into(&mut wi.msg, &s, &wi.frame_id, wall);
+                    let _ = o.w.write(Topic::AtiWrench, t, &wi.msg);
+                    let st = &mut wi.status;
+                    st.header.stamp = wi.msg.header.stamp;
+                    if st.header.frame_id != wi.frame_id {
+                        st.header.frame_id.clone_from(&wi.frame_id);
+                    }
+                    st.rdt_sequence = s.rdt_sequence;
+                    st.ft_sequence = s.ft_sequence;
+                    st.status = s.status;
+                    st.lost = wi.stats.lost.load(Ordering::Relaxed);
+                    st.duplicated = wi.stats.duplicates.load(Ordering::Relaxed);
+                    st.out_of_order = wi.stats.out_of_order.load(Ordering::Relaxed);
+                    let _ = o.w.write(Topic::AtiStatus, t, &wi.status);
+                }
+            }
+        }
+        for a in &mut self.inputs.arms {
+            for (kind, r, c) in [
+                (
+                    schemas::JointKind::Measured,
+                    &mut a.measured,
+                    &mut a.c_measured,
+                ),
+                (
+                    schemas::JointKind::Setpoint,
+                    &mut a.setpoint,
+                    &mut a.c_setpoint,
+                ),
+            ] {
+                for _ in 0..BATCH {
+                    let Some(x) = r.try_next() else { break };
+                    n += 1;
+                    let s = x.sample;
+                    let rec_on = in_episode(ep, s.t_mono_ns);
+                    c.sample(s.t_mono_ns, x.lost_before, rec_on, true);
+                    if kind == schemas::JointKind::Measured {
+                        a.last = s;
+                    }
+                    if rec_on {
+                        let o = ep.as_mut().expect("in_episode checked");
+                        schemas::convert::joint_state_into(&mut a.js, &s, wall);
+                        let _ = o.w.write(
+                            Topic::joints(a.arm, kind),
+                            wall.to_wall_ns(s.t_mono_ns),
+                            &a.js,
+                        );
+                    }
+                }
+            }
+            for _ in 0..BATCH {
+                let Some(x) = a.state.try_next() else { break };
+                n += 1;
+                let s = x.sample;
+                let rec_on = in_episode(ep, s.t_mono_ns);
+                a.c_state.sample(s.t_mono_ns, x.lost_before, rec_on, false);
+                a.last_state = s;
+                if rec_on {
+                    let o = ep.as_mut().expect("in_episode checked");
+                    let m = schemas::convert::arm_state(&s, a.arm, wall);
+                    let _ = o.w.write(
+                        Topic::operating_state(a.arm),
+                        wall.to_wall_ns(s.t_mono_ns),
+                        &m,
+                    );
+                }
+            }
+            for _ in 0..BATCH {
+                let Some(x) = a.sent.try_next() else { break };
+                n += 1;
+                let c = x.sample;
+                // Commands are stamped by the runner; file them by when daq saw them.
+                let t_seen = mono_now_ns();
+                let rec_on = in_episode(ep, t_seen);
+                a.c_sent.sample(t_seen, x.lost_before, rec_on, false);
+                if rec_on {
+                    let o = ep.as_mut().expect("in_episode checked");
+                    fill_command(&mut a.cmd, &c, wall);
+                    let _ =
+                        o.w.write(Topic::commands(a.arm), wall.to_wall_ns(t_seen), &a.cmd);
+                }
+            }
+        }
+        while let Some(x) = self.inputs.episode.try_next() {
+            n += 1;
+            let e = x.sample;
+            // Episode events are written when they belong to the open episode, whatever
+            // their stamp (a stop event is stamped at the stop).
+            if let Some(o) = ep.as_mut() {
+                if o.episode == e.episode && o.w.failed.is_none() {
+                    let m = schemas::convert::episode_event(&e, wall);
+                    let _ = o.w.write(Topic::Episode, wall.to_wall_ns(e.t_mono_ns), &m);
+                }
+            }
+        }
+        n
+    }
+
+    fn stream_live(&self) -> Vec<StreamLive> {
+        let mut v = Vec::new();
+        if let Some(w) = &self.inputs.wrench {
+            let s = w.stats.snapshot();
+            let f = w.last.force;
+            let mag = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+            v.push(StreamLive {
+                name: w.c.name.clone(),
+                expected_hz: w.c.expected_hz,
+                rate_hz: w.c.rate_hz,
+                recorder_lost: w.c.lost,
+                device_lost: s.lost,
+                rejected: s.malformed + s.foreign + s.duplicates + s.out_of_order,
+                latest: format!(
+                    "|F| {mag:6.3} N  F [{:+.3} {:+.3} {:+.3}]",
+                    f[0], f[1], f[2]
+                ),
+                jitter_us: w.c.jitter_window.summary(),
+            });
+        }
+        for a in &self.inputs.arms {
+            let s = a.stats.snapshot();
+            let p = a.last.position;
+            let state = a
+                .last_state
+                .state()
+                .map_or("?", |st| st.as_crtk())
+                .to_owned();
+            v.push(StreamLive {
+                name: a.c_measured.name.clone(),
+                expected_hz: a.c_measured.expected_hz,
+                rate_hz: a.c_measured.rate_hz,
+                recorder_lost: a.c_measured.lost,
+                device_lost: 0,
+                rejected: s.malformed + s.foreign + s.invalid + s.wrong_shape,
+                latest: format!(
+                    "{state} q [{:+.2} {:+.2} {:+.3} {:+.2} {:+.2} {:+.2} | {:+.2}]",
+                    p[0], p[1], p[2], p[3], p[4], p[5], p[6]
+                ),
+                jitter_us: a.c_measured.jitter_window.summary(),
+            });
+            if a.c_sent.received > 0 {
+                v.push(StreamLive {
+                    name: a.c_sent.name.clone(),
+                    expected_hz: 0.0,
+                    rate_hz: a.c_sent.rate_hz,
+                    recorder_lost: a.c_sent.lost,
+                    device_lost: s.commands_lost,
+                    rejected: s.commands_rejected + s.commands_stale,
+                    latest: format!("sent {}", s.commands_sent),
+                    jitter_us: [0.0; 3],
+                });
+            }
+        }
+        v
+    }
+
+    fn update_live(&mut self) {
+        let streams = self.stream_live();
+        let force = self.inputs.wrench.as_mut().map(|w| {
+            let f = w.last.force;
+            (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
+        });
+        let free = stats::disk_free(&self.out_dir);
+        let bytes = self.bytes.load(Ordering::Relaxed);
+        let mut l = self.live.lock().unwrap_or_else(|e| e.into_inner());
+        l.streams = streams;
+        if let Some(f) = force {
+            l.push_force(f);
+        }
+        l.disk_free = free;
+        l.bytes_written = bytes;
+        if let Some(w) = &mut self.inputs.wrench {
+            w.spark_next += 1;
+        }
+    }
+
+    fn diagnostics(&mut self, now: u64) {
+        let Some(o) = &mut self.ep else { return };
+        if o.w.failed.is_some() || now < o.start {
+            return;
+        }
+        let mut status = Vec::new();
+        // The window's own rate: count / 1 s (close_window runs after this).
+        let push = |status: &mut Vec<DiagnosticStatus>,
+                    c: &StreamCounters,
+                    hw: &str,
+                    extra: Vec<KeyValue>| {
+            let j = c.jitter_window.summary();
+            let mut values = vec![
+                KeyValue::new("rate_hz", format!("{:.1}", c.window as f64)),
+                KeyValue::new("expected_hz", c.expected_hz),
+                KeyValue::new("received", c.received),
+                KeyValue::new("recorder_lost", c.lost),
+                KeyValue::new("recorder_lost_window", c.window_lost),
+                KeyValue::new("jitter_p50_us", j[0]),
+                KeyValue::new("jitter_p99_us", j[1]),
+                KeyValue::new("jitter_max_us", j[2]),
+            ];
+            values.extend(extra);
+            // The window's rate is its count over ~1 s (the window closes after this).
+            let rate = c.window as f64;
+            let lv = if c.expected_hz > 0.0 && rate == 0.0 {
+                DiagnosticStatus::STALE
+            } else if c.window_lost > 0 || (c.expected_hz > 0.0 && rate < 0.95 * c.expected_hz) {
+                DiagnosticStatus::WARN
+            } else {
+                DiagnosticStatus::OK
+            };
+            status.push(DiagnosticStatus {
+                level: lv,
+                name: format!("daq{}", c.name),
+                message: match lv {
+                    DiagnosticStatus::OK => "ok".into(),
+                    DiagnosticStatus::STALE => "no data".into(),
+                    _ => "rate low or samples lost".into(),
+                },
+                hardware_id: hw.to_owned(),
+                values,
+            });
+        };
+        if let Some(w) = &self.inputs.wrench {
+            let s = w.stats.snapshot();
+            push(
+                &mut status,
+                &w.c,
+                &w.hw,
+                vec![
+                    KeyValue::new("device_lost", s.lost),
+                    KeyValue::new("duplicates", s.duplicates),
+                    KeyValue::new("out_of_order", s.out_of_order),
+                    KeyValue::new("malformed", s.malformed),
+                    KeyValue::new("foreign", s.foreign),
+                    KeyValue::new("restarts", s.restarts),
+                    KeyValue::new("status_word", format!("{:#010x}", s.status)),
+                ],
+            );
+        }
+        for a in &self.inputs.arms {
+            let s = a.stats.snapshot();
+            push(
+                &mut status,
+                &a.c_measured,
+                &a.hw,
+                vec![
+                    KeyValue::new("invalid", s.invalid),
+                    KeyValue::new("malformed", s.malformed),
+                    KeyValue::new("foreign", s.foreign),
+                    KeyValue::new("clock_offset_ns", s.clock_offset_ns),
+                ],
+            );
+            push(&mut status, &a.c_setpoint, &a.hw, Vec::new());
+            push(
+                &mut status,
+                &a.c_sent,
+                &a.hw,
+                vec![
+                    KeyValue::new("commands_sent", s.commands_sent),
+                    KeyValue::new("commands_lost", s.commands_lost),
+                    KeyValue::new("commands_rejected", s.commands_rejected),
+                    KeyValue::new("commands_stale", s.commands_stale),
+                ],
+            );
+        }
+        status.push(DiagnosticStatus {
+            level: DiagnosticStatus::OK,
+            name: "daq/recorder".into(),
+            message: "ok".into(),
+            hardware_id: String::new(),
+            values: vec![
+                KeyValue::new("bytes_written", self.bytes.load(Ordering::Relaxed)),
+                KeyValue::new(
+                    "disk_free_bytes",
+                    stats::disk_free(&self.out_dir).unwrap_or(0),
+                ),
+                KeyValue::new("episode", o.episode),
+            ],
+        });
+        let msg = DiagnosticArray {
+            header: schemas::msgs::std_msgs::Header {
+                stamp: schemas::convert::stamp(now, self.wall),
+                frame_id: String::new(),
+            },
+            status,
+        };
+        if let Err(e) =
+            o.w.write(Topic::Diagnostics, self.wall.to_wall_ns(now), &msg)
+        {
+            tracing::error!("{e}");
+        }
+    }
+
+    fn check_disk(&mut self, now: u64) {
+        let Some(o) = &mut self.ep else { return };
+        if o.stop.is_some() {
+            return;
+        }
+        if let Some(free) = stats::disk_free(&self.out_dir) {
+            if free < self.cfg.min_free_mib << 20 {
+                tracing::error!(
+                    "only {} MiB free in {}: episode {} ends now (kept); free space (or \
+                     point session.output_dir elsewhere) and start a new episode",
+                    free >> 20,
+                    self.out_dir.display(),
+                    o.episode
+                );
+                o.forced = true;
+                o.stop = Some((now, rec::Label::Unlabelled));
+            }
+        }
+    }
+}
+
+fn fill_command(m: &mut CommandSent, c: &CommandSample, wall: WallOffset) {
+    m.header.stamp = schemas::convert::stamp(c.t_mono_ns, wall);
+    let arm = c.arm().map_or("unknown", |a| a.name());
+    if m.arm != arm {
+        m.arm.clear();
+        m.arm.push_str(arm);
+    }
+    let word = schemas::convert::command_word(c.kind());
+    if m.command != word {
+        m.command.clear();
+        m.command.push_str(word);
+    }
+    m.seq = c.seq;
+    m.position.clear();
+    if c.kind() != Some(schemas::CommandKind::Hold) {
+        m.position.extend_from_slice(&c.position);
+    }
+    m.inference_ns = c.inference_ns;
+    m.deadline_misses = c.deadline_misses;
+}

@@ -1,0 +1,460 @@
+//! The running rig: one shared-memory ring per stream, named by session
+//! (`<ring_dir>/forceact.<session>.<stream>`), and the driver threads that fill them.
+//!
+//! Another process (the policy runner, a second monitor) attaches to the same rings with
+//! [`crate::ring::Reader::open`]; the list is written to `<session dir>/rings.json`.
+//!
+//! **Command path.** The runner creates and produces the command ring at
+//! [`Rig::command_ring`] (`forceact.<session>.commands`, [`schemas::CommandSample`]).
+//! A relay thread here watches for it, attaches when it appears (and again when the
+//! runner restarts), and copies every command into an in-process ring that the dVRK
+//! drivers read; each driver forwards the commands for its arm through its own
+//! telemetry socket and publishes what it sent on `psmN.sent`, which the recorder
+//! writes to `/psmN/servo_jp`.
+//!
+//! **Simulated rig.** [`Rig::start_sim`] starts the simulator (`sim::rig::Sim`) in this
+//! process on ephemeral loopback ports, wires its streamers to the drivers' sockets and
+//! starts the same drivers against it: the data path is the real one, byte for byte.
+
+use crate::config::{AtiResolved, RigConfig};
+use crate::drivers::ati_rdt::AtiStats;
+use crate::drivers::ati_rdt::{AtiConfig, AtiRdt, BiasMode, Calibration, StreamMode};
+use crate::drivers::dvrk::{PsmCommands, PsmConfig, PsmDriver, PsmRings, PsmStats};
+use crate::drivers::DriverError;
+use crate::ring::{Producer, ProducerStatus, Reader, RingError, RingHandle, ShmAccess, Start};
+use schemas::{Arm, ArmStateSample, CommandSample, EpisodeEvent, JointSample, WrenchSample};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// Why the rig could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum RigError {
+    #[error(
+        "cannot create the ring {path}: {source}; check that {dir} exists, is writable and \
+         has space, and that no other daq runs the same session name",
+        dir = path.parent().map(|p| p.display().to_string()).unwrap_or_default()
+    )]
+    Ring {
+        path: PathBuf,
+        #[source]
+        source: RingError,
+    },
+    #[error(transparent)]
+    Driver(#[from] DriverError),
+    #[error("the simulator did not start: {0}; another program may use its ports")]
+    Sim(String),
+    #[error("{0}")]
+    Config(#[from] crate::config::ConfigError),
+}
+
+/// Options of the built-in simulated rig.
+#[derive(Clone, Debug)]
+pub struct SimOptions {
+    /// RDT rate of the simulated Net F/T, Hz.
+    pub ati_rate_hz: f64,
+}
+
+/// The F/T stream.
+pub struct WrenchStream {
+    pub handle: RingHandle<WrenchSample>,
+    pub stats: Arc<AtiStats>,
+    pub calibration: Calibration,
+    pub expected_hz: f64,
+    pub frame_id: String,
+    pub sensor: SocketAddr,
+}
+
+/// The streams of one arm.
+pub struct ArmStreams {
+    pub arm: Arm,
+    pub measured: RingHandle<JointSample>,
+    pub setpoint: RingHandle<JointSample>,
+    pub state: RingHandle<ArmStateSample>,
+    pub sent: RingHandle<CommandSample>,
+    pub stats: Arc<PsmStats>,
+    pub expected_hz: f64,
+    pub local: SocketAddr,
+}
+
+/// The simulator of a simulated rig.
+pub struct SimRig {
+    pub sim: sim::rig::Sim,
+    pub control: SocketAddr,
+}
+
+/// Counters of the command relay.
+#[derive(Debug, Default)]
+pub struct RelayStats {
+    pub attached: AtomicBool,
+    pub relayed: AtomicU64,
+    pub lost: AtomicU64,
+    pub attaches: AtomicU64,
+}
+
+/// A running rig. Dropping it stops the drivers (and then the simulator).
+pub struct Rig {
+    pub session: String,
+    pub wrench: Option<WrenchStream>,
+    pub arms: Vec<ArmStreams>,
+    /// The episode-event ring (produced by the session controller).
+    pub episode: Option<Producer<EpisodeEvent>>,
+    pub episode_handle: RingHandle<EpisodeEvent>,
+    /// Where the runner creates its command ring.
+    pub command_ring: PathBuf,
+    pub relay_stats: Arc<RelayStats>,
+    /// Every ring this rig created: (stream, path).
+    pub rings: Vec<(String, PathBuf)>,
+    // Field order is drop order: drivers before the relay, the simulator last.
+    ati: Option<AtiRdt>,
+    psms: Vec<PsmDriver>,
+    relay: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
+    pub sim: Option<SimRig>,
+}
+
+/// `<dir>/forceact.<session>.<stream>`.
+pub fn ring_path(dir: &Path, session: &str, stream: &str) -> PathBuf {
+    dir.join(format!("forceact.{session}.{stream}"))
+}
+
+struct Builder<'a> {
+    dir: &'a Path,
+    session: &'a str,
+    rings: Vec<(String, PathBuf)>,
+}
+
+impl Builder<'_> {
+    fn create<T: schemas::Sample>(
+        &mut self,
+        stream: &str,
+        capacity: usize,
+    ) -> Result<Producer<T>, RigError> {
+        let path = ring_path(self.dir, self.session, stream);
+        let p = Producer::create(&path, capacity, ShmAccess::default()).map_err(|source| {
+            RigError::Ring {
+                path: path.clone(),
+                source,
+            }
+        })?;
+        self.rings.push((stream.to_owned(), path));
+        Ok(p)
+    }
+}
+
+struct ArmPlan {
+    cfg: PsmConfig,
+    forward: bool,
+    expected_hz: f64,
+}
+
+impl Rig {
+    /// Starts the rig a rig file describes.
+    pub fn start(cfg: &RigConfig, cfg_path: &Path, session: &str) -> Result<Rig, RigError> {
+        let mut arms = Vec::new();
+        for (i, p) in cfg.psm.iter().enumerate() {
+            let r = cfg.resolve_psm(p, i, cfg_path)?;
+            let mut pc = PsmConfig::new(r.arm, r.local, r.streamer_ip);
+            pc.streamer_port = p.streamer_port;
+            arms.push(ArmPlan {
+                cfg: pc,
+                forward: p.forward_commands,
+                expected_hz: p.rate_hz,
+            });
+        }
+        let ati = match &cfg.ati {
+            Some(a) => Some((cfg.resolve_ati(a, cfg_path)?, a.clone())),
+            None => None,
+        };
+        Rig::assemble(cfg, session, arms, |_| Ok((ati, None)))
+    }
+
+    /// Starts the simulator in this process and the drivers against it.
+    pub fn start_sim(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, RigError> {
+        let lo = |p: u16| SocketAddr::from(([127, 0, 0, 1], p));
+        let arms = [Arm::Psm1, Arm::Psm2]
+            .into_iter()
+            .map(|arm| {
+                let mut pc = PsmConfig::new(arm, lo(0), lo(0).ip());
+                pc.max_command_age = Some(Duration::from_millis(100));
+                ArmPlan {
+                    cfg: pc,
+                    forward: true,
+                    expected_hz: 100.0,
+                }
+            })
+            .collect();
+        let opts = opts.clone();
+        Rig::assemble(cfg, session, arms, move |psm_locals| {
+            let mut sc = sim::config::Scenario::ephemeral();
+            sc.ati.rate_hz = opts.ati_rate_hz;
+            sc.camera.enabled = false; // no camera driver in daq yet
+            sc.dvrk.streamers.clear();
+            for (i, local) in psm_locals.iter().enumerate() {
+                let n = i + 1;
+                // One streamer per arm, sending to the driver; the expert commands
+                // through daq's command path, so no teleop streamer is needed.
+                sc.dvrk.streamers.push(sim::config::StreamerConfig {
+                    name: format!("streamerPSM{n}"),
+                    arm: format!("PSM{n}"),
+                    fault_key: format!("psm{n}"),
+                    dest: local.to_string(),
+                    bind: "127.0.0.1:0".into(),
+                });
+            }
+            let sim = sim::rig::Sim::start(sc).map_err(|e| RigError::Sim(e.to_string()))?;
+            let ports = sim.ports().clone();
+            let missing = || RigError::Sim("a device did not report its port".into());
+            let sec = crate::config::AtiSection {
+                sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
+                local: "127.0.0.1:0".into(),
+                rate_hz: opts.ati_rate_hz,
+                ..Default::default()
+            };
+            let resolved = AtiResolved {
+                sensor: ports.ati_rdt.ok_or_else(missing)?,
+                local: lo(0),
+                http: Some(ports.ati_http.ok_or_else(missing)?),
+            };
+            let control = ports.control.ok_or_else(missing)?;
+            Ok((Some((resolved, sec)), Some(SimRig { sim, control })))
+        })
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn assemble(
+        cfg: &RigConfig,
+        session: &str,
+        arms: Vec<ArmPlan>,
+        // Given the bound PSM addresses: the ATI to start and the simulator, if any.
+        middle: impl FnOnce(
+            &[SocketAddr],
+        ) -> Result<
+            (
+                Option<(AtiResolved, crate::config::AtiSection)>,
+                Option<SimRig>,
+            ),
+            RigError,
+        >,
+    ) -> Result<Rig, RigError> {
+        let dir = cfg.session.ring_dir.as_path();
+        let mut b = Builder {
+            dir,
+            session,
+            rings: Vec::new(),
+        };
+        let cap = cfg.commands.ring_capacity;
+        let episode = b.create::<EpisodeEvent>("episode", 256)?;
+        let episode_handle = episode.handle();
+        let command_ring = ring_path(dir, session, "commands");
+        // The relay: runner's ring (attached when it appears) → one in-process ring.
+        let relay_ring = Producer::<CommandSample>::heap(cap).map_err(|source| RigError::Ring {
+            path: PathBuf::from("(heap) command relay"),
+            source,
+        })?;
+        let relay_handle = relay_ring.handle();
+
+        let mut streams = Vec::new();
+        let mut psms = Vec::new();
+        let mut locals = Vec::new();
+        for plan in arms {
+            let arm = plan.cfg.arm;
+            let name = arm.name().to_lowercase();
+            let capacity = cfg
+                .psm
+                .iter()
+                .find(|p| p.arm == arm.name())
+                .map_or(1 << 12, |p| p.ring_capacity);
+            let rings = PsmRings {
+                measured: b.create(&format!("{name}.measured"), capacity)?,
+                setpoint: b.create(&format!("{name}.setpoint"), capacity)?,
+                state: b.create(&format!("{name}.state"), 256)?,
+            };
+            let sent = b.create::<CommandSample>(&format!("{name}.sent"), cap)?;
+            let (measured, setpoint, state, sent_h) = (
+                rings.measured.handle(),
+                rings.setpoint.handle(),
+                rings.state.handle(),
+                sent.handle(),
+            );
+            let commands = (plan.forward && cfg.commands.enabled).then(|| PsmCommands {
+                input: relay_handle.reader(Start::Next),
+                sent,
+            });
+            let drv = PsmDriver::start(plan.cfg, rings, commands)?;
+            locals.push(drv.local_addr());
+            streams.push(ArmStreams {
+                arm,
+                measured,
+                setpoint,
+                state,
+                sent: sent_h,
+                stats: drv.stats().clone(),
+                expected_hz: plan.expected_hz,
+                local: drv.local_addr(),
+            });
+            psms.push(drv);
+        }
+
+        let (ati_plan, sim) = middle(&locals)?;
+        let mut wrench = None;
+        let mut ati = None;
+        if let Some((r, sec)) = ati_plan {
+            let ring = b.create::<WrenchSample>("wrench", sec.ring_capacity)?;
+            let handle = ring.handle();
+            let mut ac = AtiConfig::new(r.sensor);
+            ac.local = r.local;
+            ac.http = r.http;
+            if let (Some(f), Some(t)) = (sec.counts_per_force, sec.counts_per_torque) {
+                let mut c = Calibration::offline(f, t);
+                c.force_unit = sec.force_units.clone();
+                c.torque_unit = sec.torque_units.clone();
+                ac.calibration = Some(c);
+            }
+            ac.mode = if sec.mode == "buffered" {
+                StreamMode::Buffered
+            } else {
+                StreamMode::RealTime
+            };
+            ac.bias = BiasMode::Host {
+                samples: sec.bias_samples.max(1),
+            };
+            let drv = AtiRdt::start(ac, ring)?;
+            if sec.bias_at_start {
+                drv.request_bias();
+            }
+            wrench = Some(WrenchStream {
+                handle,
+                stats: drv.stats().clone(),
+                calibration: drv.calibration().clone(),
+                expected_hz: sec.rate_hz,
+                frame_id: sec.frame_id.clone(),
+                sensor: r.sensor,
+            });
+            ati = Some(drv);
+        }
+
+        let relay_stats = Arc::new(RelayStats::default());
+        let relay = if cfg.commands.enabled {
+            let stop = Arc::new(AtomicBool::new(false));
+            let (s, st, path) = (stop.clone(), relay_stats.clone(), command_ring.clone());
+            let t = std::thread::Builder::new()
+                .name("cmd-relay".into())
+                .spawn(move || relay_loop(&path, relay_ring, &s, &st))
+                .map_err(|source| DriverError::Spawn {
+                    device: "command relay".into(),
+                    source,
+                })?;
+            Some((stop, t))
+        } else {
+            None
+        };
+
+        Ok(Rig {
+            session: session.to_owned(),
+            wrench,
+            arms: streams,
+            episode: Some(episode),
+            episode_handle,
+            command_ring,
+            relay_stats,
+            rings: b.rings,
+            ati,
+            psms,
+            relay,
+            sim,
+        })
+    }
+
+    /// Whether every driver thread still runs.
+    pub fn drivers_running(&self) -> bool {
+        self.ati.as_ref().is_none_or(|a| a.is_running()) && self.psms.iter().all(|p| p.is_running())
+    }
+
+    /// `rings.json`: stream → ring path, plus the command ring the runner should create.
+    pub fn rings_json(&self) -> serde_json::Value {
+        let mut m = serde_json::Map::new();
+        for (s, p) in &self.rings {
+            m.insert(s.clone(), p.display().to_string().into());
+        }
+        serde_json::json!({
+            "session": self.session,
+            "rings": m,
+            "commands": self.command_ring.display().to_string(),
+        })
+    }
+
+    /// Stops the drivers and the relay (the simulator goes when the rig is dropped).
+    pub fn stop_drivers(&mut self) {
+        if let Some((stop, t)) = self.relay.take() {
+            stop.store(true, Ordering::Release);
+            let _ = t.join();
+        }
+        if let Some(a) = self.ati.take() {
+            if let Err(e) = a.stop() {
+                tracing::warn!("{e}");
+            }
+        }
+        for p in self.psms.drain(..) {
+            if let Err(e) = p.stop() {
+                tracing::warn!("{e}");
+            }
+        }
+    }
+}
+
+impl Drop for Rig {
+    fn drop(&mut self) {
+        self.stop_drivers();
+    }
+}
+
+/// Copies the runner's commands into the drivers' ring; re-attaches when the runner
+/// restarts. No allocation or lock inside the copy loop.
+fn relay_loop(path: &Path, mut out: Producer<CommandSample>, stop: &AtomicBool, st: &RelayStats) {
+    let mut input: Option<Reader<CommandSample>> = None;
+    let mut next_try = 0u64;
+    let mut idle = 0u32;
+    while !stop.load(Ordering::Acquire) {
+        let now = schemas::clock::mono_now_ns();
+        out.beat(now);
+        match &mut input {
+            None => {
+                if now >= next_try {
+                    next_try = now + 100_000_000;
+                    if let Ok(r) = Reader::open(path, Start::Next) {
+                        st.attached.store(true, Ordering::Relaxed);
+                        st.attaches.fetch_add(1, Ordering::Relaxed);
+                        input = Some(r);
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            Some(r) => {
+                let mut n = 0;
+                while let Some(c) = r.try_next() {
+                    if c.lost_before > 0 {
+                        st.lost.fetch_add(c.lost_before, Ordering::Relaxed);
+                    }
+                    out.push(&c.sample);
+                    n += 1;
+                }
+                if n > 0 {
+                    st.relayed.fetch_add(n, Ordering::Relaxed);
+                    idle = 0;
+                } else {
+                    idle += 1;
+                }
+                // A closed runner ring is left for a new one; a stalled one is kept
+                // (the runner may just be idle between rollouts).
+                if idle > 100 && r.producer_status(now, u64::MAX) == ProducerStatus::Closed {
+                    input = None;
+                    st.attached.store(false, Ordering::Relaxed);
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+    }
+}

@@ -1,0 +1,728 @@
+//! A recording session: episodes started, stopped, discarded and labelled from the
+//! keyboard (the monitor), the control socket or stdin ([`control`]), or on a schedule
+//! (`--episodes N --duration S`). Files: `<out>/<session>/<session>_epNNNN.mcap`, the
+//! index `session.json` ([`index`]), `rings.json` (ring paths for other processes),
+//! `control.sock`.
+//!
+//! Labels: `success`/`failure` while recording label the running episode (also written
+//! into its file); after a stop they label the last episode (in `session.json`, which
+//! is the authority for labels). `discard` while recording stops the episode and marks
+//! it discarded; after a stop it marks the last one. Files are never deleted.
+//!
+//! With the simulated rig and the scripted expert, every start also starts a simulator
+//! episode (seeded by the episode number) and runs the expert in a thread; at the stop
+//! the simulator's judge labels the episode (the operator can still relabel it).
+
+pub mod control;
+pub mod expert;
+pub mod index;
+
+use crate::config::RigConfig;
+use crate::monitor::Live;
+use crate::recorder::{Event, Recorder};
+use crate::rig::Rig;
+use anyhow::Context;
+use mcap::records::Metadata;
+use schemas::clock::{mono_now_ns, wall_now_ns, WallOffset};
+use schemas::recording::{self as rec, EpisodeEntry, Label, SessionIndex};
+use schemas::{EpisodeEvent, EpisodeEventKind};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// A session command (from a key, a socket line, stdin, or the schedule).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cmd {
+    Start,
+    Stop,
+    Toggle,
+    Discard,
+    Success,
+    Failure,
+    Status,
+    Quit,
+}
+
+/// How the session runs.
+#[derive(Clone, Debug)]
+pub struct SessionOptions {
+    pub session: String,
+    pub dir: PathBuf,
+    pub operator: String,
+    pub tissue: String,
+    pub rig_name: String,
+    pub rig_toml: String,
+    /// Unattended: this many episodes, then quit.
+    pub episodes: Option<u32>,
+    pub duration_s: f64,
+    pub pause_s: f64,
+    /// The simulator's control endpoint, when the rig is simulated.
+    pub sim_control: Option<SocketAddr>,
+    pub expert: bool,
+    pub seed: u64,
+    pub tui: bool,
+    pub stdin_commands: bool,
+}
+
+/// The software version written into recordings.
+pub fn software_version() -> String {
+    format!("forceact-daq {}", env!("CARGO_PKG_VERSION"))
+}
+
+enum State {
+    Idle,
+    Recording {
+        episode: u32,
+        start: u64,
+        label: Label,
+    },
+    /// Stopped; waiting for the recorder to close the file.
+    Closing {
+        episode: u32,
+        discard: bool,
+        label: Label,
+    },
+}
+
+struct Expert {
+    thread: JoinHandle<(expert::RingIo, Result<String, String>)>,
+}
+
+/// Runs the session until quit (or the schedule ends). Returns the final index.
+pub fn run(
+    cfg: &RigConfig,
+    mut rig: Rig,
+    opts: SessionOptions,
+    live: Arc<Mutex<Live>>,
+) -> anyhow::Result<SessionIndex> {
+    let dir = opts.dir.clone();
+    std::fs::create_dir_all(&dir).with_context(|| {
+        format!(
+            "cannot create the session folder {}; check session.output_dir / --out",
+            dir.display()
+        )
+    })?;
+    if dir.join(rec::SESSION_INDEX).exists() {
+        anyhow::bail!(
+            "session {} already exists in {}; choose another --session name",
+            opts.session,
+            dir.display()
+        );
+    }
+    let wall = WallOffset::measure();
+    let mut idx = SessionIndex {
+        session: opts.session.clone(),
+        operator: opts.operator.clone(),
+        tissue: opts.tissue.clone(),
+        software_version: software_version(),
+        created_ns: wall_now_ns(),
+        episodes: Vec::new(),
+    };
+    index::write_atomic(&dir, &idx).with_context(|| format!("writing {}", dir.display()))?;
+    std::fs::write(
+        dir.join("rings.json"),
+        serde_json::to_string_pretty(&rig.rings_json())? + "\n",
+    )
+    .context("writing rings.json")?;
+
+    let (ev_tx, ev_rx) = std::sync::mpsc::channel::<Event>();
+    let mut recorder = Recorder::start(
+        &rig,
+        cfg.recorder.clone(),
+        wall,
+        dir.clone(),
+        live.clone(),
+        ev_tx,
+    )
+    .context("cannot start the recorder thread")?;
+
+    let (tx, rx) = std::sync::mpsc::channel::<control::Request>();
+    let sock = dir.join("control.sock");
+    control::serve_socket(&sock, tx.clone()).with_context(|| {
+        format!(
+            "cannot serve the control socket {}; is another daq using this session folder?",
+            sock.display()
+        )
+    })?;
+    if opts.stdin_commands {
+        control::serve_stdin(tx.clone());
+    }
+    let done = Arc::new(AtomicBool::new(false));
+    let tui = if opts.tui {
+        let (l, t, d) = (live.clone(), tx.clone(), done.clone());
+        Some(std::thread::spawn(move || crate::monitor::run_tui(l, t, d)))
+    } else {
+        None
+    };
+    {
+        let mut l = live.lock().unwrap_or_else(|e| e.into_inner());
+        l.session = opts.session.clone();
+        l.session_dir = dir.display().to_string();
+        l.state = "idle".into();
+        l.command_ring = rig.command_ring.display().to_string();
+        l.unattended = opts.episodes.is_some();
+    }
+    tracing::info!(
+        "session {} in {}; control socket {}; runner command ring {}",
+        opts.session,
+        dir.display(),
+        sock.display(),
+        rig.command_ring.display()
+    );
+
+    let expert_io = match (opts.sim_control, opts.expert) {
+        (Some(c), true) => Some(expert::ring_io(&rig, c).map_err(anyhow::Error::msg)?),
+        _ => None,
+    };
+    let mut ctl = Controller {
+        expert_io,
+        opts,
+        cfg,
+        wall,
+        state: State::Idle,
+        idx: &mut idx,
+        episode_ring: rig.episode.take(),
+        next_episode: 0,
+        expert: None,
+        live: live.clone(),
+        recorder: &recorder,
+        rig: &rig,
+        next_auto: mono_now_ns() + 500_000_000,
+        quit: false,
+    };
+    let r = ctl.main_loop(&rx, &ev_rx);
+    drop(ctl);
+    done.store(true, Ordering::Relaxed);
+    if let Some(t) = tui {
+        let _ = t.join();
+    }
+    recorder.shutdown();
+    let _ = std::fs::remove_file(&sock);
+    rig.stop_drivers();
+    r?;
+    Ok(idx)
+}
+
+struct Controller<'a> {
+    opts: SessionOptions,
+    cfg: &'a RigConfig,
+    wall: WallOffset,
+    state: State,
+    idx: &'a mut SessionIndex,
+    episode_ring: Option<crate::ring::Producer<EpisodeEvent>>,
+    next_episode: u32,
+    expert: Option<Expert>,
+    expert_io: Option<expert::RingIo>,
+    live: Arc<Mutex<Live>>,
+    recorder: &'a Recorder,
+    rig: &'a Rig,
+    next_auto: u64,
+    quit: bool,
+}
+
+impl Controller<'_> {
+    fn main_loop(
+        &mut self,
+        rx: &Receiver<control::Request>,
+        ev: &Receiver<Event>,
+    ) -> anyhow::Result<()> {
+        let mut next_line = mono_now_ns() + 1_000_000_000;
+        loop {
+            match rx.recv_timeout(Duration::from_millis(20)) {
+                Ok((cmd, reply)) => {
+                    let answer = self.handle(cmd);
+                    match reply {
+                        Some(r) => {
+                            let _ = r.send(answer);
+                        }
+                        None => self.message(&answer),
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => self.quit = true,
+            }
+            while let Ok(e) = ev.try_recv() {
+                self.closed(e)?;
+            }
+            let now = mono_now_ns();
+            self.schedule(now);
+            self.update_live(now);
+            if !self.opts.tui && now >= next_line {
+                next_line = now + 1_000_000_000;
+                let line = self
+                    .live
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .status_line();
+                tracing::info!("{line}");
+            }
+            if !self.rig.drivers_running() && matches!(self.state, State::Recording { .. }) {
+                self.message("a driver thread stopped (see the log); stopping the episode");
+                self.handle(Cmd::Stop);
+            }
+            if self.quit && matches!(self.state, State::Idle) {
+                self.join_expert();
+                return Ok(());
+            }
+        }
+    }
+
+    fn schedule(&mut self, now: u64) {
+        let Some(n) = self.opts.episodes else { return };
+        match self.state {
+            State::Idle if !self.quit => {
+                if self.next_episode >= n {
+                    self.quit = true;
+                } else if now >= self.next_auto {
+                    let a = self.handle(Cmd::Start);
+                    self.message(&a);
+                    if a.starts_with("error") {
+                        self.quit = true;
+                    }
+                }
+            }
+            State::Recording { start, .. } => {
+                let due = start + (self.opts.duration_s * 1e9) as u64;
+                // With the expert, an episode holds the whole retraction: it runs past
+                // --duration until the script ends (at most EXPERT_GRACE_S more).
+                let expert_busy = self
+                    .expert
+                    .as_ref()
+                    .is_some_and(|e| !e.thread.is_finished())
+                    && now < due + (EXPERT_GRACE_S * 1e9) as u64;
+                if now >= due && !expert_busy {
+                    let a = self.handle(Cmd::Stop);
+                    self.message(&a);
+                    self.next_auto = now + (self.opts.pause_s * 1e9) as u64;
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn message(&self, m: &str) {
+        if m.starts_with("error") {
+            tracing::error!("{m}");
+        } else {
+            tracing::info!("{m}");
+        }
+        self.live.lock().unwrap_or_else(|e| e.into_inner()).message = m.to_owned();
+    }
+
+    fn update_live(&self, now: u64) {
+        let mut l = self.live.lock().unwrap_or_else(|e| e.into_inner());
+        l.episodes_done = self.idx.episodes.len() as u32;
+        match self.state {
+            State::Idle => {
+                l.state = "idle".into();
+            }
+            State::Recording { episode, start, .. } => {
+                l.state = "recording".into();
+                l.episode = Some(episode);
+                l.episode_since_s = now.saturating_sub(start) as f64 / 1e9;
+            }
+            State::Closing { .. } => l.state = "closing".into(),
+        }
+        if let Some(e) = self.idx.episodes.last() {
+            l.last_label = format!("ep {} {}", e.episode, e.label.as_str());
+        }
+    }
+
+    fn event(&mut self, episode: u32, kind: EpisodeEventKind) {
+        if let Some(r) = &mut self.episode_ring {
+            r.push(&EpisodeEvent {
+                t_mono_ns: mono_now_ns(),
+                episode,
+                kind: kind as u32,
+            });
+        }
+    }
+
+    fn handle(&mut self, cmd: Cmd) -> String {
+        match (cmd, &self.state) {
+            (Cmd::Toggle, State::Idle) => self.handle(Cmd::Start),
+            (Cmd::Toggle, State::Recording { .. }) => self.handle(Cmd::Stop),
+            (Cmd::Toggle, State::Closing { .. }) => {
+                "error: the last episode is still closing".into()
+            }
+            (Cmd::Start, State::Idle) => {
+                if self.quit {
+                    return "error: the session is ending".into();
+                }
+                self.start()
+            }
+            (Cmd::Start, _) => "error: an episode is already running; stop it first".into(),
+            (Cmd::Stop, State::Recording { .. }) => self.stop(false),
+            (Cmd::Stop, _) => "error: no episode is running".into(),
+            (Cmd::Discard, State::Recording { .. }) => self.stop(true),
+            (Cmd::Success | Cmd::Failure | Cmd::Discard, State::Closing { .. }) => {
+                let l = label_of(cmd);
+                if let State::Closing { label, discard, .. } = &mut self.state {
+                    if l == Label::Discarded {
+                        *discard = true;
+                    } else {
+                        *label = l;
+                    }
+                }
+                format!("ok label {} (episode closing)", l.as_str())
+            }
+            (Cmd::Success | Cmd::Failure, State::Recording { episode, .. }) => {
+                let ep = *episode;
+                let l = label_of(cmd);
+                if let State::Recording { label, .. } = &mut self.state {
+                    *label = l;
+                }
+                self.event(ep, kind_of(cmd));
+                format!("ok episode {ep} labelled {}", l.as_str())
+            }
+            (Cmd::Success | Cmd::Failure | Cmd::Discard, State::Idle) => {
+                let l = label_of(cmd);
+                let Some(e) = self.idx.episodes.last_mut() else {
+                    return "error: no episode recorded yet".into();
+                };
+                e.label = l;
+                let ep = e.episode;
+                if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
+                    return format!("error: cannot rewrite session.json: {err}");
+                }
+                format!("ok episode {ep} labelled {}", l.as_str())
+            }
+            (Cmd::Status, _) => self.status(),
+            (Cmd::Quit, State::Recording { .. }) => {
+                self.quit = true;
+                let a = self.stop(false);
+                format!("ok quitting after this episode ({a})")
+            }
+            (Cmd::Quit, _) => {
+                self.quit = true;
+                "ok quitting".into()
+            }
+        }
+    }
+
+    fn status(&self) -> String {
+        let l = self.live.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        let streams: Vec<_> = l
+            .streams
+            .iter()
+            .map(|s| {
+                serde_json::json!({"name": s.name, "rate_hz": s.rate_hz, "expected_hz": s.expected_hz,
+                "recorder_lost": s.recorder_lost, "device_lost": s.device_lost, "rejected": s.rejected})
+            })
+            .collect();
+        let (state, episode) = match self.state {
+            State::Idle => ("idle", None),
+            State::Recording { episode, .. } => ("recording", Some(episode)),
+            State::Closing { episode, .. } => ("closing", Some(episode)),
+        };
+        serde_json::json!({
+            "state": state,
+            "episode": episode,
+            "elapsed_s": l.episode_since_s,
+            "episodes": self.idx.episodes.len(),
+            "bytes_written": l.bytes_written,
+            "disk_free": l.disk_free,
+            "streams": streams,
+        })
+        .to_string()
+    }
+
+    fn metadata(&self, episode: u32) -> Vec<Metadata> {
+        let mut v = vec![
+            Metadata {
+                name: rec::META_SESSION.into(),
+                metadata: BTreeMap::from([
+                    (rec::KEY_SESSION.into(), self.opts.session.clone()),
+                    (rec::KEY_EPISODE.into(), episode.to_string()),
+                    (rec::KEY_OPERATOR.into(), self.opts.operator.clone()),
+                    (rec::KEY_TISSUE.into(), self.opts.tissue.clone()),
+                    (rec::KEY_SOFTWARE_VERSION.into(), software_version()),
+                    (
+                        rec::KEY_CLOCK_OFFSET_NS.into(),
+                        self.wall.offset_ns.to_string(),
+                    ),
+                    (
+                        rec::KEY_CLOCK_UNCERTAINTY_NS.into(),
+                        self.wall.uncertainty_ns.to_string(),
+                    ),
+                    (
+                        rec::KEY_CLOCK_SOURCE.into(),
+                        "CLOCK_MONOTONIC+offset".into(),
+                    ),
+                    ("rig".into(), self.opts.rig_name.clone()),
+                ]),
+            },
+            Metadata {
+                name: rec::META_RIG.into(),
+                metadata: BTreeMap::from([(rec::KEY_RIG_TOML.into(), self.opts.rig_toml.clone())]),
+            },
+        ];
+        if let Some(w) = &self.rig.wrench {
+            let c = &w.calibration;
+            v.push(Metadata {
+                name: rec::META_CALIBRATION.into(),
+                metadata: BTreeMap::from([
+                    (rec::KEY_CPF.into(), c.counts_per_force.to_string()),
+                    (rec::KEY_CPT.into(), c.counts_per_torque.to_string()),
+                    (rec::KEY_FORCE_UNITS.into(), c.force_unit.clone()),
+                    (rec::KEY_TORQUE_UNITS.into(), c.torque_unit.clone()),
+                    (
+                        rec::KEY_CALIBRATION_SOURCE.into(),
+                        match c.source {
+                            crate::drivers::ati_rdt::CalibrationSource::Sensor => "netftapi2.xml",
+                            crate::drivers::ati_rdt::CalibrationSource::Config => "rig file",
+                        }
+                        .into(),
+                    ),
+                ]),
+            });
+        }
+        v
+    }
+
+    fn start(&mut self) -> String {
+        if let Some(free) = crate::recorder::stats::disk_free(&self.opts.dir) {
+            if free < self.cfg.recorder.min_free_mib << 20 {
+                return format!(
+                    "error: only {} MiB free in {} (recorder.min_free_mib = {}); free space \
+                     or record elsewhere (--out)",
+                    free >> 20,
+                    self.opts.dir.display(),
+                    self.cfg.recorder.min_free_mib
+                );
+            }
+        }
+        self.join_expert();
+        let episode = self.next_episode;
+        if let (Some(control), true) = (self.opts.sim_control, self.opts.expert) {
+            let seed = self.opts.seed + episode as u64;
+            let body = serde_json::json!({"seed": seed, "material": "seen"}).to_string();
+            match sim::http::request(
+                control,
+                "POST",
+                "/episode/start",
+                body.as_bytes(),
+                Duration::from_secs(2),
+            ) {
+                Ok((200, _)) => {}
+                Ok((st, b)) => {
+                    return format!(
+                        "error: the simulator refused the episode: {st} {}",
+                        String::from_utf8_lossy(&b)
+                    )
+                }
+                Err(e) => return format!("error: the simulator did not answer: {e}"),
+            }
+        }
+        let file = rec::episode_file_name(&self.opts.session, episode);
+        let path = self.opts.dir.join(&file);
+        let start = mono_now_ns();
+        if let Err(e) = self
+            .recorder
+            .start_episode(episode, path, start, self.metadata(episode))
+        {
+            return format!("error: episode {episode} not started: {e}");
+        }
+        self.next_episode += 1;
+        self.event(episode, EpisodeEventKind::Start);
+        self.state = State::Recording {
+            episode,
+            start,
+            label: Label::Unlabelled,
+        };
+        if let Some(mut io) = self.expert_io.take() {
+            let seed = self.opts.seed + episode as u64;
+            io.reset_clock();
+            let thread = std::thread::Builder::new()
+                .name("expert".into())
+                .spawn(move || {
+                    let r = sim::expert::run_expert(&mut io, seed, &expert_config())
+                        .map_err(|e| e.to_string())
+                        .map(|r| serde_json::to_string(&r).unwrap_or_default());
+                    (io, r)
+                });
+            match thread {
+                Ok(thread) => self.expert = Some(Expert { thread }),
+                Err(e) => tracing::warn!("the scripted expert did not start: {e}"),
+            }
+        }
+        format!("ok started episode {episode} -> {file}")
+    }
+
+    fn stop(&mut self, discard: bool) -> String {
+        let State::Recording { episode, label, .. } = self.state else {
+            return "error: no episode is running".into();
+        };
+        let stop = mono_now_ns();
+        let mut label = label;
+        let mut judged = String::new();
+        if let (Some(control), true, Label::Unlabelled) =
+            (self.opts.sim_control, self.opts.expert, label)
+        {
+            match judge(control) {
+                Ok((ok, text)) => {
+                    label = if ok { Label::Success } else { Label::Failure };
+                    judged = format!(" (judge: {text})");
+                    self.event(
+                        episode,
+                        if ok {
+                            EpisodeEventKind::LabelSuccess
+                        } else {
+                            EpisodeEventKind::LabelFailure
+                        },
+                    );
+                }
+                Err(e) => tracing::warn!("the simulator's judge did not answer: {e}"),
+            }
+        }
+        if discard {
+            self.event(episode, EpisodeEventKind::Discard);
+        }
+        self.event(episode, EpisodeEventKind::Stop);
+        self.recorder
+            .stop_episode(stop, if discard { Label::Discarded } else { label });
+        self.state = State::Closing {
+            episode,
+            discard,
+            label,
+        };
+        format!(
+            "ok {} episode {episode}{judged}",
+            if discard { "discarded" } else { "stopped" }
+        )
+    }
+
+    fn closed(&mut self, e: Event) -> anyhow::Result<()> {
+        let Event::Closed {
+            episode,
+            file,
+            start_mono_ns,
+            stop_mono_ns,
+            messages,
+            dropped,
+            jitter_us,
+            device_lost,
+            error,
+            forced,
+        } = e;
+        let (label, discard) = match self.state {
+            State::Closing { label, discard, .. } => (label, discard),
+            State::Recording { label, .. } => (label, false),
+            State::Idle => (Label::Unlabelled, false),
+        };
+        self.state = State::Idle;
+        let entry = EpisodeEntry {
+            episode,
+            file: file.clone(),
+            label: if discard { Label::Discarded } else { label },
+            start_ns: self.wall.to_wall_ns(start_mono_ns),
+            stop_ns: self.wall.to_wall_ns(stop_mono_ns),
+            duration_s: stop_mono_ns.saturating_sub(start_mono_ns) as f64 / 1e9,
+            messages: messages.clone(),
+            dropped: dropped.clone(),
+        };
+        self.idx.episodes.push(entry);
+        index::write_atomic(&self.opts.dir, self.idx).with_context(|| {
+            format!(
+                "cannot rewrite {}/session.json (is the disk full?); the episode files are \
+                 kept",
+                self.opts.dir.display()
+            )
+        })?;
+        let summary = serde_json::json!({
+            "episode": episode, "file": file, "label": label.as_str(), "discarded": discard,
+            "duration_s": stop_mono_ns.saturating_sub(start_mono_ns) as f64 / 1e9,
+            "messages": messages, "dropped": dropped, "device_lost": device_lost,
+            "jitter_us": jitter_us, "error": error, "forced": forced,
+        });
+        if !self.opts.tui {
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "{summary}");
+            let _ = out.flush();
+        }
+        match &error {
+            Some(err) => self.message(&format!("error: episode {episode}: {err}")),
+            None => self.message(&format!(
+                "ok episode {episode} closed: {file} ({})",
+                if discard { "discarded" } else { label.as_str() }
+            )),
+        }
+        if forced && self.opts.episodes.is_some() {
+            // The recorder ended the episode itself (disk): do not start another.
+            self.quit = true;
+        }
+        Ok(())
+    }
+
+    fn join_expert(&mut self) {
+        if let Some(e) = self.expert.take() {
+            match e.thread.join() {
+                Ok((io, r)) => {
+                    self.expert_io = Some(io);
+                    match r {
+                        Ok(r) => tracing::info!("expert: {r}"),
+                        Err(r) => tracing::warn!("expert: {r}"),
+                    }
+                }
+                Err(_) => tracing::warn!("the expert thread panicked"),
+            }
+        }
+    }
+}
+
+/// How long an unattended episode may run past `--duration` while the expert works.
+pub const EXPERT_GRACE_S: f64 = 20.0;
+
+fn label_of(cmd: Cmd) -> Label {
+    match cmd {
+        Cmd::Success => Label::Success,
+        Cmd::Failure => Label::Failure,
+        _ => Label::Discarded,
+    }
+}
+
+fn kind_of(cmd: Cmd) -> EpisodeEventKind {
+    match cmd {
+        Cmd::Success => EpisodeEventKind::LabelSuccess,
+        Cmd::Failure => EpisodeEventKind::LabelFailure,
+        _ => EpisodeEventKind::Discard,
+    }
+}
+
+/// The scripted expert, a little brisker than `sim expert`'s default: a faster approach
+/// in free space and shorter pauses; descent, grasp, lift and hold as in `sim expert`.
+pub fn expert_config() -> sim::expert::ExpertConfig {
+    sim::expert::ExpertConfig {
+        approach_mm_s: [25.0, 35.0],
+        pause_s: [0.1, 0.3],
+        ..Default::default()
+    }
+}
+
+/// The simulator's verdict on the current episode: (success, summary).
+fn judge(control: SocketAddr) -> Result<(bool, String), String> {
+    let (st, body) = sim::http::request(control, "GET", "/outcome", b"", Duration::from_secs(2))
+        .map_err(|e| e.to_string())?;
+    if st != 200 {
+        return Err(format!("/outcome answered {st}"));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| e.to_string())?;
+    let ok = v["success"] == true;
+    Ok((
+        ok,
+        format!(
+            "success={} uncovered={} held={} not_damaged={} max_force={:.2} N",
+            ok,
+            v["grasped_and_uncovered"],
+            v["held_without_drop"],
+            v["not_damaged"],
+            v["max_force_n"].as_f64().unwrap_or(f64::NAN)
+        ),
+    ))
+}
