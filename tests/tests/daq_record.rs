@@ -1,0 +1,517 @@
+//! `daq record` as a process (the `forceact-daq` bin of this crate is `daq::cli::main`),
+//! with the built-in simulated rig (`--sim`: the simulator in daq's process on
+//! ephemeral loopback ports, recorded through the real drivers), read back with the
+//! `mcap` crate.
+
+use daq::recorder::recover;
+use schemas::msgs::forceact_msgs::{AtiStatus, CommandSent};
+use schemas::msgs::geometry_msgs::WrenchStamped;
+use schemas::recording::{self as rec, Label, SessionIndex};
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// One daq at a time: they measure rates on a 2-core machine.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+const DAQ: &str = env!("CARGO_BIN_EXE_forceact-daq");
+
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(tag: &str) -> TempDir {
+        let p = std::env::temp_dir().join(format!(
+            "fa-daq-{tag}-{}-{}",
+            std::process::id(),
+            schemas::clock::mono_now_ns() % 1_000_000_000
+        ));
+        std::fs::create_dir_all(&p).unwrap();
+        TempDir(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Removes the rings a killed daq left under /dev/shm.
+fn remove_rings(session: &str) {
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            if e.file_name()
+                .to_string_lossy()
+                .starts_with(&format!("forceact.{session}."))
+            {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+fn session_name(tag: &str) -> String {
+    format!("t{}-{tag}", std::process::id())
+}
+
+fn daq(args: &[&str]) -> Command {
+    let mut c = Command::new(DAQ);
+    c.args(args)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    c
+}
+
+fn decode<'a, T: serde::Deserialize<'a>>(data: &'a [u8]) -> T {
+    schemas::cdr::decode(data).expect("a CDR message")
+}
+
+/// Per-topic checks shared by the tests: log time never goes back on a channel.
+fn assert_monotonic(scan: &recover::Scan) {
+    let mut last: BTreeMap<&str, u64> = BTreeMap::new();
+    for m in &scan.messages {
+        let prev = last.insert(&m.topic, m.log_time).unwrap_or(0);
+        assert!(
+            m.log_time >= prev,
+            "{}: log_time went back {} -> {}",
+            m.topic,
+            prev,
+            m.log_time
+        );
+    }
+}
+
+/// RDT sequence gaps seen on `/ati/status` and the driver's loss counter over them.
+fn rdt_gaps(scan: &recover::Scan) -> (u64, u64, u32, u32) {
+    let st: Vec<AtiStatus> = scan
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/ati/status")
+        .map(|m| decode(&m.data))
+        .collect();
+    assert!(!st.is_empty(), "no /ati/status");
+    let mut gaps = 0u64;
+    for w in st.windows(2) {
+        assert!(
+            w[1].rdt_sequence > w[0].rdt_sequence,
+            "rdt_sequence not increasing"
+        );
+        gaps += (w[1].rdt_sequence - w[0].rdt_sequence - 1) as u64;
+    }
+    let lost = st.last().unwrap().lost - st[0].lost;
+    (
+        gaps,
+        lost,
+        st[0].rdt_sequence,
+        st.last().unwrap().rdt_sequence,
+    )
+}
+
+#[test]
+fn two_sim_episodes_with_the_scripted_expert() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("two");
+    let session = session_name("two");
+    let o = daq(&[
+        "record",
+        "--sim",
+        "--episodes",
+        "2",
+        "--duration",
+        "10",
+        "--out",
+        out.0.to_str().unwrap(),
+        "--session",
+        &session,
+        "--operator",
+        "ci",
+        "--tissue",
+        "sim seen",
+    ])
+    .output()
+    .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "daq failed: {stderr}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let summaries: Vec<serde_json::Value> = stdout
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    assert_eq!(summaries.len(), 2, "one summary line per episode: {stdout}");
+    let dir = out.0.join(&session);
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    assert_eq!(idx.episodes.len(), 2);
+    assert_eq!(
+        (idx.operator.as_str(), idx.tissue.as_str()),
+        ("ci", "sim seen")
+    );
+    for (k, e) in idx.episodes.iter().enumerate() {
+        assert_eq!(e.episode, k as u32);
+        assert_eq!(e.file, rec::episode_file_name(&session, k as u32));
+        assert_ne!(e.label, Label::Unlabelled, "the judge labels sim episodes");
+        let bytes = std::fs::read(dir.join(&e.file)).unwrap();
+        let scan = recover::scan(&bytes);
+        assert!(!scan.truncated, "{}: {:?}", e.file, scan.stop_reason);
+        assert!(
+            mcap::Summary::read(&bytes).unwrap().is_some(),
+            "indexed summary"
+        );
+        // Metadata.
+        let s = scan.metadata(rec::META_SESSION).expect("session metadata");
+        assert_eq!(s[rec::KEY_SESSION], session);
+        assert_eq!(s[rec::KEY_EPISODE], k.to_string());
+        assert_eq!(s[rec::KEY_OPERATOR], "ci");
+        for key in [
+            rec::KEY_CLOCK_OFFSET_NS,
+            rec::KEY_CLOCK_UNCERTAINTY_NS,
+            rec::KEY_SOFTWARE_VERSION,
+            rec::KEY_CLOCK_SOURCE,
+        ] {
+            assert!(s.contains_key(key), "{key}");
+        }
+        assert!(scan.metadata(rec::META_RIG).unwrap()[rec::KEY_RIG_TOML].contains("sim"));
+        let cal = scan.metadata(rec::META_CALIBRATION).expect("calibration");
+        assert_eq!(cal[rec::KEY_CALIBRATION_SOURCE], "netftapi2.xml");
+        let em = scan.metadata(rec::META_EPISODE).expect("episode metadata");
+        assert_eq!(em[rec::KEY_LABEL], e.label.as_str());
+        let start: u64 = em[rec::KEY_START_NS].parse().unwrap();
+        let stop: u64 = em[rec::KEY_STOP_NS].parse().unwrap();
+        assert_eq!((start, stop), (e.start_ns, e.stop_ns));
+        let dur = (stop - start) as f64 / 1e9;
+        assert!(dur >= 10.0, "episode {k} lasted {dur} s");
+        // Counts agree with the index.
+        let counts = scan.counts();
+        assert_eq!(counts, e.messages, "index vs file");
+        // Wrench: rate × duration within 0.5 %, and every gap explained.
+        let n = counts["/ati/wrench"] as f64;
+        let expect = 800.0 * dur;
+        let err = (n - expect).abs() / expect;
+        let (gaps, lost, first, last) = rdt_gaps(&scan);
+        println!(
+            "episode {k}: {dur:.3} s, label {}, wrench {n} (expected {expect:.0}, error {:.3} %), \
+             rdt_sequence {first}..{last}, gaps {gaps}, device lost {lost}, recorder dropped {}",
+            e.label.as_str(),
+            err * 100.0,
+            e.dropped["/ati/wrench"]
+        );
+        assert!(err < 0.005, "wrench count {n} vs {expect}");
+        assert_eq!(gaps, lost, "every rdt_sequence gap is a counted loss");
+        assert_eq!(e.dropped["/ati/wrench"], 0);
+        assert_eq!(gaps, 0, "a clean loopback loses nothing");
+        // Joints at 100 Hz, both arms.
+        for t in ["/psm1/measured_js", "/psm2/measured_js"] {
+            let rate = counts[t] as f64 / dur;
+            println!("episode {k}: {t} {} messages, {rate:.2} Hz", counts[t]);
+            assert!((rate - 100.0).abs() < 1.0, "{t}: {rate} Hz");
+        }
+        assert!(counts["/diagnostics"] >= dur as u64 - 1);
+        assert!(counts["/episode"] >= 2, "start and stop events");
+        // A real retraction: contact force, and the expert's commands went through daq.
+        let fmax = scan
+            .messages
+            .iter()
+            .filter(|m| m.topic == "/ati/wrench")
+            .map(|m| {
+                let w: WrenchStamped = decode(&m.data);
+                let f = w.wrench.force;
+                (f.x * f.x + f.y * f.y + f.z * f.z).sqrt()
+            })
+            .fold(0.0, f64::max);
+        let cmds = counts.get("/psm1/servo_jp").copied().unwrap_or(0);
+        let first_cmd = scan
+            .messages
+            .iter()
+            .find(|m| m.topic == "/psm1/servo_jp")
+            .map(|m| decode::<CommandSent>(&m.data));
+        println!(
+            "episode {k}: max |F| {fmax:.3} N, {cmds} servo_jp commands forwarded by daq \
+             (first: {:?})",
+            first_cmd.as_ref().map(|c| (&c.command, c.seq))
+        );
+        assert!(fmax > 0.3, "no contact force in episode {k}: {fmax}");
+        assert!(cmds > 500, "expert commands not recorded: {cmds}");
+        assert_monotonic(&scan);
+    }
+    remove_rings(&session);
+}
+
+/// Sends one line on the control socket and returns the reply.
+fn ask(sock: &Path, line: &str) -> String {
+    let mut s = UnixStream::connect(sock).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    writeln!(s, "{line}").unwrap();
+    let mut r = String::new();
+    BufReader::new(s).read_line(&mut r).unwrap();
+    r.trim().to_owned()
+}
+
+fn wait_for(path: &Path, secs: u64) {
+    let end = Instant::now() + Duration::from_secs(secs);
+    while !path.exists() {
+        assert!(Instant::now() < end, "{} did not appear", path.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn kill_and_wait(mut c: Child) -> Output {
+    let _ = c.kill();
+    c.wait_with_output().unwrap()
+}
+
+#[test]
+fn control_socket_drives_and_labels_episodes() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("sock");
+    let session = session_name("sock");
+    let child = daq(&[
+        "record",
+        "--sim",
+        "--no-expert",
+        "--out",
+        out.0.to_str().unwrap(),
+        "--session",
+        &session,
+    ])
+    .spawn()
+    .unwrap();
+    let dir = out.0.join(&session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    let status: serde_json::Value = serde_json::from_str(&ask(&sock, "status")).unwrap();
+    assert_eq!(status["state"], "idle");
+    let r = ask(&sock, "start");
+    assert!(r.starts_with("ok started episode 0"), "{r}");
+    assert!(ask(&sock, "start").starts_with("error"));
+    std::thread::sleep(Duration::from_millis(1500));
+    let status: serde_json::Value = serde_json::from_str(&ask(&sock, "status")).unwrap();
+    assert_eq!(status["state"], "recording");
+    println!("status while recording: {status}");
+    assert!(ask(&sock, "stop").starts_with("ok stopped episode 0"));
+    // Labelling after the stop labels the last episode.
+    std::thread::sleep(Duration::from_millis(300));
+    let r = ask(&sock, "success");
+    assert!(r.contains("labelled success"), "{r}");
+    assert!(ask(&sock, "start").starts_with("ok started episode 1"));
+    std::thread::sleep(Duration::from_millis(800));
+    assert!(ask(&sock, "discard").starts_with("ok discarded episode 1"));
+    let r = ask(&sock, "dance");
+    assert!(r.starts_with("error: unknown command"), "{r}");
+    assert_eq!(ask(&sock, "quit"), "ok quitting");
+    let end = Instant::now() + Duration::from_secs(20);
+    let mut child = child;
+    let st = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > end {
+            let o = kill_and_wait(child);
+            panic!("daq did not quit: {}", String::from_utf8_lossy(&o.stderr));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(st.success());
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    let labels: Vec<_> = idx.episodes.iter().map(|e| e.label).collect();
+    println!("labels {labels:?}");
+    assert_eq!(labels, [Label::Success, Label::Discarded]);
+    for e in &idx.episodes {
+        let scan = recover::scan(&std::fs::read(dir.join(&e.file)).unwrap());
+        assert!(!scan.truncated);
+        assert!(scan.counts()["/ati/wrench"] > 500);
+    }
+    assert!(!sock.exists(), "the socket is removed on exit");
+    remove_rings(&session);
+}
+
+#[test]
+fn kill_9_mid_episode_loses_at_most_the_last_second() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("kill");
+    let session = session_name("kill");
+    let child = daq(&[
+        "record",
+        "--sim",
+        "--no-expert",
+        "--episodes",
+        "1",
+        "--duration",
+        "60",
+        "--out",
+        out.0.to_str().unwrap(),
+        "--session",
+        &session,
+    ])
+    .spawn()
+    .unwrap();
+    let dir = out.0.join(&session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    let end = Instant::now() + Duration::from_secs(30);
+    loop {
+        let s: serde_json::Value = serde_json::from_str(&ask(&sock, "status")).unwrap_or_default();
+        if s["state"] == "recording" && s["elapsed_s"].as_f64().unwrap_or(0.0) >= 4.3 {
+            break;
+        }
+        assert!(Instant::now() < end, "never recorded 4 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // SIGKILL: no destructor, no finish, no flush.
+    let kill_wall = schemas::clock::wall_now_ns();
+    let pid = child.id() as libc::pid_t;
+    // SAFETY: plain syscall on our own child's pid.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    let o = child.wait_with_output().unwrap();
+    assert!(!o.status.success());
+
+    let file = dir.join(rec::episode_file_name(&session, 0));
+    let bytes = std::fs::read(&file).unwrap();
+    let scan = recover::scan(&bytes);
+    assert!(scan.truncated, "an unfinished file");
+    assert!(
+        scan.metadata(rec::META_SESSION).is_some(),
+        "metadata survives"
+    );
+    assert_monotonic(&scan);
+    let counts = scan.counts();
+    let last = |topic: &str| {
+        scan.messages
+            .iter()
+            .filter(|m| m.topic == topic)
+            .map(|m| m.log_time)
+            .max()
+            .unwrap_or(0)
+    };
+    for t in [
+        "/ati/wrench",
+        "/ati/status",
+        "/psm1/measured_js",
+        "/psm2/measured_js",
+    ] {
+        let behind = kill_wall.saturating_sub(last(t)) as f64 / 1e9;
+        println!(
+            "{t}: {} messages readable, the last {behind:.3} s before the kill",
+            counts.get(t).copied().unwrap_or(0)
+        );
+        assert!(behind <= 1.0, "{t}: {behind} s lost");
+    }
+    // And nothing before is missing: the RDT sequence is continuous from the start.
+    let (gaps, lost, first, lastseq) = rdt_gaps(&scan);
+    println!(
+        "rdt_sequence {first}..{lastseq} continuous: gaps {gaps}, lost {lost}; {} bytes on disk",
+        bytes.len()
+    );
+    assert_eq!(gaps, 0);
+    // Recovery gives a complete file with the same messages.
+    let fixed = dir.join("recovered.mcap");
+    let r = recover::recover(&file, &fixed).unwrap();
+    assert!(r.lossy);
+    assert_eq!(r.messages as usize, scan.messages.len());
+    let fb = std::fs::read(&fixed).unwrap();
+    assert!(mcap::Summary::read(&fb).unwrap().is_some());
+    let again = recover::scan(&fb);
+    assert!(!again.truncated);
+    assert_eq!(again.counts(), counts);
+    assert!(again.metadata(rec::META_CALIBRATION).is_some());
+    remove_rings(&session);
+}
+
+/// Runs daq with `args`, expects failure, returns the last stderr line.
+fn fails(args: &[&str]) -> String {
+    let o = daq(args).output().unwrap();
+    assert!(!o.status.success(), "daq {args:?} succeeded");
+    let err = String::from_utf8_lossy(&o.stderr);
+    let last = err.lines().last().unwrap_or("").to_owned();
+    assert!(last.starts_with("daq: error: "), "{err}");
+    println!("{last}");
+    last
+}
+
+#[test]
+fn configuration_errors_name_the_cause_and_the_fix() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("cfg");
+    let rig = |name: &str, text: &str| {
+        let p = out.0.join(name);
+        std::fs::write(&p, text).unwrap();
+        p.to_str().unwrap().to_owned()
+    };
+    let o = out.0.to_str().unwrap().to_owned();
+
+    let f = rig(
+        "typo.toml",
+        "[ati]\nsensor = \"127.0.0.1:49152\"\nrat_hz = 800\n",
+    );
+    let e = fails(&["check", "--rig", &f]);
+    assert!(
+        e.contains("line 3")
+            && e.contains("unknown field `rat_hz`")
+            && e.contains("fix the rig file")
+    );
+
+    let f = rig("addr.toml", "[ati]\nsensor = \"192.168.1.1\"\n");
+    let e = fails(&["check", "--rig", &f]);
+    assert!(e.contains("ati.sensor") && e.contains("192.168.1.1:49152"));
+
+    let e = fails(&["check", "--rig", "/nonexistent/rig.toml"]);
+    assert!(e.contains("cannot read the rig file"));
+
+    // A port in use.
+    let taken = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap();
+    let f = rig(
+        "port.toml",
+        &format!("[[psm]]\narm = \"PSM1\"\nlocal = \"{port}\"\nstreamer_ip = \"127.0.0.1\"\n"),
+    );
+    let s = session_name("port");
+    let e = fails(&[
+        "record",
+        "--rig",
+        &f,
+        "--out",
+        &o,
+        "--session",
+        &s,
+        "--episodes",
+        "1",
+    ]);
+    assert!(e.contains(&format!("cannot bind UDP {port}")) && e.contains("uses the port"));
+    remove_rings(&s);
+
+    // An unreachable sensor (nothing answers there).
+    let dead = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let dead_addr = dead.local_addr().unwrap();
+    drop(dead);
+    let f = rig(
+        "dead.toml",
+        &format!(
+            "[ati]\nsensor = \"{dead_addr}\"\nlocal = \"127.0.0.1:0\"\nhttp = \"off\"\n\
+             counts_per_force = 1000000.0\ncounts_per_torque = 1000000.0\n"
+        ),
+    );
+    let s = session_name("dead");
+    let e = fails(&[
+        "record",
+        "--rig",
+        &f,
+        "--out",
+        &o,
+        "--session",
+        &s,
+        "--episodes",
+        "1",
+    ]);
+    assert!(e.contains("no data") && e.contains("check the address"));
+    remove_rings(&s);
+
+    // A bad session name.
+    let e = fails(&["record", "--sim", "--out", &o, "--session", "a/b"]);
+    assert!(e.contains("--session"));
+}
