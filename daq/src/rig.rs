@@ -80,6 +80,15 @@ pub struct ArmStreams {
     pub local: SocketAddr,
 }
 
+/// One camera eye: its frame pool (a ring of frames) and what to expect of it. The
+/// driver fills the pool; the recorder opens it by path.
+pub struct CameraStream {
+    pub eye: schemas::Eye,
+    pub path: PathBuf,
+    pub expected_fps: f64,
+    pub frame_id: String,
+}
+
 /// The simulator of a simulated rig.
 pub struct SimRig {
     pub sim: sim::rig::Sim,
@@ -100,6 +109,8 @@ pub struct Rig {
     pub session: String,
     pub wrench: Option<WrenchStream>,
     pub arms: Vec<ArmStreams>,
+    /// Camera eyes (empty until a camera driver is wired into the rig).
+    pub cameras: Vec<CameraStream>,
     /// The episode-event ring (produced by the session controller).
     pub episode: Option<Producer<EpisodeEvent>>,
     pub episode_handle: RingHandle<EpisodeEvent>,
@@ -356,6 +367,7 @@ impl Rig {
             session: session.to_owned(),
             wrench,
             arms: streams,
+            cameras: Vec::new(),
             episode: Some(episode),
             episode_handle,
             command_ring,

@@ -132,7 +132,8 @@ pub fn create_file(
 }
 
 impl<W: Write + Seek> EpisodeWriter<W> {
-    /// Writes the header, the schemas and channels of `topics`, and `metadata`.
+    /// Writes the header, the schemas and channels of `topics` (others are added with
+    /// their first message), and `metadata`.
     pub fn new(
         path: &Path,
         w: W,
@@ -148,21 +149,7 @@ impl<W: Write + Seek> EpisodeWriter<W> {
         let mut writer = write_options(cfg).create(w).map_err(werr)?;
         let mut channels = [0u16; Topic::ALL.len()];
         for &t in topics {
-            let schema = writer
-                .add_schema(
-                    t.schema_name(),
-                    t.schema_encoding(),
-                    t.schema_text().as_bytes(),
-                )
-                .map_err(werr)?;
-            channels[t as usize] = writer
-                .add_channel(
-                    schema,
-                    t.name(),
-                    t.message_encoding(),
-                    &t.channel_metadata(),
-                )
-                .map_err(werr)?;
+            channels[t as usize] = add_channel(&mut writer, t).map_err(werr)?;
         }
         for m in metadata {
             writer.write_metadata(m).map_err(werr)?;
@@ -208,6 +195,21 @@ impl<W: Write + Seek> EpisodeWriter<W> {
         let Some(w) = self.w.as_mut() else {
             return Ok(());
         };
+        if self.channels[i] == 0 {
+            // Channels not declared up front appear with their first message, so a
+            // file never has an empty channel (host validate reads one as missing).
+            match add_channel(w, topic) {
+                Ok(id) => self.channels[i] = id,
+                Err(source) => {
+                    let e = WriteError::Write {
+                        path: self.path.clone(),
+                        hint: mcap_hint(&source),
+                        source,
+                    };
+                    return Err(self.fail(e));
+                }
+            }
+        }
         self.seq[i] = self.seq[i].wrapping_add(1);
         let header = MessageHeader {
             channel_id: self.channels[i],
@@ -285,6 +287,21 @@ impl<W: Write + Seek> EpisodeWriter<W> {
             .map(|t| (t.name().to_owned(), self.counts[*t as usize]))
             .collect()
     }
+}
+
+/// Adds `topic`'s schema and channel (ids start at 1, so 0 means "not yet").
+fn add_channel<W: Write + Seek>(w: &mut Writer<W>, t: Topic) -> Result<u16, McapError> {
+    let schema = w.add_schema(
+        t.schema_name(),
+        t.schema_encoding(),
+        t.schema_text().as_bytes(),
+    )?;
+    w.add_channel(
+        schema,
+        t.name(),
+        t.message_encoding(),
+        &t.channel_metadata(),
+    )
 }
 
 /// Finishes a file episode and fsyncs it.

@@ -109,8 +109,35 @@ impl Recorder {
         let mut inputs = Inputs {
             wrench: None,
             arms: Vec::new(),
+            cameras: Vec::new(),
             episode: rig.episode_handle.reader(Start::Next),
         };
+        for c in &rig.cameras {
+            match crate::ring::FrameReader::open(&c.path, Start::Next) {
+                Ok(r) => {
+                    let max = r.max_frame_bytes();
+                    inputs.cameras.push(CamIn {
+                        eye: c.eye,
+                        r,
+                        buf: Vec::with_capacity(max),
+                        c: StreamCounters::new(
+                            match c.eye {
+                                schemas::Eye::Left => "/camera/left",
+                                schemas::Eye::Right => "/camera/right",
+                            },
+                            c.expected_fps,
+                        ),
+                        frame_id: c.frame_id.clone(),
+                        bad: 0,
+                    })
+                }
+                Err(e) => tracing::error!(
+                    "camera {:?}: cannot open its frame pool {}: {e}",
+                    c.eye,
+                    c.path.display()
+                ),
+            }
+        }
         if let Some(w) = &rig.wrench {
             inputs.wrench = Some(WrenchIn {
                 r: w.handle.reader(Start::Next),
@@ -246,9 +273,19 @@ struct ArmIn {
     last_state: ArmStateSample,
 }
 
+struct CamIn {
+    eye: schemas::Eye,
+    r: crate::ring::FrameReader<schemas::FrameMeta>,
+    buf: Vec<u8>,
+    c: StreamCounters,
+    frame_id: String,
+    bad: u64,
+}
+
 struct Inputs {
     wrench: Option<WrenchIn>,
     arms: Vec<ArmIn>,
+    cameras: Vec<CamIn>,
     episode: Reader<EpisodeEvent>,
 }
 
@@ -370,8 +407,13 @@ impl Worker {
             f(&mut a.c_state);
             f(&mut a.c_sent);
         }
+        for c in &mut self.inputs.cameras {
+            f(&mut c.c);
+        }
     }
 
+    /// Channels declared when an episode opens: the streams that always flow. The
+    /// others (commands, cameras) appear with their first message.
     fn topics(&self) -> Vec<Topic> {
         let mut t = vec![Topic::Episode, Topic::Diagnostics];
         if self.inputs.wrench.is_some() {
@@ -382,7 +424,6 @@ impl Worker {
                 Topic::joints(a.arm, schemas::JointKind::Measured),
                 Topic::joints(a.arm, schemas::JointKind::Setpoint),
                 Topic::operating_state(a.arm),
-                Topic::commands(a.arm),
             ]);
         }
         t
@@ -453,6 +494,9 @@ impl Worker {
             put(&a.c_setpoint);
             put(&a.c_state);
             put(&a.c_sent);
+        }
+        for c in &self.inputs.cameras {
+            put(&c.c);
         }
         if let Some(w) = &self.inputs.wrench {
             let lost = w.stats.lost.load(Ordering::Relaxed) - w.lost_at_start;
@@ -592,6 +636,33 @@ impl Worker {
                 }
             }
         }
+        for cam in &mut self.inputs.cameras {
+            // Frames are large: a few per pass keep the other rings flowing.
+            for _ in 0..8 {
+                let Some(f) = cam.r.try_next(&mut cam.buf) else {
+                    break;
+                };
+                n += 1;
+                let t = f.meta.t_mono_ns;
+                let rec_on = in_episode(ep, t);
+                cam.c.sample(t, f.lost_before, rec_on, true);
+                if rec_on {
+                    let o = ep.as_mut().expect("in_episode checked");
+                    let bytes = &cam.buf[..f.len];
+                    match schemas::convert::frame_message(&f.meta, bytes, &cam.frame_id, wall) {
+                        Ok(schemas::convert::FrameMessage::Compressed(m)) => {
+                            let _ =
+                                o.w.write(Topic::camera(cam.eye, true), wall.to_wall_ns(t), &m);
+                        }
+                        Ok(schemas::convert::FrameMessage::Raw(m)) => {
+                            let _ =
+                                o.w.write(Topic::camera(cam.eye, false), wall.to_wall_ns(t), &m);
+                        }
+                        Err(_) => cam.bad += 1,
+                    }
+                }
+            }
+        }
         while let Some(x) = self.inputs.episode.try_next() {
             n += 1;
             let e = x.sample;
@@ -679,6 +750,12 @@ impl Worker {
         }
         l.disk_free = free;
         l.bytes_written = bytes;
+        l.cameras = self
+            .inputs
+            .cameras
+            .iter()
+            .map(|c| (c.c.name.clone(), c.c.rate_hz))
+            .collect();
         if let Some(w) = &mut self.inputs.wrench {
             w.spark_next += 1;
         }
@@ -769,6 +846,14 @@ impl Worker {
                     KeyValue::new("commands_rejected", s.commands_rejected),
                     KeyValue::new("commands_stale", s.commands_stale),
                 ],
+            );
+        }
+        for c in &self.inputs.cameras {
+            push(
+                &mut status,
+                &c.c,
+                "",
+                vec![KeyValue::new("undecodable_frames", c.bad)],
             );
         }
         status.push(DiagnosticStatus {
