@@ -81,6 +81,10 @@ struct RecordArgs {
     /// Folder of the shared-memory rings (overrides session.ring_dir).
     #[arg(long)]
     ring_dir: Option<PathBuf>,
+    /// Refuse to start, and end, an episode below this much free disk, MiB (overrides
+    /// recorder.min_free_mib).
+    #[arg(long)]
+    min_free_mib: Option<u64>,
     /// Plain status lines even when stdout is a terminal.
     #[arg(long)]
     no_tui: bool,
@@ -165,6 +169,9 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     }
     if let Some(o) = &a.out {
         cfg.session.output_dir = o.clone();
+    }
+    if let Some(m) = a.min_free_mib {
+        cfg.recorder.min_free_mib = m;
     }
     if let Some(r) = &a.ring_dir {
         cfg.session.ring_dir = r.clone();

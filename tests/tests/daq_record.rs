@@ -515,3 +515,76 @@ fn configuration_errors_name_the_cause_and_the_fix() {
     let e = fails(&["record", "--sim", "--out", &o, "--session", "a/b"]);
     assert!(e.contains("--session"));
 }
+
+/// Unmounts on drop.
+struct Mount(PathBuf);
+
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn full_disk_ends_the_episode_and_keeps_the_earlier_ones() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("full");
+    // A 1.5 MB disk: two 6 s episodes fit, the third does not.
+    let ok = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=1500k", "tmpfs"])
+        .arg(&out.0)
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        println!("SKIPPED: cannot mount a small tmpfs here (needs root)");
+        return;
+    }
+    let _m = Mount(out.0.clone());
+    let session = session_name("full");
+    let o = daq(&[
+        "record",
+        "--sim",
+        "--no-expert",
+        "--episodes",
+        "3",
+        "--duration",
+        "6",
+        "--pause",
+        "0.2",
+        "--min-free-mib",
+        "0",
+        "--out",
+        out.0.to_str().unwrap(),
+        "--session",
+        &session,
+    ])
+    .output()
+    .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "a full disk is an error");
+    let last = err.lines().last().unwrap_or("");
+    println!("{last}");
+    assert!(
+        last.starts_with("daq: error:") && last.contains("disk is full"),
+        "{err}"
+    );
+    let dir = out.0.join(&session);
+    // The index holds the episodes before (it could not be rewritten after the third).
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    assert_eq!(idx.episodes.len(), 2);
+    assert!(!dir.join("session.json.tmp").exists());
+    for e in &idx.episodes {
+        let scan = recover::scan(&std::fs::read(dir.join(&e.file)).unwrap());
+        assert!(!scan.truncated, "{} intact", e.file);
+        assert_eq!(scan.counts(), e.messages);
+    }
+    // The third is kept up to its last closed chunk.
+    let third =
+        recover::scan(&std::fs::read(dir.join(rec::episode_file_name(&session, 2))).unwrap());
+    let n = third.counts().get("/ati/wrench").copied().unwrap_or(0);
+    println!("episode 2: {n} wrench messages readable before the disk filled");
+    assert!(n > 800, "{n}");
+    remove_rings(&session);
+}

@@ -9,14 +9,19 @@ use std::path::Path;
 pub fn write_atomic(dir: &Path, index: &SessionIndex) -> std::io::Result<()> {
     let tmp = dir.join(format!("{SESSION_INDEX}.tmp"));
     let path = dir.join(SESSION_INDEX);
-    {
+    let r = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         let text = serde_json::to_vec_pretty(index).map_err(std::io::Error::other)?;
         f.write_all(&text)?;
         f.write_all(b"\n")?;
         f.sync_all()?;
+        std::fs::rename(&tmp, &path)
+    })();
+    if r.is_err() {
+        // The old index stays as it was; do not leave a partial copy beside it.
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, &path)?;
+    r?;
     std::fs::File::open(dir)?.sync_all()
 }
 

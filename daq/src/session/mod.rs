@@ -195,8 +195,10 @@ pub fn run(
         rig: &rig,
         next_auto: mono_now_ns() + 500_000_000,
         quit: false,
+        errors: Vec::new(),
     };
     let r = ctl.main_loop(&rx, &ev_rx);
+    let errors = std::mem::take(&mut ctl.errors);
     drop(ctl);
     done.store(true, Ordering::Relaxed);
     if let Some(t) = tui {
@@ -206,6 +208,12 @@ pub fn run(
     let _ = std::fs::remove_file(&sock);
     rig.stop_drivers();
     r?;
+    if let Some(first) = errors.first() {
+        anyhow::bail!(
+            "{} error(s) during the session, the first: {first}",
+            errors.len()
+        );
+    }
     Ok(idx)
 }
 
@@ -224,6 +232,8 @@ struct Controller<'a> {
     rig: &'a Rig,
     next_auto: u64,
     quit: bool,
+    /// Errors to report when the session ends (the session itself goes on).
+    errors: Vec<String>,
 }
 
 impl Controller<'_> {
@@ -628,13 +638,6 @@ impl Controller<'_> {
             dropped: dropped.clone(),
         };
         self.idx.episodes.push(entry);
-        index::write_atomic(&self.opts.dir, self.idx).with_context(|| {
-            format!(
-                "cannot rewrite {}/session.json (is the disk full?); the episode files are \
-                 kept",
-                self.opts.dir.display()
-            )
-        })?;
         let summary = serde_json::json!({
             "episode": episode, "file": file, "label": label.as_str(), "discarded": discard,
             "duration_s": stop_mono_ns.saturating_sub(start_mono_ns) as f64 / 1e9,
@@ -647,11 +650,24 @@ impl Controller<'_> {
             let _ = out.flush();
         }
         match &error {
-            Some(err) => self.message(&format!("error: episode {episode}: {err}")),
+            Some(err) => {
+                self.message(&format!("error: episode {episode}: {err}"));
+                self.errors.push(format!("episode {episode}: {err}"));
+            }
             None => self.message(&format!(
                 "ok episode {episode} closed: {file} ({})",
                 if discard { "discarded" } else { label.as_str() }
             )),
+        }
+        if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
+            let m = format!(
+                "cannot rewrite {}/session.json: {err}{}; the previous index and every \
+                 episode file are kept, and the index is rewritten at the next change",
+                self.opts.dir.display(),
+                crate::recorder::episode::io_hint(&err)
+            );
+            self.message(&format!("error: {m}"));
+            self.errors.push(m);
         }
         if forced && self.opts.episodes.is_some() {
             // The recorder ended the episode itself (disk): do not start another.
