@@ -62,7 +62,8 @@ struct RecordArgs {
     /// Unattended: record N episodes of --duration seconds, then quit.
     #[arg(long)]
     episodes: Option<u32>,
-    /// Unattended: seconds per episode.
+    /// Unattended: seconds per episode. With the scripted expert an episode runs on
+    /// until the retraction's hold ends (about 15 s; at most 20 s more).
     #[arg(long, default_value_t = 10.0)]
     duration: f64,
     /// Unattended: seconds between episodes.
@@ -74,8 +75,10 @@ struct RecordArgs {
     /// Session name (default: the date and time, YYYYMMDD-HHMMSS).
     #[arg(long)]
     session: Option<String>,
+    /// Who records (overrides session.operator; written into every episode).
     #[arg(long)]
     operator: Option<String>,
+    /// The tissue phantom (overrides session.tissue; written into every episode).
     #[arg(long)]
     tissue: Option<String>,
     /// Folder of the shared-memory rings (overrides session.ring_dir).
