@@ -8,7 +8,9 @@
 //! - [`dvrk`]: one dVRK PSM through sawSocketStreamer (UDP JSON), telemetry in and
 //!   commands out through the same socket.
 
+pub mod ati_can;
 pub mod ati_rdt;
+pub mod camera;
 pub mod dvrk;
 pub mod http;
 mod net;
