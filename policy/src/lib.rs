@@ -11,6 +11,7 @@ pub mod ensemble;
 pub mod interp;
 pub mod model;
 pub mod plot;
+pub mod runner;
 pub mod safety;
 pub mod stats;
 pub mod train;

@@ -4,6 +4,8 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use policy::config::ActConfig;
 use policy::device::DeviceChoice;
+use policy::model::{ChunkPolicy, NativePolicy, ScriptedPolicy};
+use policy::runner::Execution;
 use policy::train::{train, TrainOptions};
 use std::path::PathBuf;
 
@@ -63,6 +65,56 @@ enum Cmd {
         #[arg(long)]
         resume: bool,
     },
+    /// Run a policy in closed loop on a running `daq record` session (its rings).
+    ///
+    /// Attaches to the session's F/T, joint and camera rings, answers every left-camera
+    /// frame with the policy, blends chunks by temporal ensembling, and streams servo_jp
+    /// through daq (which records every command in the episode's MCAP). Holds the arms
+    /// on a force above --force-limit, stale data, a missed deadline or a non-finite
+    /// output.
+    Run {
+        /// The daq session to attach to (`daq record --session NAME`).
+        #[arg(long)]
+        session: String,
+        /// A `policy train` checkpoint folder.
+        #[arg(long, conflicts_with = "torchscript")]
+        checkpoint: Option<PathBuf>,
+        /// A TorchScript policy (see the contract in the README) ...
+        #[arg(long, requires = "stats")]
+        torchscript: Option<PathBuf>,
+        /// ... and its statistics file (stats.json format).
+        #[arg(long)]
+        stats: Option<PathBuf>,
+        /// Chunk length of the TorchScript policy (a checkpoint knows its own).
+        #[arg(long, default_value_t = 100)]
+        chunk: usize,
+        /// Image size the policy expects, WxH (a checkpoint knows its own).
+        #[arg(long, default_value = "640x480")]
+        image: String,
+        /// Folder of daq's rings.
+        #[arg(long, default_value = "/dev/shm")]
+        ring_dir: PathBuf,
+        /// Execute whole chunks open-loop instead of temporal ensembling.
+        #[arg(long)]
+        chunks: bool,
+        /// Temporal ensembling coefficient (ACT: 0.01; oldest prediction weighted most).
+        #[arg(long, default_value_t = 0.01)]
+        k: f64,
+        /// servo_jp rate, Hz.
+        #[arg(long, default_value_t = 100.0)]
+        command_hz: f64,
+        /// Hold when |F| exceeds this, N.
+        #[arg(long, default_value_t = 5.0)]
+        force_limit: f64,
+        /// Stop after this many policy steps (0 = until Ctrl-C or a hold).
+        #[arg(long, default_value_t = 0)]
+        steps: u64,
+        #[arg(long, default_value = "auto")]
+        device: String,
+        /// CPU threads for libtorch.
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+    },
     /// Print a preset as TOML, to start a config file from.
     Config {
         #[arg(long, default_value = "tiny")]
@@ -82,6 +134,13 @@ fn parse_device(s: &str) -> Result<DeviceChoice> {
     })
 }
 
+fn parse_hw(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once('x')
+        .with_context(|| format!("--image {s}: use WIDTHxHEIGHT"))?;
+    Ok((w.parse()?, h.parse()?))
+}
+
 fn preset(name: &str) -> Result<ActConfig> {
     ActConfig::preset(name).with_context(|| format!("--preset {name}: use tiny or paper"))
 }
@@ -94,6 +153,71 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
+        Cmd::Run {
+            session,
+            checkpoint,
+            torchscript,
+            stats,
+            chunk,
+            image,
+            ring_dir,
+            chunks,
+            k,
+            command_hz,
+            force_limit,
+            steps,
+            device,
+            threads,
+        } => {
+            tch::set_num_threads(threads.max(1));
+            let device = parse_device(&device)?
+                .resolve()
+                .map_err(anyhow::Error::msg)?;
+            let (policy, chunk, hw): (Box<dyn ChunkPolicy>, usize, (u32, u32)) = match (
+                checkpoint,
+                torchscript,
+            ) {
+                (Some(dir), _) => {
+                    let l = policy::checkpoint::load(&dir, device)?;
+                    let (c, hw) = (
+                        l.config.chunk_size as usize,
+                        (l.config.image_width as u32, l.config.image_height as u32),
+                    );
+                    (
+                        Box::new(NativePolicy {
+                            act: l.act,
+                            stats: l.stats,
+                            vs: l.vs,
+                        }),
+                        c,
+                        hw,
+                    )
+                }
+                (None, Some(ts)) => {
+                    let stats = stats.context("--torchscript needs --stats")?;
+                    (
+                        Box::new(ScriptedPolicy::load(&ts, &stats, device)?),
+                        chunk,
+                        parse_hw(&image)?,
+                    )
+                }
+                (None, None) => bail!(
+                    "give --checkpoint DIR (from policy train) or --torchscript FILE --stats FILE"
+                ),
+            };
+            let mut cfg = policy::runner::default_config(&session, &ring_dir, hw);
+            cfg.execution = if chunks {
+                Execution::Chunks
+            } else {
+                Execution::Ensemble { k }
+            };
+            cfg.command_hz = command_hz;
+            cfg.safety.force_limit_n = force_limit;
+            cfg.max_steps = steps;
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let summary = policy::runner::run(policy.as_ref(), chunk, &cfg, &stop)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
         Cmd::Config { preset: p } => {
             print!("{}", toml::to_string(&preset(&p)?)?);
         }

@@ -26,6 +26,8 @@ pub struct SafetyConfig {
     pub stale_joints_ms: f64,
     pub stale_camera_ms: f64,
     pub stale_force_ms: f64,
+    /// Hold when the newest policy output is older than this, ms (inference stalled).
+    pub stale_target_ms: f64,
 }
 
 impl Default for SafetyConfig {
@@ -44,6 +46,7 @@ impl Default for SafetyConfig {
             stale_joints_ms: 40.0,
             stale_camera_ms: 120.0,
             stale_force_ms: 20.0,
+            stale_target_ms: 100.0,
         }
     }
 }
@@ -56,6 +59,7 @@ pub enum HoldReason {
     StaleCamera { age_ms: f64 },
     StaleForce { age_ms: f64 },
     DeadlineMissed { late_ms: f64 },
+    StaleTarget { age_ms: f64 },
     NonFinite,
 }
 
@@ -69,6 +73,9 @@ impl std::fmt::Display for HoldReason {
             HoldReason::DeadlineMissed { late_ms } => {
                 write!(f, "control tick {late_ms:.1} ms late")
             }
+            HoldReason::StaleTarget { age_ms } => {
+                write!(f, "newest policy output {age_ms:.0} ms old")
+            }
             HoldReason::NonFinite => write!(f, "policy output not finite"),
         }
     }
@@ -81,6 +88,8 @@ pub struct Inputs {
     pub joints_age_ms: f64,
     pub camera_age_ms: f64,
     pub force_age_ms: f64,
+    /// Age of the newest policy output, ms.
+    pub target_age_ms: f64,
     /// ‖(fx, fy, fz)‖ of the newest F/T sample, N.
     pub force_n: f64,
     /// How late this tick started, ms (0 when on time).
@@ -177,6 +186,11 @@ impl SafetyGate {
                 age_ms: inputs.force_age_ms,
             });
         }
+        if !within(inputs.target_age_ms, c.stale_target_ms) {
+            return self.trip(HoldReason::StaleTarget {
+                age_ms: inputs.target_age_ms,
+            });
+        }
         if inputs.late_ms > 0.0 {
             self.misses_in_a_row += 1;
             if self.misses_in_a_row > self.deadline_grace {
@@ -215,6 +229,7 @@ mod tests {
             joints_age_ms: 5.0,
             camera_age_ms: 20.0,
             force_age_ms: 2.0,
+            target_age_ms: 30.0,
             force_n: 0.3,
             late_ms: 0.0,
         }

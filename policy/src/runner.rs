@@ -1,0 +1,637 @@
+//! `policy run`: the closed loop on daq's rings.
+//!
+//! Two threads:
+//! - **inference**: merges the wrench, joint and camera rings by stamp into the same
+//!   [`schemas::preprocess::StreamAligner`] that `host build` uses for datasets, and at
+//!   each left-camera observation runs the policy, blends its chunk by temporal
+//!   ensembling (or executes chunks open-loop), and publishes the target;
+//! - **control**: at the command rate, interpolates towards the newest target, passes
+//!   the goal through the [`SafetyGate`] and produces [`CommandSample`]s into the
+//!   command ring that daq forwards to the dVRK through its telemetry sockets (the
+//!   one-socket rule of dvrk.md §1.3). Everything it sends is recorded by daq.
+
+use crate::ensemble::TemporalEnsembler;
+use crate::interp::Interpolator;
+use crate::model::ChunkPolicy;
+use crate::safety::{HoldReason, Inputs, SafetyConfig, SafetyGate, Verdict};
+use anyhow::{bail, Context, Result};
+use daq::ring::{FrameReader, Producer, ProducerStatus, Reader, ShmAccess, Start};
+use schemas::clock::mono_now_ns;
+use schemas::preprocess::{
+    ArmSlot, FrameIn, JointsIn, Observation, PreprocessConfig, StreamAligner, WrenchIn,
+};
+use schemas::{Arm, CommandKind, CommandSample, FrameMeta, JointSample, WrenchSample, PSM_JOINTS};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tch::{Kind, Tensor};
+
+/// Ring stream names, as daq's rig creates them (`forceact.<session>.<stream>`).
+pub mod streams {
+    pub const WRENCH: &str = "wrench";
+    pub const PSM1_MEASURED: &str = "psm1.measured";
+    pub const PSM2_MEASURED: &str = "psm2.measured";
+    pub const PSM1_SETPOINT: &str = "psm1.setpoint";
+    pub const PSM2_SETPOINT: &str = "psm2.setpoint";
+    pub const LEFT: &str = "camera.left";
+    pub const RIGHT: &str = "camera.right";
+    pub const COMMANDS: &str = "commands";
+}
+
+/// How chunks become actions.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Execution {
+    /// Query at every observation and blend (ACT's temporal ensembling, k).
+    Ensemble { k: f64 },
+    /// Query every `chunk` observations and execute the chunk open-loop.
+    Chunks,
+}
+
+#[derive(Clone, Debug)]
+pub struct RunConfig {
+    pub ring_dir: PathBuf,
+    pub session: String,
+    pub execution: Execution,
+    /// `servo_jp` rate, Hz.
+    pub command_hz: f64,
+    /// Expected camera rate: the policy period the interpolator ramps over.
+    pub camera_hz: f64,
+    pub image_hw: (u32, u32),
+    pub preprocess: PreprocessConfig,
+    pub safety: SafetyConfig,
+    /// Stop after this many observations (0 = until interrupted or held).
+    pub max_steps: u64,
+    /// Give up if the rings have not all delivered within this time.
+    pub warmup_timeout: Duration,
+}
+
+/// What a run did.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct RunSummary {
+    pub observations: u64,
+    pub commands: u64,
+    pub ticks: u64,
+    pub deadline_misses: u64,
+    pub clamped: u64,
+    pub held: Option<String>,
+    pub inference_ms_p50: f64,
+    pub inference_ms_p99: f64,
+    pub inference_ms_max: f64,
+}
+
+fn path(cfg: &RunConfig, stream: &str) -> PathBuf {
+    cfg.ring_dir
+        .join(format!("forceact.{}.{stream}", cfg.session))
+}
+
+fn open<T: schemas::Sample>(cfg: &RunConfig, stream: &str) -> Result<Reader<T>> {
+    let p = path(cfg, stream);
+    Reader::open(&p, Start::Next).with_context(|| {
+        format!(
+            "attaching to daq's {stream} stream; start `daq record` (session {}) first",
+            cfg.session
+        )
+    })
+}
+
+/// The newest target the inference thread produced (14 joints), as a ring record.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct Target {
+    /// Stamp of the observation it answers.
+    t_obs_ns: u64,
+    t_made_ns: u64,
+    inference_ns: u64,
+    goal: [f64; 2 * PSM_JOINTS],
+    /// 1 if the model output was not finite.
+    non_finite: u32,
+    _pad: u32,
+}
+
+impl schemas::Sample for Target {
+    const TYPE_ID: u32 = 0x0100_0001;
+    const NAME: &'static str = "RunnerTarget";
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Runs the loop until `stop` is set, `max_steps` observations were answered, or the
+/// safety gate holds.
+pub fn run(
+    policy: &dyn ChunkPolicy,
+    chunk: usize,
+    cfg: &RunConfig,
+    stop: &AtomicBool,
+) -> Result<RunSummary> {
+    let mut wrench = open::<WrenchSample>(cfg, streams::WRENCH)?;
+    let mut psm1 = open::<JointSample>(cfg, streams::PSM1_MEASURED)?;
+    let mut psm2 = open::<JointSample>(cfg, streams::PSM2_MEASURED)?;
+    let mut left = FrameReader::<FrameMeta>::open(path(cfg, streams::LEFT), Start::Next)
+        .with_context(|| format!("attaching to the left camera of session {}", cfg.session))?;
+    let mut right = FrameReader::<FrameMeta>::open(path(cfg, streams::RIGHT), Start::Next)
+        .with_context(|| format!("attaching to the right camera of session {}", cfg.session))?;
+    let commands =
+        Producer::<CommandSample>::create(path(cfg, streams::COMMANDS), 1024, ShmAccess::default())
+            .context("creating the command ring (is another runner active on this session?)")?;
+
+    // Start where the arms are commanded to be now (dVRK examples seed from setpoint_js).
+    let start = wait_start(cfg)?;
+    let targets = Producer::<Target>::heap(16)?;
+    let target_reader = targets.handle();
+    let last_frame_ns = Arc::new(AtomicU64::new(0));
+    let done = Arc::new(AtomicBool::new(false));
+
+    let summary = std::thread::scope(|s| -> Result<RunSummary> {
+        let control = {
+            let last_frame_ns = last_frame_ns.clone();
+            let done = done.clone();
+            let cfg = cfg.clone();
+            s.spawn(move || {
+                control_loop(
+                    &cfg,
+                    commands,
+                    target_reader.reader(Start::Next),
+                    start,
+                    &last_frame_ns,
+                    &done,
+                    stop,
+                )
+            })
+        };
+        let inf = inference_loop(
+            policy,
+            chunk,
+            cfg,
+            (&mut wrench, &mut psm1, &mut psm2, &mut left, &mut right),
+            targets,
+            &last_frame_ns,
+            &done,
+            stop,
+        );
+        done.store(true, Ordering::Release);
+        let ctl = control
+            .join()
+            .map_err(|_| anyhow::anyhow!("control thread panicked"))??;
+        let (observations, mut lat) = inf?;
+        lat.sort_by(|a, b| a.total_cmp(b));
+        Ok(RunSummary {
+            observations,
+            inference_ms_p50: percentile(&lat, 0.5),
+            inference_ms_p99: percentile(&lat, 0.99),
+            inference_ms_max: lat.last().copied().unwrap_or(f64::NAN),
+            ..ctl
+        })
+    })?;
+    Ok(summary)
+}
+
+fn wait_start(cfg: &RunConfig) -> Result<[[f64; PSM_JOINTS]; 2]> {
+    let sp1 = open::<JointSample>(cfg, streams::PSM1_SETPOINT)?;
+    let sp2 = open::<JointSample>(cfg, streams::PSM2_SETPOINT)?;
+    let deadline = std::time::Instant::now() + cfg.warmup_timeout;
+    loop {
+        if let (Some(a), Some(b)) = (sp1.latest(), sp2.latest()) {
+            if a.position.iter().chain(&b.position).all(|v| v.is_finite()) {
+                return Ok([a.position, b.position]);
+            }
+        }
+        if std::time::Instant::now() > deadline {
+            bail!(
+                "no setpoint_js from both arms within {:?}; are the PSMs enabled and streaming?",
+                cfg.warmup_timeout
+            );
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+type Rings<'a> = (
+    &'a mut Reader<WrenchSample>,
+    &'a mut Reader<JointSample>,
+    &'a mut Reader<JointSample>,
+    &'a mut FrameReader<FrameMeta>,
+    &'a mut FrameReader<FrameMeta>,
+);
+
+/// One sample of any stream, for merging by stamp.
+pub enum Item {
+    Wrench(WrenchIn),
+    Joints(ArmSlot, JointsIn),
+    Left(FrameIn<Arc<[u8]>>),
+    Right(FrameIn<Arc<[u8]>>),
+}
+
+impl Item {
+    fn t(&self) -> u64 {
+        match self {
+            Item::Wrench(w) => w.t_ns,
+            Item::Joints(_, j) => j.t_ns,
+            Item::Left(f) | Item::Right(f) => f.t_ns,
+        }
+    }
+}
+
+/// Samples this recent are held back one round: another driver thread may still be
+/// pushing an older stamp (arrival stamp → push takes microseconds).
+pub const MERGE_HOLDBACK_NS: u64 = 2_000_000;
+
+/// The runner's streaming preprocessing: samples of every stream in, merged by stamp,
+/// through the same aligner `host build` uses, observations out.
+pub struct Frontend {
+    aligner: StreamAligner<Arc<[u8]>>,
+    pending: Vec<Item>,
+}
+
+impl Frontend {
+    pub fn new(cfg: PreprocessConfig) -> Self {
+        Frontend {
+            aligner: StreamAligner::new(cfg),
+            pending: Vec::new(),
+        }
+    }
+
+    pub fn push(&mut self, item: Item) {
+        self.pending.push(item);
+    }
+
+    /// Feeds the aligner every pending sample stamped at or before `horizon_ns`, in
+    /// stamp order (stable for equal stamps).
+    pub fn advance(&mut self, horizon_ns: u64) {
+        self.pending.sort_by_key(|i| i.t());
+        let cut = self.pending.partition_point(|i| i.t() <= horizon_ns);
+        for item in self.pending.drain(..cut) {
+            match item {
+                Item::Wrench(w) => self.aligner.push_wrench(w),
+                Item::Joints(a, j) => self.aligner.push_joints(a, j),
+                Item::Left(f) => self.aligner.push_left(f),
+                Item::Right(f) => self.aligner.push_right(f),
+            }
+        }
+    }
+
+    pub fn pop(&mut self) -> Option<Observation<Arc<[u8]>>> {
+        self.aligner.pop()
+    }
+
+    /// Samples the aligner saw out of stamp order (should stay 0).
+    pub fn out_of_order(&self) -> u64 {
+        self.aligner.out_of_order()
+    }
+}
+
+/// An observation as the model's inputs, before normalisation: what a dataset row holds.
+pub struct ObsInputs {
+    pub qpos: [f32; 14],
+    pub force: [f32; 6],
+    pub left: image::RgbImage,
+    pub right: image::RgbImage,
+}
+
+/// Converts an observation as `host build` writes a dataset row (f32 joints and wrench,
+/// images decoded and resized by the same function).
+pub fn obs_inputs(obs: &Observation<Arc<[u8]>>, hw: (u32, u32)) -> Result<ObsInputs> {
+    Ok(ObsInputs {
+        qpos: std::array::from_fn(|i| obs.qpos[i] as f32),
+        force: std::array::from_fn(|i| obs.wrench[i] as f32),
+        left: host::build::decode_frame(&obs.left, Some(hw)).context("left frame is not a JPEG")?,
+        right: host::build::decode_frame(&obs.right, Some(hw))
+            .context("right frame is not a JPEG")?,
+    })
+}
+
+fn image_tensor(img: &image::RgbImage) -> Tensor {
+    let (w, h) = img.dimensions();
+    Tensor::from_slice(img.as_raw())
+        .view([h as i64, w as i64, 3])
+        .permute([2, 0, 1])
+        .to_kind(Kind::Float)
+        / 255.0
+}
+
+#[allow(clippy::too_many_arguments)]
+fn inference_loop(
+    policy: &dyn ChunkPolicy,
+    chunk: usize,
+    cfg: &RunConfig,
+    rings: Rings<'_>,
+    mut targets: Producer<Target>,
+    last_frame_ns: &AtomicU64,
+    done: &AtomicBool,
+    stop: &AtomicBool,
+) -> Result<(u64, Vec<f64>)> {
+    let (wrench, psm1, psm2, left, right) = rings;
+    let mut front = Frontend::new(cfg.preprocess);
+    let stats = policy.stats().clone();
+    let mut ensembler = match cfg.execution {
+        Execution::Ensemble { k } => Some(TemporalEnsembler::new(chunk, 2 * PSM_JOINTS, k)),
+        Execution::Chunks => None,
+    };
+    let mut open_chunk: Vec<f64> = Vec::new();
+    let mut step = 0u64;
+    let mut latencies = Vec::new();
+    let mut buf = Vec::new();
+    let dev = policy.device();
+    while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Acquire) {
+        // Drain every ring.
+        while let Some(r) = wrench.try_next() {
+            let s = r.sample;
+            let w = [
+                s.force[0],
+                s.force[1],
+                s.force[2],
+                s.torque[0],
+                s.torque[1],
+                s.torque[2],
+            ];
+            front.push(Item::Wrench(WrenchIn {
+                t_ns: s.t_mono_ns,
+                wrench: w,
+            }));
+        }
+        for (reader, arm) in [(&mut *psm1, ArmSlot::Psm1), (&mut *psm2, ArmSlot::Psm2)] {
+            while let Some(r) = reader.try_next() {
+                let s = r.sample;
+                front.push(Item::Joints(
+                    arm,
+                    JointsIn {
+                        t_ns: s.t_mono_ns,
+                        position: s.position,
+                        velocity: s.velocity,
+                    },
+                ));
+            }
+        }
+        while let Some(f) = left.try_next(&mut buf) {
+            last_frame_ns.store(f.meta.t_mono_ns, Ordering::Relaxed);
+            front.push(Item::Left(FrameIn {
+                t_ns: f.meta.t_mono_ns,
+                image: Arc::from(buf.as_slice()),
+            }));
+        }
+        while let Some(f) = right.try_next(&mut buf) {
+            front.push(Item::Right(FrameIn {
+                t_ns: f.meta.t_mono_ns,
+                image: Arc::from(buf.as_slice()),
+            }));
+        }
+        front.advance(mono_now_ns().saturating_sub(MERGE_HOLDBACK_NS));
+        let mut any = false;
+        while let Some(obs) = front.pop() {
+            any = true;
+            let t0 = mono_now_ns();
+            let need_query = match &ensembler {
+                Some(_) => true,
+                None => step.is_multiple_of(chunk as u64),
+            };
+            let mut goal = [0f64; 2 * PSM_JOINTS];
+            if need_query {
+                let inp = obs_inputs(&obs, cfg.image_hw)?;
+                let images = Tensor::stack(&[image_tensor(&inp.left), image_tensor(&inp.right)], 0)
+                    .unsqueeze(0)
+                    .to_device(dev);
+                let mut q = inp.qpos;
+                stats.qpos.normalize(&mut q);
+                let mut f = inp.force;
+                stats.force.normalize(&mut f);
+                let qpos = Tensor::from_slice(&q).view([1, 14]).to_device(dev);
+                let force = Tensor::from_slice(&f).view([1, 6]).to_device(dev);
+                let out = policy
+                    .predict(&images, &qpos, &force)
+                    .context("running the policy")?
+                    .to_device(tch::Device::Cpu)
+                    .to_kind(Kind::Float);
+                let mut a: Vec<f32> = out.flatten(0, -1).try_into()?;
+                for row in a.chunks_exact_mut(14) {
+                    stats.action.denormalize(row);
+                }
+                open_chunk = a.iter().map(|v| *v as f64).collect();
+            }
+            match &mut ensembler {
+                Some(e) => e.step(step, &open_chunk[..chunk * 14], &mut goal),
+                None => {
+                    let k = (step % chunk as u64) as usize;
+                    goal.copy_from_slice(&open_chunk[k * 14..(k + 1) * 14]);
+                }
+            }
+            let made = mono_now_ns();
+            latencies.push((made - t0) as f64 / 1e6);
+            targets.push(&Target {
+                t_obs_ns: obs.t_ns,
+                t_made_ns: made,
+                inference_ns: made - t0,
+                goal,
+                non_finite: goal.iter().any(|v| !v.is_finite()) as u32,
+                _pad: 0,
+            });
+            targets.beat(made);
+            step += 1;
+            if cfg.max_steps > 0 && step >= cfg.max_steps {
+                return Ok((step, latencies));
+            }
+        }
+        if !any {
+            for (name, status) in [
+                ("F/T", wrench.producer_status(mono_now_ns(), 2_000_000_000)),
+                ("camera", left.producer_status(mono_now_ns(), 2_000_000_000)),
+            ] {
+                if matches!(status, ProducerStatus::Closed) {
+                    bail!("daq closed the {name} ring: the recording session ended");
+                }
+            }
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+    Ok((step, latencies))
+}
+
+fn command(
+    arm: Arm,
+    kind: CommandKind,
+    goal: &[f64],
+    seq: u64,
+    inference_ns: u64,
+    misses: u32,
+) -> CommandSample {
+    let mut position = [0.0; PSM_JOINTS];
+    position.copy_from_slice(goal);
+    CommandSample {
+        t_mono_ns: mono_now_ns(),
+        seq,
+        position,
+        arm: arm as u32,
+        kind: kind as u32,
+        inference_ns,
+        deadline_misses: misses,
+        _reserved: 0,
+    }
+}
+
+fn control_loop(
+    cfg: &RunConfig,
+    mut commands: Producer<CommandSample>,
+    targets: Reader<Target>,
+    start: [[f64; PSM_JOINTS]; 2],
+    last_frame_ns: &AtomicU64,
+    done: &AtomicBool,
+    stop: &AtomicBool,
+) -> Result<RunSummary> {
+    let wrench = open::<WrenchSample>(cfg, streams::WRENCH)?;
+    let psm1 = open::<JointSample>(cfg, streams::PSM1_MEASURED)?;
+    let psm2 = open::<JointSample>(cfg, streams::PSM2_MEASURED)?;
+    let period_ns = (1e9 / cfg.command_hz) as u64;
+    let policy_period_ns = (1e9 / cfg.camera_hz) as u64;
+    let mut gates = [
+        SafetyGate::new(cfg.safety.clone(), Some(start[0])),
+        SafetyGate::new(cfg.safety.clone(), Some(start[1])),
+    ];
+    let mut flat = [0.0; 14];
+    flat[..7].copy_from_slice(&start[0]);
+    flat[7..].copy_from_slice(&start[1]);
+    let t_start = mono_now_ns();
+    let mut interp: Option<Interpolator<14>> = None;
+    let mut last_target_obs = 0u64;
+    let mut sum = RunSummary::default();
+    let mut seq = 0u64;
+    let mut misses_since = 0u32;
+    let mut last_inference = 0u64;
+    let mut target_made_ns = 0u64;
+    let age_ms = |t: u64, now: u64| {
+        if t == 0 {
+            f64::INFINITY
+        } else {
+            now.saturating_sub(t) as f64 / 1e6
+        }
+    };
+    let mut tick = 0u64;
+    while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Acquire) {
+        tick += 1;
+        let deadline = t_start + tick * period_ns;
+        let now = mono_now_ns();
+        if now < deadline {
+            std::thread::sleep(Duration::from_nanos(deadline - now));
+        }
+        let now = mono_now_ns();
+        // Late by more than a fifth of a period counts as a missed deadline.
+        let late_ms = if now > deadline + period_ns / 5 {
+            (now - deadline) as f64 / 1e6
+        } else {
+            0.0
+        };
+        if late_ms > 0.0 {
+            sum.deadline_misses += 1;
+            misses_since += 1;
+        }
+        sum.ticks += 1;
+        commands.beat(now);
+        if let Some(t) = targets.latest() {
+            if t.t_obs_ns != last_target_obs {
+                last_target_obs = t.t_obs_ns;
+                last_inference = t.inference_ns;
+                if t.non_finite != 0 {
+                    flat = [f64::NAN; 14];
+                } else {
+                    flat = t.goal;
+                }
+                match &mut interp {
+                    Some(i) => i.retarget(flat, now),
+                    None => {
+                        let mut from = [0.0; 14];
+                        from[..7].copy_from_slice(&start[0]);
+                        from[7..].copy_from_slice(&start[1]);
+                        let mut i = Interpolator::new(from, now, policy_period_ns);
+                        i.retarget(flat, now);
+                        interp = Some(i);
+                    }
+                }
+            }
+            target_made_ns = t.t_made_ns;
+        }
+        let Some(i) = &interp else {
+            continue; // no target yet: nothing to command, the arm holds its setpoint
+        };
+        let goal = i.at(now);
+        let w = wrench.latest();
+        let force_n = w.map_or(f64::INFINITY, |w| {
+            (w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt()
+        });
+        let j_age = age_ms(
+            psm1.latest()
+                .map_or(0, |j| j.t_mono_ns)
+                .min(psm2.latest().map_or(0, |j| j.t_mono_ns)),
+            now,
+        );
+        let inputs = Inputs {
+            joints_age_ms: j_age,
+            camera_age_ms: age_ms(last_frame_ns.load(Ordering::Relaxed), now),
+            force_age_ms: age_ms(w.map_or(0, |w| w.t_mono_ns), now),
+            target_age_ms: age_ms(target_made_ns, now),
+            force_n,
+            late_ms,
+        };
+        for (k, arm) in [Arm::Psm1, Arm::Psm2].into_iter().enumerate() {
+            let mut g7 = [0.0; 7];
+            g7.copy_from_slice(&goal[k * 7..(k + 1) * 7]);
+            match gates[k].check(&g7, &inputs) {
+                Verdict::Move { goal, limited } => {
+                    sum.clamped += limited as u64;
+                    commands.push(&command(
+                        arm,
+                        CommandKind::ServoJp,
+                        &goal,
+                        seq,
+                        last_inference,
+                        misses_since,
+                    ));
+                    seq += 1;
+                    sum.commands += 1;
+                }
+                Verdict::Hold { reason, first } => {
+                    if first {
+                        commands.push(&command(
+                            arm,
+                            CommandKind::Hold,
+                            &[0.0; 7],
+                            seq,
+                            last_inference,
+                            misses_since,
+                        ));
+                        seq += 1;
+                        sum.commands += 1;
+                        sum.held.get_or_insert_with(|| describe(arm, reason));
+                    }
+                }
+            }
+        }
+        misses_since = 0;
+        if sum.held.is_some() && gates.iter().all(|g| g.held().is_some()) {
+            break;
+        }
+    }
+    Ok(sum)
+}
+
+fn describe(arm: Arm, r: HoldReason) -> String {
+    format!("{}: {r}", arm.name())
+}
+
+/// Default config for a session on this machine's ring folder.
+pub fn default_config(session: &str, ring_dir: &Path, image_hw: (u32, u32)) -> RunConfig {
+    RunConfig {
+        ring_dir: ring_dir.to_owned(),
+        session: session.to_owned(),
+        execution: Execution::Ensemble { k: 0.01 },
+        command_hz: 100.0,
+        camera_hz: 30.0,
+        image_hw,
+        preprocess: PreprocessConfig::default(),
+        safety: SafetyConfig::default(),
+        max_steps: 0,
+        warmup_timeout: Duration::from_secs(10),
+    }
+}
