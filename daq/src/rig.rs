@@ -395,6 +395,8 @@ impl Rig {
             "session": self.session,
             "rings": m,
             "commands": self.command_ring.display().to_string(),
+            // The simulator's control endpoint (faults, judge) when the rig is simulated.
+            "sim_control": self.sim.as_ref().map(|s| s.control.to_string()),
         })
     }
 

@@ -588,3 +588,97 @@ fn full_disk_ends_the_episode_and_keeps_the_earlier_ones() {
     assert!(n > 800, "{n}");
     remove_rings(&session);
 }
+
+/// `POST` a JSON body over plain HTTP/1.1; returns the status code.
+fn post(addr: &str, path: &str, body: &str) -> u16 {
+    use std::io::Read;
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    write!(
+        s,
+        "POST {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\n\
+         Content-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut r = String::new();
+    s.read_to_string(&mut r).unwrap();
+    r.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
+#[test]
+fn injected_packet_loss_shows_in_the_recording() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("loss");
+    let session = session_name("loss");
+    let mut child = daq(&[
+        "record",
+        "--sim",
+        "--no-expert",
+        "--out",
+        out.0.to_str().unwrap(),
+        "--session",
+        &session,
+    ])
+    .spawn()
+    .unwrap();
+    let dir = out.0.join(&session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    let rings: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("rings.json")).unwrap()).unwrap();
+    let control = rings["sim_control"].as_str().unwrap().to_owned();
+    assert!(rings["rings"]["wrench"]
+        .as_str()
+        .unwrap()
+        .starts_with("/dev/shm/forceact."));
+    assert_eq!(
+        post(
+            &control,
+            "/faults",
+            r#"{"device":"ati","loss":0.05,"seed":3}"#
+        ),
+        200
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(ask(&sock, "start").starts_with("ok"));
+    std::thread::sleep(Duration::from_secs(6));
+    assert!(ask(&sock, "stop").starts_with("ok"));
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(ask(&sock, "quit"), "ok quitting");
+    assert!(child.wait().unwrap().success());
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    let e = &idx.episodes[0];
+    let scan = recover::scan(&std::fs::read(dir.join(&e.file)).unwrap());
+    let (gaps, lost, first, last) = rdt_gaps(&scan);
+    let span = (last - first + 1) as u64;
+    let got = scan.counts()["/ati/wrench"];
+    let device_lost: u64 = scan.metadata(rec::META_EPISODE).unwrap()["device_lost:/ati/wrench"]
+        .parse()
+        .unwrap();
+    println!(
+        "5% loss injected: rdt_sequence {first}..{last} ({span}), {got} recorded, gaps {gaps} \
+         ({:.2} %), /ati/status lost counter +{lost}, episode device_lost {device_lost}, \
+         recorder dropped {}",
+        gaps as f64 / span as f64 * 100.0,
+        e.dropped["/ati/wrench"]
+    );
+    assert_eq!(got + gaps, span, "every missing sequence number is a gap");
+    assert_eq!(
+        e.dropped["/ati/wrench"], 0,
+        "the recorder itself lost nothing"
+    );
+    let frac = gaps as f64 / span as f64;
+    assert!((0.03..0.07).contains(&frac), "loss {frac}");
+    // The driver's counter agrees with the gaps (up to losses detected at the episode's
+    // edges, where the counter is read by the recorder a little after the sample).
+    assert!(
+        lost.abs_diff(gaps) <= 3,
+        "status lost {lost} vs gaps {gaps}"
+    );
+    assert!(
+        device_lost.abs_diff(gaps) <= 3,
+        "device_lost {device_lost} vs gaps {gaps}"
+    );
+    remove_rings(&session);
+}
