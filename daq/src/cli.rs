@@ -231,7 +231,8 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         expert,
         seed: a.seed,
         tui,
-        stdin_commands: !std::io::stdin().is_terminal(),
+        // Without the monitor (no terminal, or --no-tui) stdin takes protocol lines.
+        stdin_commands: !tui,
     };
     let live = Arc::new(Mutex::new(Live::default()));
     let idx = session::run(&cfg, rig, opts, live).context("the session ended with an error")?;

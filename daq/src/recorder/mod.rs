@@ -168,6 +168,7 @@ impl Recorder {
                 hw: a.local.to_string(),
                 js: JointState::default(),
                 cmd: CommandSent::default(),
+                state_msg: Default::default(),
                 last: JointSample::default(),
                 last_state: ArmStateSample::default(),
             });
@@ -269,6 +270,7 @@ struct ArmIn {
     hw: String,
     js: JointState,
     cmd: CommandSent,
+    state_msg: schemas::msgs::forceact_msgs::ArmState,
     last: JointSample,
     last_state: ArmStateSample,
 }
@@ -612,11 +614,24 @@ impl Worker {
                 a.last_state = s;
                 if rec_on {
                     let o = ep.as_mut().expect("in_episode checked");
-                    let m = schemas::convert::arm_state(&s, a.arm, wall);
+                    let m = &mut a.state_msg;
+                    m.header.stamp = schemas::convert::stamp(s.t_mono_ns, wall);
+                    let word = s.state().map_or("UNKNOWN", |st| st.as_crtk());
+                    if m.operating_state != word {
+                        m.operating_state.clear();
+                        m.operating_state.push_str(word);
+                    }
+                    if m.arm != a.arm.name() {
+                        m.arm.clear();
+                        m.arm.push_str(a.arm.name());
+                    }
+                    m.is_homed = s.is_homed != 0;
+                    m.is_busy = s.is_busy != 0;
+                    let m = &a.state_msg;
                     let _ = o.w.write(
                         Topic::operating_state(a.arm),
                         wall.to_wall_ns(s.t_mono_ns),
-                        &m,
+                        m,
                     );
                 }
             }
