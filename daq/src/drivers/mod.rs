@@ -10,6 +10,7 @@
 
 pub mod ati_can;
 pub mod ati_rdt;
+pub mod ati_serial;
 pub mod camera;
 pub mod dvrk;
 pub mod http;

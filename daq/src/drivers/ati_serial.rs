@@ -1,0 +1,730 @@
+//! ATI F/T over serial: the stand-alone F/T controller's ASCII command set
+//! (`ati_ft.md` §3.2), RS-232 through the `serialport` crate.
+//!
+//! **Why this protocol.** Of the three serial protocols in the notes, it is the one a
+//! lab is likely to have on a bench and the one whose wire format is settled: four
+//! independent public drivers agree on the commands (`CD A`, `CD R`, `CV 3F`, `QS`,
+//! a bare CR to stop) and on the ASCII record `"<err>, Fx, Fy, Fz, Tx, Ty, Tz\r\n"`.
+//! The controller's binary mode is not settled (two drivers disagree on 16- vs 24-bit
+//! fields), the Digital F/T's Modbus stream has no sync byte and only a 7-bit checksum
+//! (and needs RS-485 at 1.25 Mbit/s with even parity), and the Serial Axia's baud rate
+//! and framing were not found (§3.1, §3.3).
+//!
+//! Session: stop any stream (CR), then `CD A` (ASCII), `CD R` (resolved F/T, not
+//! gauges), `CV 3F` (all six axes), optionally `SA n` (average n samples), then `QS`;
+//! the controller echoes `QS` and streams one record per line. Echoes, prompts (`>`)
+//! and blank lines before the first record are not data; after it, any line that is
+//! not a record (wrong field count, not numbers, longer than [`MAX_LINE`]) is counted in
+//! [`AtiSerialStats::malformed`] and skipped. Each record is stamped with
+//! `CLOCK_MONOTONIC` right after the read that brought its line end, divided by counts
+//! per force / torque and converted to N and N·m. The error field goes into
+//! `WrenchSample::status`. A stream silent for `stall_timeout` is restarted (CR, `QS`).
+//! On stop the driver sends a bare CR so the controller stops streaming.
+//!
+//! Rates: ASCII at 115200 baud carries about 11 500 characters per second, so a
+//! 45-character record tops out near 250 Hz; the paper's 800 Hz needs Net F/T (RDT).
+
+use crate::ring::Producer;
+use schemas::clock::mono_now_ns;
+use schemas::WrenchSample;
+use std::io::{Read, Write};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Longest line accepted; longer ones are malformed.
+pub const MAX_LINE: usize = 160;
+
+/// Why the serial driver could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum AtiSerialError {
+    #[error(
+        "ATI serial on {port}: cannot open the port: {reason}; check the device path \
+         (`ls /dev/ttyUSB* /dev/ttyS*`), that the adapter is plugged in and that this user \
+         may open it (group dialout)"
+    )]
+    Open { port: String, reason: String },
+    #[error("ATI serial on {port}: {what} failed: {source}; check the cable and the baud rate")]
+    Io {
+        port: String,
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "ATI serial on {port}: no F/T record within {after:?} of `QS`; check the baud rate \
+         (the controller's `CB` setting), the cable (null-modem?) and that the controller is on"
+    )]
+    NoData { port: String, after: Duration },
+    #[error("ATI serial on {port}: invalid configuration: {msg}; fix the rig file")]
+    Config { port: String, msg: String },
+    #[error("ATI serial on {port}: cannot start the driver thread: {source}; the system is out of resources")]
+    Spawn {
+        port: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "ATI serial on {port}: the driver thread panicked; this is a bug, report it with the log"
+    )]
+    Panicked { port: String },
+}
+
+/// Configuration of one serial F/T controller.
+#[derive(Clone, Debug)]
+pub struct AtiSerialConfig {
+    /// Device path, e.g. `/dev/ttyUSB0`.
+    pub port: String,
+    /// 19200 is the controller's usual default; 38400 and 115200 are common.
+    pub baud: u32,
+    /// Counts per unit of force and torque of the active calibration (the ASCII values
+    /// are counts); 1.0 when the controller already prints units.
+    pub counts_per_force: f64,
+    pub counts_per_torque: f64,
+    /// N per force unit and N·m per torque unit of the calibration (1.0 for N, N·m;
+    /// 4.448 for lbf, 0.113 for lbf·in).
+    pub force_unit_newton: f64,
+    pub torque_unit_newton_metre: f64,
+    /// `SA n`: average n samples in the controller (None: leave it).
+    pub sample_average: Option<u32>,
+    /// Wait this long for the first record after `QS`.
+    pub first_data_timeout: Duration,
+    /// A stream silent this long is restarted.
+    pub stall_timeout: Duration,
+    /// Average this many records into a host bias at start (0 = no bias).
+    pub bias_samples_at_start: u32,
+}
+
+impl AtiSerialConfig {
+    pub fn new(port: impl Into<String>, baud: u32) -> Self {
+        AtiSerialConfig {
+            port: port.into(),
+            baud,
+            counts_per_force: 1.0,
+            counts_per_torque: 1.0,
+            force_unit_newton: 1.0,
+            torque_unit_newton_metre: 1.0,
+            sample_average: None,
+            first_data_timeout: Duration::from_secs(2),
+            stall_timeout: Duration::from_secs(1),
+            bias_samples_at_start: 0,
+        }
+    }
+}
+
+/// Live counters (only the driver thread writes them).
+#[derive(Debug, Default)]
+pub struct AtiSerialStats {
+    /// Lines that were not chatter (blank, `QS` echo, prompt): records and malformed.
+    pub lines: AtomicU64,
+    pub records: AtomicU64,
+    pub malformed: AtomicU64,
+    /// Lines longer than [`MAX_LINE`] (also counted malformed).
+    pub overlong: AtomicU64,
+    /// Records whose error field was not 0.
+    pub errors_reported: AtomicU64,
+    pub last_error: AtomicU32,
+    pub restarts: AtomicU64,
+    pub read_errors: AtomicU64,
+    pub biases: AtomicU64,
+    pub bytes: AtomicU64,
+    pub last_arrival_ns: AtomicU64,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct AtiSerialStatsSnapshot {
+    pub lines: u64,
+    pub records: u64,
+    pub malformed: u64,
+    pub overlong: u64,
+    pub errors_reported: u64,
+    pub last_error: u32,
+    pub restarts: u64,
+    pub read_errors: u64,
+    pub biases: u64,
+    pub bytes: u64,
+    pub last_arrival_ns: u64,
+}
+
+impl AtiSerialStats {
+    pub fn snapshot(&self) -> AtiSerialStatsSnapshot {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        AtiSerialStatsSnapshot {
+            lines: g(&self.lines),
+            records: g(&self.records),
+            malformed: g(&self.malformed),
+            overlong: g(&self.overlong),
+            errors_reported: g(&self.errors_reported),
+            last_error: self.last_error.load(Ordering::Relaxed),
+            restarts: g(&self.restarts),
+            read_errors: g(&self.read_errors),
+            biases: g(&self.biases),
+            bytes: g(&self.bytes),
+            last_arrival_ns: g(&self.last_arrival_ns),
+        }
+    }
+}
+
+#[inline]
+fn inc(a: &AtomicU64, n: u64) {
+    a.store(a.load(Ordering::Relaxed).wrapping_add(n), Ordering::Relaxed);
+}
+
+/// One ASCII record: the error field and six values (counts).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AsciiRecord {
+    pub error: u32,
+    pub values: [f64; 6],
+}
+
+/// Parses `"<err>, Fx, Fy, Fz, Tx, Ty, Tz"` (commas and/or blanks between fields, CR
+/// and blanks around). `None` for anything else. Never allocates.
+pub fn parse_record(line: &[u8]) -> Option<AsciiRecord> {
+    let s = std::str::from_utf8(line).ok()?;
+    let mut it = s
+        .split(|c: char| c == ',' || c.is_ascii_whitespace())
+        .filter(|f| !f.is_empty());
+    let err: u32 = it.next()?.parse().ok()?;
+    let mut v = [0f64; 6];
+    for x in v.iter_mut() {
+        let f: f64 = it.next()?.parse().ok()?;
+        if !f.is_finite() {
+            return None;
+        }
+        *x = f;
+    }
+    if it.next().is_some() {
+        return None;
+    }
+    Some(AsciiRecord {
+        error: err,
+        values: v,
+    })
+}
+
+/// Lines of bytes from a serial stream, in a fixed buffer.
+#[derive(Debug)]
+pub struct LineSplitter {
+    buf: [u8; MAX_LINE],
+    len: usize,
+    overlong: bool,
+}
+
+/// One line out of a [`LineSplitter`].
+#[derive(Debug, PartialEq)]
+pub enum Line<'a> {
+    Text(&'a [u8]),
+    /// A line longer than [`MAX_LINE`] ended here.
+    Overlong,
+}
+
+impl Default for LineSplitter {
+    fn default() -> Self {
+        LineSplitter {
+            buf: [0; MAX_LINE],
+            len: 0,
+            overlong: false,
+        }
+    }
+}
+
+impl LineSplitter {
+    /// Feeds bytes; calls `f` for every complete line (without its `\r\n`).
+    #[inline]
+    pub fn feed(&mut self, data: &[u8], mut f: impl FnMut(Line<'_>)) {
+        for &b in data {
+            if b == b'\n' {
+                if self.overlong {
+                    f(Line::Overlong);
+                } else {
+                    let mut l = &self.buf[..self.len];
+                    while let [rest @ .., b'\r'] = l {
+                        l = rest;
+                    }
+                    f(Line::Text(l));
+                }
+                self.len = 0;
+                self.overlong = false;
+            } else if self.len < MAX_LINE {
+                self.buf[self.len] = b;
+                self.len += 1;
+            } else {
+                self.overlong = true;
+            }
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.len = 0;
+        self.overlong = false;
+    }
+}
+
+/// Counts to N / N·m, with a host bias (in N / N·m).
+#[derive(Clone, Debug)]
+pub struct SerialConverter {
+    scale: [f64; 6],
+    bias: [f64; 6],
+    sum: [f64; 6],
+    n: u32,
+    target: u32,
+}
+
+impl SerialConverter {
+    pub fn new(cfg: &AtiSerialConfig) -> Result<Self, String> {
+        let ok = |v: f64| v.is_finite() && v > 0.0;
+        if !(ok(cfg.counts_per_force)
+            && ok(cfg.counts_per_torque)
+            && ok(cfg.force_unit_newton)
+            && ok(cfg.torque_unit_newton_metre))
+        {
+            return Err("counts per unit and unit factors must be positive numbers".into());
+        }
+        let f = cfg.force_unit_newton / cfg.counts_per_force;
+        let t = cfg.torque_unit_newton_metre / cfg.counts_per_torque;
+        Ok(SerialConverter {
+            scale: [f, f, f, t, t, t],
+            bias: [0.0; 6],
+            sum: [0.0; 6],
+            n: 0,
+            target: 0,
+        })
+    }
+
+    pub fn start_bias(&mut self, samples: u32) {
+        self.sum = [0.0; 6];
+        self.n = 0;
+        self.target = samples.max(1);
+    }
+
+    pub fn clear_bias(&mut self) {
+        self.bias = [0.0; 6];
+        self.target = 0;
+    }
+
+    pub fn bias(&self) -> [f64; 6] {
+        self.bias
+    }
+
+    /// Converts one record; the second value is true when it completed a bias.
+    // Six axes in parallel arrays (counts, scale, sums, bias): indexing is clearer.
+    #[allow(clippy::needless_range_loop)]
+    #[inline]
+    pub fn convert(&mut self, counts: &[f64; 6]) -> ([f64; 6], bool) {
+        let mut w = [0.0; 6];
+        for k in 0..6 {
+            w[k] = counts[k] * self.scale[k];
+        }
+        let mut biased = false;
+        if self.target > 0 {
+            for k in 0..6 {
+                self.sum[k] += w[k];
+            }
+            self.n += 1;
+            if self.n >= self.target {
+                for k in 0..6 {
+                    self.bias[k] = self.sum[k] / self.n as f64;
+                }
+                self.target = 0;
+                biased = true;
+            }
+        }
+        for k in 0..6 {
+            w[k] -= self.bias[k];
+        }
+        (w, biased)
+    }
+}
+
+const REQ_BIAS: u32 = 1;
+const REQ_UNBIAS: u32 = 2;
+
+struct Control {
+    stop: AtomicBool,
+    requests: AtomicU32,
+    bias_samples: AtomicU32,
+}
+
+/// A running serial F/T driver. Dropping it stops the stream and joins the thread.
+pub struct AtiSerial {
+    port: String,
+    stats: Arc<AtiSerialStats>,
+    control: Arc<Control>,
+    thread: Option<JoinHandle<()>>,
+}
+
+type Port = Box<dyn serialport::SerialPort>;
+
+fn send(port: &mut Port, name: &str, cmd: &[u8]) -> Result<(), AtiSerialError> {
+    port.write_all(cmd)
+        .and_then(|_| port.flush())
+        .map_err(|source| AtiSerialError::Io {
+            port: name.to_string(),
+            what: "write",
+            source,
+        })
+}
+
+impl AtiSerial {
+    /// Opens the port, configures the controller, starts the stream and waits for the
+    /// first record, then hands the port to the driver thread.
+    pub fn start(
+        cfg: AtiSerialConfig,
+        out: Producer<WrenchSample>,
+    ) -> Result<Self, AtiSerialError> {
+        let name = cfg.port.clone();
+        let bad = |msg: String| AtiSerialError::Config {
+            port: name.clone(),
+            msg,
+        };
+        let mut conv = SerialConverter::new(&cfg).map_err(bad)?;
+        if cfg.baud == 0 || cfg.stall_timeout.is_zero() || cfg.first_data_timeout.is_zero() {
+            return Err(bad(
+                "baud, stall_timeout and first_data_timeout must be positive".into(),
+            ));
+        }
+        if !std::path::Path::new(&cfg.port).exists() {
+            return Err(AtiSerialError::Open {
+                port: name.clone(),
+                reason: "no such device".into(),
+            });
+        }
+        let mut port: Port = serialport::new(&cfg.port, cfg.baud)
+            .data_bits(serialport::DataBits::Eight)
+            .parity(serialport::Parity::None)
+            .stop_bits(serialport::StopBits::One)
+            .flow_control(serialport::FlowControl::None)
+            .timeout(Duration::from_millis(50))
+            .open()
+            .map_err(|e| AtiSerialError::Open {
+                port: name.clone(),
+                reason: e.to_string(),
+            })?;
+        // Stop a stream left running, configure, drain, start.
+        send(&mut port, &name, b"\r")?;
+        std::thread::sleep(Duration::from_millis(20));
+        let _ = port.clear(serialport::ClearBuffer::Input);
+        send(&mut port, &name, b"CD A\r")?;
+        send(&mut port, &name, b"CD R\r")?;
+        send(&mut port, &name, b"CV 3F\r")?;
+        if let Some(n) = cfg.sample_average {
+            send(&mut port, &name, format!("SA {n}\r").as_bytes())?;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+        let _ = port.clear(serialport::ClearBuffer::Input);
+        if cfg.bias_samples_at_start > 0 {
+            conv.start_bias(cfg.bias_samples_at_start);
+        }
+        send(&mut port, &name, b"QS\r")?;
+        // Wait for the first record (echo and prompts are skipped). It and what came
+        // after it in the same read go to the thread, stamped with that read's time.
+        let mut lines = LineSplitter::default();
+        let mut chunk = [0u8; 512];
+        let deadline = Instant::now() + cfg.first_data_timeout;
+        let mut leftover = [0u8; MAX_LINE + 1 + 512];
+        let mut leftover_len = 0;
+        let mut t_first = 0;
+        while leftover_len == 0 {
+            if Instant::now() > deadline {
+                let _ = send(&mut port, &name, b"\r");
+                return Err(AtiSerialError::NoData {
+                    port: name,
+                    after: cfg.first_data_timeout,
+                });
+            }
+            let n = match port.read(&mut chunk) {
+                Ok(n) => n,
+                Err(e) if super::net::is_timeout(&e) => 0,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => 0,
+                Err(source) => {
+                    return Err(AtiSerialError::Io {
+                        port: name,
+                        what: "read",
+                        source,
+                    })
+                }
+            };
+            let t = mono_now_ns();
+            for (i, &b) in chunk[..n].iter().enumerate() {
+                let mut found = 0;
+                lines.feed(&[b], |l| {
+                    if let Line::Text(x) = l {
+                        if parse_record(x).is_some() {
+                            leftover[..x.len()].copy_from_slice(x);
+                            leftover[x.len()] = b'\n';
+                            found = x.len() + 1;
+                        }
+                    }
+                });
+                if found > 0 {
+                    let rest = &chunk[i + 1..n];
+                    leftover[found..found + rest.len()].copy_from_slice(rest);
+                    leftover_len = found + rest.len();
+                    t_first = t;
+                    break;
+                }
+            }
+        }
+        let stats = Arc::new(AtiSerialStats::default());
+        let control = Arc::new(Control {
+            stop: AtomicBool::new(false),
+            requests: AtomicU32::new(0),
+            bias_samples: AtomicU32::new(100),
+        });
+        let th = {
+            let (stats, control) = (stats.clone(), control.clone());
+            std::thread::Builder::new()
+                .name("ati-serial".into())
+                .spawn(move || {
+                    run(
+                        port,
+                        cfg,
+                        conv,
+                        out,
+                        stats,
+                        control,
+                        &leftover[..leftover_len],
+                        t_first,
+                    );
+                })
+                .map_err(|source| AtiSerialError::Spawn {
+                    port: name.clone(),
+                    source,
+                })?
+        };
+        Ok(AtiSerial {
+            port: name,
+            stats,
+            control,
+            thread: Some(th),
+        })
+    }
+
+    pub fn stats(&self) -> &Arc<AtiSerialStats> {
+        &self.stats
+    }
+
+    /// Averages the next `samples` records into a host bias (tare); returns at once.
+    pub fn request_bias(&self, samples: u32) {
+        self.control
+            .bias_samples
+            .store(samples.max(1), Ordering::Relaxed);
+        self.control.requests.fetch_or(REQ_BIAS, Ordering::Release);
+    }
+
+    pub fn clear_bias(&self) {
+        self.control
+            .requests
+            .fetch_or(REQ_UNBIAS, Ordering::Release);
+    }
+
+    /// Stops the stream (bare CR) and the thread.
+    pub fn stop(mut self) -> Result<AtiSerialStatsSnapshot, AtiSerialError> {
+        self.join()?;
+        Ok(self.stats.snapshot())
+    }
+
+    fn join(&mut self) -> Result<(), AtiSerialError> {
+        self.control.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            t.join().map_err(|_| AtiSerialError::Panicked {
+                port: self.port.clone(),
+            })?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for AtiSerial {
+    fn drop(&mut self) {
+        let _ = self.join();
+    }
+}
+
+/// True for lines that are the controller talking, not data: blank lines, the `QS`
+/// echo, a `>` prompt.
+fn is_chatter(t: &[u8]) -> bool {
+    let t = t.trim_ascii();
+    t.is_empty() || t.eq_ignore_ascii_case(b"QS") || t.starts_with(b">")
+}
+
+/// Splits `data` into lines, parses and pushes every record (stamped `t`); returns
+/// true if at least one record was pushed.
+#[inline]
+fn handle(
+    data: &[u8],
+    t: u64,
+    conv: &mut SerialConverter,
+    lines: &mut LineSplitter,
+    out: &mut Producer<WrenchSample>,
+    s: &AtiSerialStats,
+) -> bool {
+    let mut got = false;
+    lines.feed(data, |l| {
+        let rec = match l {
+            Line::Text(x) if is_chatter(x) => return,
+            Line::Text(x) => parse_record(x),
+            Line::Overlong => {
+                inc(&s.overlong, 1);
+                None
+            }
+        };
+        inc(&s.lines, 1);
+        let Some(r) = rec else {
+            inc(&s.malformed, 1);
+            return;
+        };
+        let (w, biased) = conv.convert(&r.values);
+        if biased {
+            inc(&s.biases, 1);
+        }
+        out.push(&WrenchSample {
+            t_mono_ns: t,
+            force: [w[0], w[1], w[2]],
+            torque: [w[3], w[4], w[5]],
+            rdt_sequence: 0,
+            ft_sequence: 0,
+            status: r.error,
+            index_in_datagram: 0,
+        });
+        inc(&s.records, 1);
+        if r.error != 0 {
+            inc(&s.errors_reported, 1);
+        }
+        s.last_error.store(r.error, Ordering::Relaxed);
+        s.last_arrival_ns.store(t, Ordering::Relaxed);
+        got = true;
+    });
+    got
+}
+
+#[allow(clippy::too_many_arguments)]
+/// `leftover` is the first record line, read during start-up at `t_first`, and what
+/// came after it in the same read.
+fn run(
+    mut port: Port,
+    cfg: AtiSerialConfig,
+    mut conv: SerialConverter,
+    mut out: Producer<WrenchSample>,
+    stats: Arc<AtiSerialStats>,
+    control: Arc<Control>,
+    leftover: &[u8],
+    t_first: u64,
+) {
+    let s = &*stats;
+    let mut lines = LineSplitter::default();
+    let mut chunk = [0u8; 1024];
+    let stall_ns = super::nanos(cfg.stall_timeout);
+    let mut last_data = mono_now_ns();
+    handle(leftover, t_first, &mut conv, &mut lines, &mut out, s);
+    while !control.stop.load(Ordering::Acquire) {
+        let reqs = control.requests.swap(0, Ordering::Acquire);
+        if reqs & REQ_UNBIAS != 0 {
+            conv.clear_bias();
+        }
+        if reqs & REQ_BIAS != 0 {
+            conv.start_bias(control.bias_samples.load(Ordering::Relaxed));
+        }
+        out.beat(mono_now_ns());
+        match port.read(&mut chunk) {
+            Ok(0) => {}
+            Ok(n) => {
+                let t = mono_now_ns();
+                inc(&s.bytes, n as u64);
+                if handle(&chunk[..n], t, &mut conv, &mut lines, &mut out, s) {
+                    last_data = t;
+                }
+            }
+            Err(e) if super::net::is_timeout(&e) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(_) => {
+                inc(&s.read_errors, 1);
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        let now = mono_now_ns();
+        if now.saturating_sub(last_data) > stall_ns {
+            // Restart the stream: stop, then QS again (its echo is chatter, skipped).
+            inc(&s.restarts, 1);
+            let _ = port.write_all(b"\rQS\r");
+            let _ = port.flush();
+            lines.clear();
+            last_data = now;
+        }
+    }
+    let _ = port.write_all(b"\r");
+    let _ = port.flush();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_in_the_forms_drivers_print() {
+        let r = parse_record(b"0, -123, 45, 6789, -1, 0, 32767").unwrap();
+        assert_eq!(r.error, 0);
+        assert_eq!(r.values, [-123.0, 45.0, 6789.0, -1.0, 0.0, 32767.0]);
+        let r = parse_record(b"  2,1,2,3,4,5,6 \r").unwrap();
+        assert_eq!(r.error, 2);
+        assert!(parse_record(b"0 1.5 2 3 4 5 6").is_some());
+        for bad in [
+            &b""[..],
+            b"QS",
+            b">",
+            b"0, 1, 2, 3, 4, 5",
+            b"0, 1, 2, 3, 4, 5, 6, 7",
+            b"x, 1, 2, 3, 4, 5, 6",
+            b"0, 1, 2, three, 4, 5, 6",
+            b"-1, 1, 2, 3, 4, 5, 6",
+            b"0, 1, 2, 3, 4, 5, inf",
+            b"\xff\xfe, 1, 2, 3, 4, 5, 6",
+        ] {
+            assert!(
+                parse_record(bad).is_none(),
+                "{:?}",
+                String::from_utf8_lossy(bad)
+            );
+        }
+    }
+
+    #[test]
+    fn lines_across_reads_and_overlong() {
+        let mut l = LineSplitter::default();
+        let mut got: Vec<String> = Vec::new();
+        let mut push = |x: Line<'_>| {
+            got.push(match x {
+                Line::Text(t) => String::from_utf8_lossy(t).into_owned(),
+                Line::Overlong => "<long>".into(),
+            })
+        };
+        l.feed(b"0, 1, 2", &mut push);
+        l.feed(b", 3\r\nab\r", &mut push);
+        l.feed(b"\n", &mut push);
+        l.feed(&[b'x'; 500], &mut push);
+        l.feed(b"\nok\n", &mut push);
+        assert_eq!(got, vec!["0, 1, 2, 3", "ab", "<long>", "ok"]);
+    }
+
+    #[test]
+    fn conversion_and_bias() {
+        let mut cfg = AtiSerialConfig::new("/dev/null", 115200);
+        cfg.counts_per_force = 10.0;
+        cfg.counts_per_torque = 100.0;
+        cfg.force_unit_newton = 4.448_221_615_260_5;
+        let mut c = SerialConverter::new(&cfg).unwrap();
+        let (w, _) = c.convert(&[10.0, 20.0, -30.0, 100.0, 0.0, -50.0]);
+        assert!((w[0] - 4.448_221_615_260_5).abs() < 1e-12);
+        assert!((w[2] + 3.0 * 4.448_221_615_260_5).abs() < 1e-12);
+        assert!((w[3] - 1.0).abs() < 1e-12 && (w[5] + 0.5).abs() < 1e-12);
+        c.start_bias(2);
+        let (_, b1) = c.convert(&[10.0; 6]);
+        let (_, b2) = c.convert(&[30.0; 6]);
+        assert!(!b1 && b2);
+        let (w, _) = c.convert(&[20.0; 6]);
+        assert!(w.iter().all(|v| v.abs() < 1e-12));
+        cfg.counts_per_torque = 0.0;
+        assert!(SerialConverter::new(&cfg).is_err());
+    }
+}
