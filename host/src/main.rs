@@ -124,6 +124,10 @@ enum Cmd {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Only read and decode the inputs (MCAP and CDR, no images, no output): the
+        /// baseline of the benchmark.
+        #[arg(long)]
+        read_only: bool,
     },
     /// Rollouts to the paper's Tables I/II and Figures 3/4 (PNG, SVG, Markdown, CSV).
     Report(host::report::ReportArgs),
@@ -267,6 +271,7 @@ fn run() -> Result<ExitCode> {
             act_sim,
             jobs,
             quiet,
+            read_only,
         } => {
             let ft_window = FtWindow::parse(&ft_window)
                 .with_context(|| format!("--ft-window {ft_window:?}: use 50ms, 0.05s or 40"))?;
@@ -304,19 +309,48 @@ fn run() -> Result<ExitCode> {
                 act_sim,
                 progress: !quiet,
             };
+            let t0 = std::time::Instant::now();
+            let found = host::read::discover(&opts.inputs)?;
+            let mb: f64 = found
+                .iter()
+                .filter_map(|f| std::fs::metadata(&f.path).ok())
+                .map(|m| m.len() as f64 / 1e6)
+                .sum();
+            if read_only {
+                use rayon::prelude::*;
+                let msgs: usize = found
+                    .par_iter()
+                    .map(|f| {
+                        host::read::load(&f.path, true)
+                            .map(|(_, st)| st.input.wrench.len() + st.input.left.len())
+                            .unwrap_or(0)
+                    })
+                    .sum();
+                let dt = t0.elapsed().as_secs_f64();
+                println!(
+                    "read {} files, {mb:.1} MB in {dt:.3} s: {:.1} MB/s ({msgs} F/T+frame messages)",
+                    found.len(),
+                    mb / dt
+                );
+                return Ok(ExitCode::SUCCESS);
+            }
             let s = host::build::build(&opts)?;
+            let dt = t0.elapsed().as_secs_f64();
             for o in &s.outcomes {
                 if let Some(e) = &o.error {
                     eprintln!("host: failed: {e}");
                 }
             }
             println!(
-                "{} episodes converted ({} frames), {} failed, {} skipped by filters -> {}",
+                "{} episodes converted ({} frames), {} failed, {} skipped by filters -> {} \
+                 ({mb:.1} MB in {dt:.3} s: {:.1} MB/s, {:.0} frames/s)",
                 s.converted,
                 s.frames,
                 s.failed,
                 s.skipped_by_filter,
-                opts.out.display()
+                opts.out.display(),
+                mb / dt,
+                s.frames as f64 / dt
             );
             Ok(if s.failed > 0 {
                 ExitCode::from(1)
