@@ -358,14 +358,44 @@ pub fn decode_frame(
     })
 }
 
-fn decode_image(
+/// Decodes a JPEG into `out` (RGB8, `size`), resizing if `resize` and the size differs;
+/// without `resize` a frame of another size is an error.
+fn decode_into(
     path: &Path,
     what: &str,
     bytes: &[u8],
-    resize: Option<(u32, u32)>,
-) -> Result<image::RgbImage> {
-    decode_frame(bytes, resize)
-        .with_context(|| format!("{}: {what} is not a decodable JPEG", path.display()))
+    size: (u32, u32),
+    resize: bool,
+    out: &mut [u8],
+) -> Result<()> {
+    let bad = || format!("{}: {what} is not a decodable JPEG", path.display());
+    let dec =
+        image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(bytes)).with_context(bad)?;
+    let dims = image::ImageDecoder::dimensions(&dec);
+    if dims == size && image::ImageDecoder::color_type(&dec) == image::ColorType::Rgb8 {
+        image::ImageDecoder::read_image(dec, out).with_context(bad)?;
+        return Ok(());
+    }
+    if dims != size && !resize {
+        bail!(
+            "{}: {what} is {}x{}, the episode's first frame {}x{} (use --resize)",
+            path.display(),
+            dims.0,
+            dims.1,
+            size.0,
+            size.1
+        );
+    }
+    let img = image::DynamicImage::from_decoder(dec)
+        .with_context(bad)?
+        .to_rgb8();
+    let img = if dims == size {
+        img
+    } else {
+        image::imageops::resize(&img, size.0, size.1, image::imageops::FilterType::Triangle)
+    };
+    out.copy_from_slice(img.as_raw());
+    Ok(())
 }
 
 fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
@@ -390,32 +420,29 @@ fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
             aligned.stats
         );
     }
-    // Decode in parallel within the episode too (frames are independent).
-    let imgs: Vec<Result<(image::RgbImage, image::RgbImage)>> = aligned
-        .observations
-        .par_iter()
-        .map(|o| {
-            let l = decode_image(
-                path,
-                &format!("left frame {}", o.left_index),
-                &o.left,
-                opts.resize,
-            )?;
-            let r = decode_image(
-                path,
-                &format!("right frame at {} ns", o.t_right_ns),
-                &o.right,
-                opts.resize,
-            )?;
-            Ok((l, r))
-        })
-        .collect();
+    // The episode's image size: the first left frame's, or the configured one.
+    let first = &aligned.observations[0];
+    let (width, height) = match opts.resize {
+        Some(wh) => wh,
+        None => {
+            let d = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(&first.left[..]))
+                .with_context(|| {
+                    format!(
+                        "{}: left frame {} is not a decodable JPEG",
+                        path.display(),
+                        first.left_index
+                    )
+                })?;
+            image::ImageDecoder::dimensions(&d)
+        }
+    };
+    let px = width as usize * height as usize * 3;
     let mut ep = Episode {
         frames: n,
-        width: 0,
-        height: 0,
-        left: Vec::new(),
-        right: Vec::new(),
+        width,
+        height,
+        left: vec![0u8; n * px],
+        right: vec![0u8; n * px],
         qpos: Vec::with_capacity(n * QPOS_DIM),
         qvel: Vec::with_capacity(n * QPOS_DIM),
         force: Vec::with_capacity(n * WRENCH_DIM),
@@ -423,28 +450,30 @@ fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
         t_ns: Vec::with_capacity(n),
         align: aligned.stats,
     };
-    for (k, im) in imgs.into_iter().enumerate() {
-        let (l, r) = im?;
-        if k == 0 {
-            (ep.width, ep.height) = l.dimensions();
-            ep.left.reserve(n * l.as_raw().len());
-            ep.right.reserve(n * l.as_raw().len());
-        }
-        for (img, eye) in [(&l, "left"), (&r, "right")] {
-            if img.dimensions() != (ep.width, ep.height) {
-                bail!(
-                    "{}: {eye} frame {k} is {}x{}, the episode's first is {}x{} (use --resize)",
-                    path.display(),
-                    img.width(),
-                    img.height(),
-                    ep.width,
-                    ep.height
-                );
-            }
-        }
-        ep.left.extend_from_slice(l.as_raw());
-        ep.right.extend_from_slice(r.as_raw());
-    }
+    // Decode in parallel within the episode too (frames are independent), straight into
+    // the episode's buffers.
+    ep.left
+        .par_chunks_mut(px)
+        .zip(ep.right.par_chunks_mut(px))
+        .zip(aligned.observations.par_iter())
+        .try_for_each(|((l, r), o)| -> Result<()> {
+            decode_into(
+                path,
+                &format!("left frame {}", o.left_index),
+                &o.left,
+                (width, height),
+                opts.resize.is_some(),
+                l,
+            )?;
+            decode_into(
+                path,
+                &format!("right frame at {} ns", o.t_right_ns),
+                &o.right,
+                (width, height),
+                opts.resize.is_some(),
+                r,
+            )
+        })?;
     for (o, a) in aligned.observations.iter().zip(&aligned.actions) {
         ep.qpos.extend(o.qpos.iter().map(|v| *v as f32));
         ep.qvel.extend(o.qvel.iter().map(|v| *v as f32));

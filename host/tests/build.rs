@@ -375,3 +375,25 @@ fn python_opens_act_and_lerobot() {
     assert!(o.status.success(), "{text}");
     assert!(text.contains("check_datasets: ok"), "{text}");
 }
+
+#[test]
+fn resize_is_applied() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("ep.mcap");
+    synth::write_episode(&file, &spec(0, Label::Success)).unwrap();
+    let out = dir.path().join("out");
+    let mut o = opts(vec![file], &out, FtWindow::Seconds(0.05));
+    o.resize = Some((16, 12));
+    let s = build(&o).unwrap();
+    assert_eq!(s.converted, 1, "{:?}", s.outcomes);
+    let f = hdf5::File::open(out.join("act/episode_0.hdf5")).unwrap();
+    let left = f.dataset("observations/images/left").unwrap();
+    assert_eq!(left.shape(), vec![s.frames, 12, 16, 3]);
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("lerobot/meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        info["features"]["observation.images.left"]["shape"],
+        serde_json::json!([12, 16, 3])
+    );
+}
