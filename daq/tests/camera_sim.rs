@@ -94,6 +94,23 @@ impl SimProcess {
         self.ports[key].as_str().unwrap().parse().unwrap()
     }
 
+    /// Frames the simulator has rendered (both eyes at once), from `GET /stats`.
+    fn rendered(&self) -> u64 {
+        let (code, b) = sim::http::request(
+            self.addr("control"),
+            "GET",
+            "/stats",
+            b"",
+            Duration::from_secs(2),
+        )
+        .unwrap();
+        assert_eq!(code, 200);
+        let v: serde_json::Value = serde_json::from_slice(&b).unwrap();
+        v["camera_frames"]
+            .as_u64()
+            .unwrap_or_else(|| panic!("no camera_frames in {v}"))
+    }
+
     fn faults(&self, body: &str) {
         let (code, b) = sim::http::request(
             self.addr("control"),
@@ -179,21 +196,33 @@ fn stereo_from_the_simulator_at_30_fps_paired_by_time() {
         "no frames from the simulator"
     );
     let (nl0, nr0) = (gl.len(), gr.len());
+    let r0 = sim.rendered();
     let secs = 3.0;
     let t1 = Instant::now();
     while t1.elapsed() < Duration::from_secs_f64(secs) {
         lost += drain(&mut rl, &mut buf, &mut gl) + drain(&mut rr, &mut buf, &mut gr);
         std::thread::sleep(Duration::from_millis(5));
     }
+    lost += drain(&mut rl, &mut buf, &mut gl) + drain(&mut rr, &mut buf, &mut gr);
+    let (nl1, nr1) = (gl.len(), gr.len());
+    let rendered = sim.rendered() - r0;
     let sl = left.stop().unwrap();
     let sr = right.stop().unwrap();
     lost += drain(&mut rl, &mut buf, &mut gl) + drain(&mut rr, &mut buf, &mut gr);
     assert_eq!(lost, 0, "the reader lost frames");
-    for (name, g, n0, s) in [("left", &gl, nl0, sl), ("right", &gr, nr0, sr)] {
-        let fps = (g.len() - n0) as f64 / secs;
-        eprintln!("{name}: {fps:.1} fps, stats {s:?}");
-        // 30 fps nominal; the 2-core test machine is shared, so allow a margin.
-        assert!(fps > 22.0 && fps < 33.0, "{name}: {fps} fps");
+    let sim_fps = rendered as f64 / secs;
+    for (name, g, n, s) in [("left", &gl, nl1 - nl0, sl), ("right", &gr, nr1 - nr0, sr)] {
+        let fps = n as f64 / secs;
+        eprintln!("{name}: {fps:.1} fps (simulator rendered {sim_fps:.1}), stats {s:?}");
+        // 30 fps nominal. The simulator runs unoptimised on a shared 2-core machine and
+        // may render fewer; the driver must get what it serves (the server skips a
+        // frame only if its writer falls behind, hence the small margin).
+        assert!(fps < 33.0, "{name}: {fps} fps");
+        assert!(sim_fps > 10.0, "the simulator rendered only {sim_fps} fps");
+        assert!(
+            n as u64 + 3 >= rendered * 9 / 10,
+            "{name}: {n} frames of {rendered} rendered"
+        );
         assert_eq!(s.malformed, 0, "{name}");
         assert_eq!(s.oversized, 0, "{name}");
         assert_eq!(s.frames as usize, g.len(), "{name}");
