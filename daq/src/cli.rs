@@ -56,6 +56,9 @@ struct RecordArgs {
     /// With --sim: RDT rate of the simulated F/T sensor, Hz (up to 7000).
     #[arg(long, default_value_t = 800.0, requires = "sim")]
     sim_rate: f64,
+    /// With --sim: no simulated camera (wrench and joints only; saves the JPEG work).
+    #[arg(long, requires = "sim")]
+    no_camera: bool,
     /// With --sim: seed of the first simulated episode (episode k uses seed + k).
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -208,6 +211,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
             &session,
             &SimOptions {
                 ati_rate_hz: a.sim_rate,
+                camera: !a.no_camera,
             },
         )?
     } else {

@@ -332,6 +332,18 @@ impl RigConfig {
                 return Err(invalid(format!("psm.rate_hz = {} must be > 0", p.rate_hz)));
             }
         }
+        if let Some(c) = &self.camera {
+            if c.driver != "mjpeg_http" {
+                return Err(invalid(format!(
+                    "camera.driver = {:?}: `daq record` drives \"mjpeg_http\" so far",
+                    c.driver
+                )));
+            }
+            for (k, u) in [("camera.left", &c.left), ("camera.right", &c.right)] {
+                parse_http_url(u).map_err(|m| invalid(format!("{k}: {m}")))?;
+            }
+            check_capacity("camera.slots", c.slots).map_err(invalid)?;
+        }
         check_capacity("commands.ring_capacity", self.commands.ring_capacity).map_err(invalid)?;
         if self.recorder.compression != "zstd" && self.recorder.compression != "none" {
             return Err(invalid(format!(
@@ -399,6 +411,29 @@ impl RigConfig {
             streamer_ip,
         })
     }
+}
+
+/// `http://host:port/path` → (address, `/path`); the host must be an IP or resolve.
+pub fn parse_http_url(url: &str) -> Result<(SocketAddr, String), String> {
+    use std::net::ToSocketAddrs;
+    let rest = url.strip_prefix("http://").ok_or_else(|| {
+        format!("{url:?} must start with http:// (e.g. \"http://192.168.0.20:8080/left\")")
+    })?;
+    let (hostport, path) = match rest.find('/') {
+        Some(i) => (&rest[..i], &rest[i..]),
+        None => (rest, "/"),
+    };
+    let hp = if hostport.contains(':') {
+        hostport.to_owned()
+    } else {
+        format!("{hostport}:80")
+    };
+    let addr = hp
+        .to_socket_addrs()
+        .ok()
+        .and_then(|mut a| a.next())
+        .ok_or_else(|| format!("{url:?}: cannot resolve {hostport:?}"))?;
+    Ok((addr, path.to_owned()))
 }
 
 fn check_capacity(key: &str, c: usize) -> Result<(), String> {

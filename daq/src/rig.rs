@@ -45,6 +45,10 @@ pub enum RigError {
     },
     #[error(transparent)]
     Driver(#[from] DriverError),
+    #[error(transparent)]
+    Camera(#[from] crate::drivers::camera::CameraError),
+    #[error("camera: {0}; fix the rig file")]
+    CameraUrl(String),
     #[error("the simulator did not start: {0}; another program may use its ports")]
     Sim(String),
     #[error("{0}")]
@@ -56,6 +60,8 @@ pub enum RigError {
 pub struct SimOptions {
     /// RDT rate of the simulated Net F/T, Hz.
     pub ati_rate_hz: f64,
+    /// Serve and record the simulated stereo camera (MJPEG over HTTP).
+    pub camera: bool,
 }
 
 /// The F/T stream.
@@ -87,6 +93,8 @@ pub struct CameraStream {
     pub path: PathBuf,
     pub expected_fps: f64,
     pub frame_id: String,
+    pub stats: Arc<crate::drivers::camera::CameraStats>,
+    pub source: String,
 }
 
 /// The simulator of a simulated rig.
@@ -120,6 +128,7 @@ pub struct Rig {
     /// Every ring this rig created: (stream, path).
     pub rings: Vec<(String, PathBuf)>,
     // Field order is drop order: drivers before the relay, the simulator last.
+    cams: Vec<crate::drivers::camera::CameraThread>,
     ati: Option<AtiRdt>,
     psms: Vec<PsmDriver>,
     relay: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
@@ -179,7 +188,8 @@ impl Rig {
             Some(a) => Some((cfg.resolve_ati(a, cfg_path)?, a.clone())),
             None => None,
         };
-        Rig::assemble(cfg, session, arms, |_| Ok((ati, None)))
+        let camera = cfg.camera.clone();
+        Rig::assemble(cfg, session, arms, |_| Ok((ati, camera, None)))
     }
 
     /// Starts the simulator in this process and the drivers against it.
@@ -201,7 +211,7 @@ impl Rig {
         Rig::assemble(cfg, session, arms, move |psm_locals| {
             let mut sc = sim::config::Scenario::ephemeral();
             sc.ati.rate_hz = opts.ati_rate_hz;
-            sc.camera.enabled = false; // no camera driver in daq yet
+            sc.camera.enabled = opts.camera;
             sc.dvrk.streamers.clear();
             for (i, local) in psm_locals.iter().enumerate() {
                 let n = i + 1;
@@ -230,7 +240,12 @@ impl Rig {
                 http: Some(ports.ati_http.ok_or_else(missing)?),
             };
             let control = ports.control.ok_or_else(missing)?;
-            Ok((Some((resolved, sec)), Some(SimRig { sim, control })))
+            let camera = ports.camera.map(|c| crate::config::CameraSection {
+                left: format!("http://{c}/left"),
+                right: format!("http://{c}/right"),
+                ..Default::default()
+            });
+            Ok((Some((resolved, sec)), camera, Some(SimRig { sim, control })))
         })
     }
 
@@ -245,6 +260,7 @@ impl Rig {
         ) -> Result<
             (
                 Option<(AtiResolved, crate::config::AtiSection)>,
+                Option<crate::config::CameraSection>,
                 Option<SimRig>,
             ),
             RigError,
@@ -309,7 +325,45 @@ impl Rig {
             psms.push(drv);
         }
 
-        let (ati_plan, sim) = middle(&locals)?;
+        let (ati_plan, camera, sim) = middle(&locals)?;
+        let mut cams = Vec::new();
+        let mut cameras = Vec::new();
+        if let Some(c) = camera {
+            for (eye, url, name) in [
+                (schemas::Eye::Left, &c.left, "camera.left"),
+                (schemas::Eye::Right, &c.right, "camera.right"),
+            ] {
+                let path = ring_path(dir, session, name);
+                let pool = crate::ring::FrameProducer::<schemas::FrameMeta>::create(
+                    &path,
+                    c.slots,
+                    c.max_frame_kib * 1024,
+                    ShmAccess::default(),
+                )
+                .map_err(|source| RigError::Ring {
+                    path: path.clone(),
+                    source,
+                })?;
+                b.rings.push((name.to_owned(), path.clone()));
+                let (addr, http_path) =
+                    crate::config::parse_http_url(url).map_err(RigError::CameraUrl)?;
+                let mc =
+                    crate::drivers::camera::mjpeg_http::MjpegHttpConfig::new(eye, addr, http_path);
+                let t = crate::drivers::camera::mjpeg_http::start(mc, pool)?;
+                cameras.push(CameraStream {
+                    eye,
+                    path,
+                    expected_fps: c.fps,
+                    frame_id: match eye {
+                        schemas::Eye::Left => "camera_left".into(),
+                        schemas::Eye::Right => "camera_right".into(),
+                    },
+                    stats: t.stats().clone(),
+                    source: url.clone(),
+                });
+                cams.push(t);
+            }
+        }
         let mut wrench = None;
         let mut ati = None;
         if let Some((r, sec)) = ati_plan {
@@ -367,12 +421,13 @@ impl Rig {
             session: session.to_owned(),
             wrench,
             arms: streams,
-            cameras: Vec::new(),
+            cameras,
             episode: Some(episode),
             episode_handle,
             command_ring,
             relay_stats,
             rings: b.rings,
+            cams,
             ati,
             psms,
             relay,
@@ -382,7 +437,9 @@ impl Rig {
 
     /// Whether every driver thread still runs.
     pub fn drivers_running(&self) -> bool {
-        self.ati.as_ref().is_none_or(|a| a.is_running()) && self.psms.iter().all(|p| p.is_running())
+        self.ati.as_ref().is_none_or(|a| a.is_running())
+            && self.psms.iter().all(|p| p.is_running())
+            && self.cams.iter().all(|c| c.is_running())
     }
 
     /// `rings.json`: stream → ring path, plus the command ring the runner should create.
@@ -413,6 +470,11 @@ impl Rig {
         }
         for p in self.psms.drain(..) {
             if let Err(e) = p.stop() {
+                tracing::warn!("{e}");
+            }
+        }
+        for c in self.cams.drain(..) {
+            if let Err(e) = c.stop() {
                 tracing::warn!("{e}");
             }
         }

@@ -211,6 +211,24 @@ fn two_sim_episodes_with_the_scripted_expert() {
             println!("episode {k}: {t} {} messages, {rate:.2} Hz", counts[t]);
             assert!((rate - 100.0).abs() < 1.0, "{t}: {rate} Hz");
         }
+        // Both eyes, as JPEG CompressedImage. The simulator's JPEG encoder needs an
+        // optimised build to keep 30 fps on a small machine: the rate is checked there.
+        for t in [
+            "/camera/left/image/compressed",
+            "/camera/right/image/compressed",
+        ] {
+            let n = counts.get(t).copied().unwrap_or(0);
+            let rate = n as f64 / dur;
+            println!("episode {k}: {t} {n} frames, {rate:.2} fps");
+            assert!(n > 0, "{t}: no frames");
+            let first = scan.messages.iter().find(|m| m.topic == t).unwrap();
+            let img: schemas::msgs::sensor_msgs::CompressedImage = decode(&first.data);
+            assert_eq!(img.format, "jpeg");
+            assert_eq!(&img.data[..2], &[0xFF, 0xD8], "{t}: not a JPEG");
+            if !cfg!(debug_assertions) {
+                assert!((rate - 30.0).abs() < 1.5, "{t}: {rate} fps");
+            }
+        }
         assert!(counts["/diagnostics"] >= dur as u64 - 1);
         assert!(counts["/episode"] >= 2, "start and stop events");
         // A real retraction: contact force, and the expert's commands went through daq.
@@ -546,6 +564,7 @@ fn full_disk_ends_the_episode_and_keeps_the_earlier_ones() {
         "record",
         "--sim",
         "--no-expert",
+        "--no-camera",
         "--episodes",
         "3",
         "--duration",
