@@ -147,6 +147,9 @@ enum Cmd {
         /// Image size WIDTHxHEIGHT.
         #[arg(long, default_value = "32x24")]
         size: String,
+        /// Textured images (camera-like JPEG sizes) instead of solid colours.
+        #[arg(long)]
+        textured: bool,
     },
 }
 
@@ -364,6 +367,7 @@ fn run() -> Result<ExitCode> {
             episodes,
             duration,
             size,
+            textured,
         } => {
             let (w, h) = size.split_once('x').context("--size takes WIDTHxHEIGHT")?;
             let specs: Vec<host::synth::SynthSpec> = (0..episodes)
@@ -373,6 +377,7 @@ fn run() -> Result<ExitCode> {
                     duration_s: duration,
                     width: w.parse().unwrap_or(32),
                     height: h.parse().unwrap_or(24),
+                    textured,
                     label: if i % 2 == 0 {
                         Label::Success
                     } else {

@@ -49,6 +49,9 @@ pub struct SynthSpec {
     pub chunk_size: u64,
     /// Streams not written (to test validation).
     pub omit: Vec<Topic>,
+    /// Images with a deterministic texture (camera-like JPEG sizes, for benchmarks)
+    /// instead of one solid colour.
+    pub textured: bool,
 }
 
 impl Default for SynthSpec {
@@ -74,6 +77,7 @@ impl Default for SynthSpec {
             forces: None,
             chunk_size: 64 * 1024,
             omit: Vec::new(),
+            textured: false,
         }
     }
 }
@@ -119,6 +123,29 @@ pub fn jpeg(width: u32, height: u32, rgb: [u8; 3]) -> Vec<u8> {
     let img = image::RgbImage::from_pixel(width, height, image::Rgb(rgb));
     let mut out = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 95)
+        .encode_image(&img)
+        .expect("JPEG encoding of an in-memory image");
+    out
+}
+
+/// A JPEG of a colour with a moving deterministic texture (hash noise and stripes).
+pub fn textured_jpeg(width: u32, height: u32, rgb: [u8; 3], frame: usize) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(width, height, |x, y| {
+        let h = (x.wrapping_mul(73_856_093)
+            ^ y.wrapping_mul(19_349_663)
+            ^ (frame as u32).wrapping_mul(83_492_791))
+        .wrapping_mul(2_654_435_761)
+            >> 27;
+        let stripe = ((x + y + frame as u32 * 3) / 8 % 2) as u8 * 40;
+        let n = h as u8;
+        image::Rgb([
+            rgb[0].saturating_add(n).saturating_sub(stripe),
+            rgb[1].saturating_add(n / 2),
+            rgb[2].saturating_sub(n).saturating_add(stripe),
+        ])
+    });
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
         .encode_image(&img)
         .expect("JPEG encoding of an in-memory image");
     out
@@ -300,7 +327,11 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
                 let m = CompressedImage {
                     header: header(t, if eye == 0 { "left" } else { "right" }),
                     format: "jpeg".into(),
-                    data: jpeg(spec.width, spec.height, frame_colour(eye, i)),
+                    data: if spec.textured {
+                        textured_jpeg(spec.width, spec.height, frame_colour(eye, i), i)
+                    } else {
+                        jpeg(spec.width, spec.height, frame_colour(eye, i))
+                    },
                 };
                 schemas::cdr::encode(&m, &mut buf)?;
                 if eye == 0 {
