@@ -6,6 +6,9 @@
 //!
 //! * **Clock.** Every sample carries one `t_ns` in a single clock: MCAP `log_time` when
 //!   reading a recording, the monotonic arrival stamp on live rings. Nothing else is used.
+//!   The two differ by the session's one wall offset, and only differences of stamps and
+//!   their order enter the computation, so a runner on the rings gets the numbers the
+//!   dataset holds.
 //! * **F/T smoothing** ([`FtWindow`]): a causal moving average. The smoothed value *at an
 //!   F/T sample* `s_k` is the plain mean of the window of raw samples ending at `s_k`:
 //!   either the last `n` samples ([`FtWindow::Samples`]) or the samples with
@@ -66,8 +69,7 @@ pub enum FtWindow {
 }
 
 impl FtWindow {
-    /// Parses `40` (samples), `40s`... no: `40` or `40samples` is samples, `0.05s` or
-    /// `50ms` is seconds.
+    /// Parses a window: `40` or `40samples` is samples; `0.05s` or `50ms` is seconds.
     pub fn parse(s: &str) -> Option<FtWindow> {
         let s = s.trim();
         if let Some(v) = s.strip_suffix("ms") {
