@@ -13,7 +13,6 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
@@ -25,7 +24,7 @@ use schemas::recording::Label;
 use serde::Serialize;
 use serde_json::json;
 
-use crate::read::{self, Found};
+use crate::read::{self, Found, FrameData};
 
 /// Which outputs to write.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -358,25 +357,123 @@ pub fn decode_frame(
     })
 }
 
-/// Decodes a JPEG into `out` (RGB8, `size`), resizing if `resize` and the size differs;
+fn frame_size(path: &Path, what: &str, f: &FrameData) -> Result<(u32, u32)> {
+    Ok(match f {
+        FrameData::Jpeg(b) => {
+            let d = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(&b[..]))
+                .with_context(|| format!("{}: {what} is not a decodable JPEG", path.display()))?;
+            image::ImageDecoder::dimensions(&d)
+        }
+        FrameData::Raw { width, height, .. } => (*width, *height),
+    })
+}
+
+/// A raw frame as packed RGB8.
+fn raw_to_rgb(
+    path: &Path,
+    what: &str,
+    (w, h, enc, step, data): (u32, u32, &str, u32, &[u8]),
+) -> Result<image::RgbImage> {
+    let (w, h, step) = (w as usize, h as usize, step as usize);
+    let bpp = match enc {
+        "rgb8" | "bgr8" => 3,
+        "yuv422_yuy2" | "yuyv" => 2,
+        _ => bail!(
+            "{}: {what} has encoding {enc:?}; rgb8, bgr8 and yuv422_yuy2 are supported",
+            path.display()
+        ),
+    };
+    if step < w * bpp || data.len() < step * h.saturating_sub(1) + w * bpp {
+        bail!(
+            "{}: {what} is {w}x{h} {enc} with step {step} but holds {} bytes",
+            path.display(),
+            data.len()
+        );
+    }
+    let mut out = vec![0u8; w * h * 3];
+    for y in 0..h {
+        let row = &data[y * step..y * step + w * bpp];
+        let dst = &mut out[y * w * 3..(y + 1) * w * 3];
+        match enc {
+            "rgb8" => dst.copy_from_slice(row),
+            "bgr8" => {
+                for (d, s) in dst.chunks_exact_mut(3).zip(row.chunks_exact(3)) {
+                    d.copy_from_slice(&[s[2], s[1], s[0]]);
+                }
+            }
+            _ => {
+                // YUYV (BT.601, limited range): Y0 U Y1 V per two pixels.
+                for (x, d) in dst.chunks_exact_mut(3).enumerate() {
+                    let p = &row[(x / 2) * 4..(x / 2) * 4 + 4];
+                    let yv = if x % 2 == 0 { p[0] } else { p[2] } as f32 - 16.0;
+                    let (u, v) = (p[1] as f32 - 128.0, p[3] as f32 - 128.0);
+                    let c = |x: f32| x.round().clamp(0.0, 255.0) as u8;
+                    d[0] = c(1.164 * yv + 1.596 * v);
+                    d[1] = c(1.164 * yv - 0.392 * u - 0.813 * v);
+                    d[2] = c(1.164 * yv + 2.017 * u);
+                }
+            }
+        }
+    }
+    image::RgbImage::from_raw(w as u32, h as u32, out).context("raw frame buffer")
+}
+
+/// Decodes a frame into `out` (RGB8, `size`), resizing if `resize` and the size differs;
 /// without `resize` a frame of another size is an error.
 fn decode_into(
     path: &Path,
     what: &str,
-    bytes: &[u8],
+    frame: &FrameData,
     size: (u32, u32),
     resize: bool,
     out: &mut [u8],
 ) -> Result<()> {
     let bad = || format!("{}: {what} is not a decodable JPEG", path.display());
-    let dec =
-        image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(bytes)).with_context(bad)?;
-    let dims = image::ImageDecoder::dimensions(&dec);
-    if dims == size && image::ImageDecoder::color_type(&dec) == image::ColorType::Rgb8 {
-        image::ImageDecoder::read_image(dec, out).with_context(bad)?;
-        return Ok(());
-    }
-    if dims != size && !resize {
+    let (img, dims) = match frame {
+        FrameData::Jpeg(bytes) => {
+            let dec = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(&bytes[..]))
+                .with_context(bad)?;
+            let dims = image::ImageDecoder::dimensions(&dec);
+            if dims == size && image::ImageDecoder::color_type(&dec) == image::ColorType::Rgb8 {
+                image::ImageDecoder::read_image(dec, out).with_context(bad)?;
+                return Ok(());
+            }
+            if dims != size && !resize {
+                (None, dims)
+            } else {
+                (
+                    Some(
+                        image::DynamicImage::from_decoder(dec)
+                            .with_context(bad)?
+                            .to_rgb8(),
+                    ),
+                    dims,
+                )
+            }
+        }
+        FrameData::Raw {
+            width,
+            height,
+            encoding,
+            step,
+            data,
+        } => {
+            let dims = (*width, *height);
+            if dims != size && !resize {
+                (None, dims)
+            } else {
+                (
+                    Some(raw_to_rgb(
+                        path,
+                        what,
+                        (*width, *height, encoding, *step, data),
+                    )?),
+                    dims,
+                )
+            }
+        }
+    };
+    let Some(img) = img else {
         bail!(
             "{}: {what} is {}x{}, the episode's first frame {}x{} (use --resize)",
             path.display(),
@@ -385,10 +482,7 @@ fn decode_into(
             size.0,
             size.1
         );
-    }
-    let img = image::DynamicImage::from_decoder(dec)
-        .with_context(bad)?
-        .to_rgb8();
+    };
     let img = if dims == size {
         img
     } else {
@@ -404,8 +498,8 @@ fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
         ("F/T (/ati/wrench)", streams.input.wrench.len()),
         ("PSM1 joints", streams.input.psm1.len()),
         ("PSM2 joints", streams.input.psm2.len()),
-        ("left camera (compressed)", streams.input.left.len()),
-        ("right camera (compressed)", streams.input.right.len()),
+        ("left camera", streams.input.left.len()),
+        ("right camera", streams.input.right.len()),
     ] {
         if n == 0 {
             bail!("{}: no {what} messages", path.display());
@@ -424,17 +518,11 @@ fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
     let first = &aligned.observations[0];
     let (width, height) = match opts.resize {
         Some(wh) => wh,
-        None => {
-            let d = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(&first.left[..]))
-                .with_context(|| {
-                    format!(
-                        "{}: left frame {} is not a decodable JPEG",
-                        path.display(),
-                        first.left_index
-                    )
-                })?;
-            image::ImageDecoder::dimensions(&d)
-        }
+        None => frame_size(
+            path,
+            &format!("left frame {}", first.left_index),
+            &first.left,
+        )?,
     };
     let px = width as usize * height as usize * 3;
     let mut ep = Episode {
@@ -694,6 +782,3 @@ pub(crate) fn features() -> &'static [(&'static str, usize, bool)] {
 pub(crate) fn feat_from(v: &[f32], d: usize) -> Feat {
     feat_of(v, d)
 }
-
-#[allow(dead_code)]
-fn _assert_send(_: Arc<[u8]>) {}

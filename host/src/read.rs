@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use mcap::records::Record;
 use schemas::msgs::forceact_msgs::EpisodeEvent;
 use schemas::msgs::geometry_msgs::WrenchStamped;
-use schemas::msgs::sensor_msgs::{CompressedImage, JointState};
+use schemas::msgs::sensor_msgs::{CompressedImage, Image, JointState};
 use schemas::preprocess::{EpisodeInput, FrameIn, JointsIn, WrenchIn};
 use schemas::recording as rec;
 use schemas::{Topic, PSM_JOINTS};
@@ -84,10 +84,24 @@ impl Scan {
     }
 }
 
-/// The decoded streams of a recording (images still JPEG).
+/// A camera frame as recorded: JPEG bytes (`CompressedImage`) or raw pixels (`Image`).
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameData {
+    Jpeg(Vec<u8>),
+    Raw {
+        width: u32,
+        height: u32,
+        /// `rgb8`, `bgr8` or `yuv422_yuy2` (others are refused at build time).
+        encoding: String,
+        step: u32,
+        data: Vec<u8>,
+    },
+}
+
+/// The decoded streams of a recording (images still encoded).
 #[derive(Clone, Debug, Default)]
 pub struct Streams {
-    pub input: EpisodeInput<Arc<[u8]>>,
+    pub input: EpisodeInput<Arc<FrameData>>,
     /// (log_time, event word).
     pub events: Vec<(u64, String)>,
     /// Forces (fx, fy, fz) with their times, for reports.
@@ -266,7 +280,7 @@ fn decode(topic: Topic, t: u64, data: &[u8], streams: Option<&mut Streams>) -> R
             if let Some(st) = streams {
                 let f = FrameIn {
                     t_ns: t,
-                    image: Arc::<[u8]>::from(m.data.as_slice()),
+                    image: Arc::new(FrameData::Jpeg(m.data)),
                 };
                 if topic == Topic::CameraLeftCompressed {
                     st.input.left.push(f);
@@ -275,6 +289,28 @@ fn decode(topic: Topic, t: u64, data: &[u8], streams: Option<&mut Streams>) -> R
                 }
             }
             Some(m.header.stamp.to_ns())
+        }
+        Topic::CameraLeftRaw | Topic::CameraRightRaw => {
+            let m: Image = schemas::cdr::decode(data)?;
+            let stamp = m.header.stamp.to_ns();
+            if let Some(st) = streams {
+                let f = FrameIn {
+                    t_ns: t,
+                    image: Arc::new(FrameData::Raw {
+                        width: m.width,
+                        height: m.height,
+                        encoding: m.encoding,
+                        step: m.step,
+                        data: m.data,
+                    }),
+                };
+                if topic == Topic::CameraLeftRaw {
+                    st.input.left.push(f);
+                } else {
+                    st.input.right.push(f);
+                }
+            }
+            Some(stamp)
         }
         Topic::Episode => {
             let m: EpisodeEvent = schemas::cdr::decode(data)?;

@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use schemas::msgs::builtin_interfaces::Time;
 use schemas::msgs::forceact_msgs::EpisodeEvent;
 use schemas::msgs::geometry_msgs::{Vector3, Wrench, WrenchStamped};
-use schemas::msgs::sensor_msgs::{CompressedImage, JointState};
+use schemas::msgs::sensor_msgs::{CompressedImage, Image, JointState};
 use schemas::msgs::std_msgs::Header;
 use schemas::recording::{self as rec, EpisodeEntry, Label, SessionIndex};
 use schemas::{Topic, PSM_JOINT_NAMES};
@@ -52,6 +52,9 @@ pub struct SynthSpec {
     /// Images with a deterministic texture (camera-like JPEG sizes, for benchmarks)
     /// instead of one solid colour.
     pub textured: bool,
+    /// Write raw `sensor_msgs/msg/Image` frames in this encoding (`rgb8`, `bgr8`,
+    /// `yuv422_yuy2`) on the raw camera topics instead of JPEGs.
+    pub raw_encoding: Option<String>,
 }
 
 impl Default for SynthSpec {
@@ -78,6 +81,7 @@ impl Default for SynthSpec {
             chunk_size: 64 * 1024,
             omit: Vec::new(),
             textured: false,
+            raw_encoding: None,
         }
     }
 }
@@ -149,6 +153,42 @@ pub fn textured_jpeg(width: u32, height: u32, rgb: [u8; 3], frame: usize) -> Vec
         .encode_image(&img)
         .expect("JPEG encoding of an in-memory image");
     out
+}
+
+/// A raw frame of one colour; rows padded by 4 bytes to exercise `step`.
+pub fn raw_image(header: Header, width: u32, height: u32, encoding: &str, rgb: [u8; 3]) -> Image {
+    let [r, g, b] = rgb.map(|c| c as f64);
+    let px: Vec<u8> = match encoding {
+        "rgb8" => rgb.to_vec(),
+        "bgr8" => vec![rgb[2], rgb[1], rgb[0]],
+        "yuv422_yuy2" => {
+            let y = (16.0 + 0.257 * r + 0.504 * g + 0.098 * b).round() as u8;
+            let u = (128.0 - 0.148 * r - 0.291 * g + 0.439 * b).round() as u8;
+            let v = (128.0 + 0.439 * r - 0.368 * g - 0.071 * b).round() as u8;
+            vec![y, u, y, v]
+        }
+        other => panic!("synth: unsupported raw encoding {other}"),
+    };
+    let row_bytes = match encoding {
+        "yuv422_yuy2" => width as usize * 2,
+        _ => width as usize * 3,
+    };
+    let step = row_bytes + 4;
+    let mut data = Vec::with_capacity(step * height as usize);
+    for _ in 0..height {
+        let mut row: Vec<u8> = px.iter().copied().cycle().take(row_bytes).collect();
+        row.extend_from_slice(&[0xAA; 4]);
+        data.extend_from_slice(&row);
+    }
+    Image {
+        header,
+        height,
+        width,
+        encoding: encoding.into(),
+        is_bigendian: 0,
+        step: step as u32,
+        data,
+    }
 }
 
 /// The times (wall ns) of each stream of a spec.
@@ -237,6 +277,8 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
         Topic::Psm2MeasuredJs,
         Topic::CameraLeftCompressed,
         Topic::CameraRightCompressed,
+        Topic::CameraLeftRaw,
+        Topic::CameraRightRaw,
         Topic::Episode,
     ] {
         let sid = out.add_schema(
@@ -324,20 +366,37 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
             }
             3 | 4 => {
                 let eye = (4 - kind) as usize;
-                let m = CompressedImage {
-                    header: header(t, if eye == 0 { "left" } else { "right" }),
-                    format: "jpeg".into(),
-                    data: if spec.textured {
-                        textured_jpeg(spec.width, spec.height, frame_colour(eye, i), i)
+                let frame_id = if eye == 0 { "left" } else { "right" };
+                if let Some(enc) = &spec.raw_encoding {
+                    let m = raw_image(
+                        header(t, frame_id),
+                        spec.width,
+                        spec.height,
+                        enc,
+                        frame_colour(eye, i),
+                    );
+                    schemas::cdr::encode(&m, &mut buf)?;
+                    if eye == 0 {
+                        Topic::CameraLeftRaw
                     } else {
-                        jpeg(spec.width, spec.height, frame_colour(eye, i))
-                    },
-                };
-                schemas::cdr::encode(&m, &mut buf)?;
-                if eye == 0 {
-                    Topic::CameraLeftCompressed
+                        Topic::CameraRightRaw
+                    }
                 } else {
-                    Topic::CameraRightCompressed
+                    let m = CompressedImage {
+                        header: header(t, frame_id),
+                        format: "jpeg".into(),
+                        data: if spec.textured {
+                            textured_jpeg(spec.width, spec.height, frame_colour(eye, i), i)
+                        } else {
+                            jpeg(spec.width, spec.height, frame_colour(eye, i))
+                        },
+                    };
+                    schemas::cdr::encode(&m, &mut buf)?;
+                    if eye == 0 {
+                        Topic::CameraLeftCompressed
+                    } else {
+                        Topic::CameraRightCompressed
+                    }
                 }
             }
             _ => {

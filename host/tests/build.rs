@@ -397,3 +397,48 @@ fn resize_is_applied() {
         serde_json::json!([12, 16, 3])
     );
 }
+
+#[test]
+fn raw_camera_frames_convert() {
+    let dir = tempfile::tempdir().unwrap();
+    for (enc, tol) in [("rgb8", 0), ("bgr8", 0), ("yuv422_yuy2", 3)] {
+        let file = dir.path().join(format!("{enc}.mcap"));
+        let s = SynthSpec {
+            raw_encoding: Some(enc.into()),
+            ..spec(0, Label::Success)
+        };
+        synth::write_episode(&file, &s).unwrap();
+        let out = dir.path().join(enc);
+        let sum = build(&opts(vec![file], &out, FtWindow::Seconds(0.05))).unwrap();
+        assert_eq!(sum.converted, 1, "{enc}: {:?}", sum.outcomes);
+        let rows = expected(&s, FtWindow::Seconds(0.05), 10_000_000);
+        let f = hdf5::File::open(out.join("act/episode_0.hdf5")).unwrap();
+        let left = f
+            .dataset("observations/images/left")
+            .unwrap()
+            .read_dyn::<u8>()
+            .unwrap();
+        let right = f
+            .dataset("observations/images/right")
+            .unwrap()
+            .read_dyn::<u8>()
+            .unwrap();
+        assert_eq!(left.shape(), &[rows.len(), 24, 32, 3]);
+        for (k, r) in rows.iter().enumerate() {
+            let (lc, rc) = (
+                synth::frame_colour(0, r.left_index),
+                synth::frame_colour(1, r.right_index),
+            );
+            for (y, x) in [(0, 0), (23, 31), (11, 17)] {
+                for c in 0..3 {
+                    let d = (left[[k, y, x, c]] as i32 - lc[c] as i32).abs();
+                    let e = (right[[k, y, x, c]] as i32 - rc[c] as i32).abs();
+                    assert!(
+                        d <= tol && e <= tol,
+                        "{enc} row {k} ({y},{x}) channel {c}: {d} {e}"
+                    );
+                }
+            }
+        }
+    }
+}

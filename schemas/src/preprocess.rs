@@ -244,13 +244,25 @@ fn joints_into(q: &mut [f64; QPOS_DIM], v: &mut [f64; QPOS_DIM], arm: usize, j: 
 
 /// A whole recording's samples. Every stream must be sorted by `t_ns` (a stable sort is
 /// applied otherwise: equal stamps keep their order).
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct EpisodeInput<I> {
     pub wrench: Vec<WrenchIn>,
     pub psm1: Vec<JointsIn>,
     pub psm2: Vec<JointsIn>,
     pub left: Vec<FrameIn<I>>,
     pub right: Vec<FrameIn<I>>,
+}
+
+impl<I> Default for EpisodeInput<I> {
+    fn default() -> Self {
+        EpisodeInput {
+            wrench: Vec::new(),
+            psm1: Vec::new(),
+            psm2: Vec::new(),
+            left: Vec::new(),
+            right: Vec::new(),
+        }
+    }
 }
 
 /// A recording aligned: observation `k` and the action that follows it.
