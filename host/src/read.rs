@@ -106,6 +106,8 @@ pub struct Streams {
     pub events: Vec<(u64, String)>,
     /// Forces (fx, fy, fz) with their times, for reports.
     pub wrench_raw: Vec<WrenchIn>,
+    /// Do not keep camera frames (reports need only the F/T).
+    pub skip_images: bool,
 }
 
 /// Reads a whole file into memory.
@@ -277,7 +279,7 @@ fn decode(topic: Topic, t: u64, data: &[u8], streams: Option<&mut Streams>) -> R
         }
         Topic::CameraLeftCompressed | Topic::CameraRightCompressed => {
             let m: CompressedImage = schemas::cdr::decode(data)?;
-            if let Some(st) = streams {
+            if let Some(st) = streams.filter(|s| !s.skip_images) {
                 let f = FrameIn {
                     t_ns: t,
                     image: Arc::new(FrameData::Jpeg(m.data)),
@@ -293,7 +295,7 @@ fn decode(topic: Topic, t: u64, data: &[u8], streams: Option<&mut Streams>) -> R
         Topic::CameraLeftRaw | Topic::CameraRightRaw => {
             let m: Image = schemas::cdr::decode(data)?;
             let stamp = m.header.stamp.to_ns();
-            if let Some(st) = streams {
+            if let Some(st) = streams.filter(|s| !s.skip_images) {
                 let f = FrameIn {
                     t_ns: t,
                     image: Arc::new(FrameData::Raw {
@@ -344,8 +346,20 @@ fn finish_stats(s: &mut Scan) {
 /// Reads and decodes a recording completely; an unfinished or damaged file is an error
 /// (naming the file) unless `allow_unfinished`.
 pub fn load(path: &Path, allow_unfinished: bool) -> Result<(Scan, Streams)> {
+    load_with(path, allow_unfinished, false)
+}
+
+/// [`load`], optionally without the camera frames.
+pub fn load_with(
+    path: &Path,
+    allow_unfinished: bool,
+    skip_images: bool,
+) -> Result<(Scan, Streams)> {
     let buf = read_bytes(path)?;
-    let mut st = Streams::default();
+    let mut st = Streams {
+        skip_images,
+        ..Streams::default()
+    };
     let scan = scan(path, &buf, Some(&mut st));
     if let Some(e) = &scan.error {
         if !allow_unfinished || scan.channels.is_empty() {

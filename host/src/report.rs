@@ -103,7 +103,7 @@ pub struct Rollout {
 
 /// Loads a rollout recording (unfinished files are read as far as they go).
 pub fn load_rollout(path: &Path) -> Result<Rollout> {
-    let (scan, st) = crate::read::load(path, true)?;
+    let (scan, st) = crate::read::load_with(path, true, true)?;
     if st.wrench_raw.is_empty() {
         bail!("{}: no /ati/wrench messages", path.display());
     }
