@@ -27,8 +27,8 @@ enum Cmd {
     /// Record a session: one MCAP per episode, live monitor, keys / socket / stdin control.
     ///
     /// Keys (terminal): s start/stop, d discard, y success, n failure, q quit.
-    /// Lines (stdin when not a terminal, and <out>/<session>/control.sock): start, stop,
-    /// discard, success, failure, status, quit; one reply line each.
+    /// Lines (stdin whenever the monitor is off, and <out>/<session>/control.sock): start,
+    /// stop, discard, success, failure, status, quit; one reply line each.
     Record(RecordArgs),
     /// Parse and check a rig file, print it with every default filled in.
     Check {
