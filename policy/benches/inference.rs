@@ -7,8 +7,9 @@
 //! side is tests/python/act_reference.py (an independent re-implementation that loads the
 //! checkpoint strictly) started as a server on the same checkpoint and inputs. The
 //! first answer of both sides is compared, then both are timed over the same number of
-//! calls, in interleaved blocks (Rust block, Python block, ...) with a pause between
-//! blocks, so that load from other processes on the machine falls on both alike. Each
+//! calls, in interleaved blocks (Rust block, Python block, ...) with a 50 ms pause
+//! between blocks (idle OpenMP threads of the other side stop spinning), so that load
+//! from other processes on the machine falls on both alike. Each
 //! side times only the model call, in its own process (`Instant` around
 //! `ChunkPolicy::predict`; `time.perf_counter` around the module call under
 //! `torch.inference_mode`, as ACT's evaluation), both with 2 intra-op threads by default.
@@ -24,6 +25,7 @@
 //!   --attn manual|sdpa     attention of the Python side (default manual: the same
 //!                          operations as the Rust; sdpa: scaled_dot_product_attention)
 //!   --grad-mode inference|no_grad   the Python side's autograd mode (default inference)
+//!   --block N              calls per interleaved block (default iterations / 40, at least 1)
 //!   --json PATH            also write the figures as JSON
 
 use policy::checkpoint::{self, TrainState};
@@ -45,6 +47,7 @@ struct Opts {
     threads: i32,
     attn: String,
     grad_mode: String,
+    block: Option<usize>,
     json: Option<PathBuf>,
 }
 
@@ -58,6 +61,7 @@ fn parse_args() -> Opts {
         threads: 2,
         attn: "manual".into(),
         grad_mode: "inference".into(),
+        block: None,
         json: None,
     };
     let mut args = std::env::args().skip(1);
@@ -74,6 +78,7 @@ fn parse_args() -> Opts {
             "--threads" => o.threads = val().parse().expect("--threads N"),
             "--attn" => o.attn = val(),
             "--grad-mode" => o.grad_mode = val(),
+            "--block" => o.block = Some(val().parse().expect("--block N")),
             "--json" => o.json = Some(PathBuf::from(val())),
             other => panic!("unknown option {other} (see the doc of policy/benches/inference.rs)"),
         }
@@ -265,7 +270,7 @@ fn bench_preset(name: &str, iters: usize, warmup: usize, o: &Opts) -> Result {
     }
     py.time(warmup);
 
-    let block = iters.div_ceil(10).max(1);
+    let block = o.block.unwrap_or(iters / 40).max(1);
     let (mut rust, mut python) = (Vec::new(), Vec::new());
     while rust.len() < iters {
         let k = block.min(iters - rust.len());
