@@ -236,3 +236,38 @@ fn bad_configuration_is_refused_with_a_message() {
     let e = mjpeg_http::start(c, p).err().unwrap().to_string();
     assert!(e.contains("path") && e.contains("rig file"), "{e}");
 }
+
+#[test]
+fn basic_credentials_are_sent() {
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    let good = jpeg(32, 24, 5);
+    let th = std::thread::spawn(move || {
+        let (mut s, _) = l.accept().unwrap();
+        let mut req = [0u8; 2048];
+        let n = s.read(&mut req).unwrap();
+        let text = String::from_utf8_lossy(&req[..n]).into_owned();
+        let mut r = head("frame");
+        r.extend(part("--frame", &good, true));
+        s.write_all(&r).unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        text
+    });
+    let mut c =
+        MjpegHttpConfig::from_url(Eye::Left, &format!("http://operator:s3cret@{addr}/stream"))
+            .unwrap();
+    c.stall_timeout = Duration::from_secs(5);
+    let p = FrameProducer::<FrameMeta>::heap(8, 64 * 1024).unwrap();
+    let cam = mjpeg_http::start(c, p).unwrap();
+    let st = cam.stats().clone();
+    wait_for("a frame", &st, |s| s.frames.load(Ordering::Relaxed) >= 1);
+    cam.stop().unwrap();
+    let req = th.join().unwrap();
+    // base64("operator:s3cret")
+    assert!(
+        req.contains("\r\nAuthorization: Basic b3BlcmF0b3I6czNjcmV0\r\n"),
+        "{req}"
+    );
+    assert!(req.starts_with("GET /stream HTTP/1.1\r\n"), "{req}");
+    assert!(req.contains(&format!("\r\nHost: {addr}\r\n")), "{req}");
+}

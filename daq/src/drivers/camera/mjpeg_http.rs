@@ -57,6 +57,8 @@ pub struct MjpegHttpConfig {
     pub path: String,
     /// `Host:` header; the address's IP when `None`.
     pub host: Option<String>,
+    /// HTTP Basic credentials (user, password), as most IP cameras want.
+    pub basic_auth: Option<(String, String)>,
     pub connect_timeout: Duration,
     /// No byte for this long: the stream is taken as stalled and reconnected.
     pub stall_timeout: Duration,
@@ -73,6 +75,7 @@ impl MjpegHttpConfig {
             addr,
             path: path.into(),
             host: None,
+            basic_auth: None,
             connect_timeout: Duration::from_secs(2),
             stall_timeout: Duration::from_secs(2),
             backoff_min: Duration::from_millis(100),
@@ -80,10 +83,72 @@ impl MjpegHttpConfig {
         }
     }
 
-    /// `http://addr/path` for messages.
+    /// `http://addr/path` for messages (never the credentials).
     pub fn url(&self) -> String {
         format!("http://{}{}", self.addr, self.path)
     }
+
+    /// From a URL `http://[user:password@]host[:port]/path` (the host is resolved
+    /// now; port 80 by default).
+    pub fn from_url(eye: Eye, url: &str) -> Result<Self, String> {
+        use std::net::ToSocketAddrs;
+        let rest = url
+            .strip_prefix("http://")
+            .ok_or_else(|| format!("{url:?}: only http:// URLs are supported"))?;
+        let (authority, path) = match rest.find('/') {
+            Some(i) => (&rest[..i], &rest[i..]),
+            None => (rest, "/"),
+        };
+        let (auth, hostport) = match authority.rfind('@') {
+            Some(i) => (Some(&authority[..i]), &authority[i + 1..]),
+            None => (None, authority),
+        };
+        if hostport.is_empty() {
+            return Err(format!("{url:?}: no host"));
+        }
+        let with_port = if hostport.starts_with('[') {
+            if hostport.contains("]:") {
+                hostport.to_string()
+            } else {
+                format!("{hostport}:80")
+            }
+        } else if hostport.contains(':') {
+            hostport.to_string()
+        } else {
+            format!("{hostport}:80")
+        };
+        let addr = with_port
+            .to_socket_addrs()
+            .map_err(|e| format!("{url:?}: cannot resolve {with_port}: {e}"))?
+            .next()
+            .ok_or_else(|| format!("{url:?}: {with_port} resolves to no address"))?;
+        let mut c = MjpegHttpConfig::new(eye, addr, path);
+        c.host = Some(hostport.to_string());
+        if let Some(a) = auth {
+            let (u, p) = a.split_once(':').unwrap_or((a, ""));
+            c.basic_auth = Some((u.to_string(), p.to_string()));
+        }
+        Ok(c)
+    }
+}
+
+/// Standard base64 (RFC 4648, with padding), for the Basic credentials.
+pub fn base64(data: &[u8]) -> String {
+    const T: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut out = String::with_capacity(data.len().div_ceil(3) * 4);
+    for c in data.chunks(3) {
+        let n = (c[0] as u32) << 16
+            | (*c.get(1).unwrap_or(&0) as u32) << 8
+            | *c.get(2).unwrap_or(&0) as u32;
+        for k in 0..4 {
+            if k <= c.len() {
+                out.push(T[(n >> (18 - 6 * k) & 63) as usize] as char);
+            } else {
+                out.push('=');
+            }
+        }
+    }
+    out
 }
 
 /// Starts the driver thread of one eye; frames go into `out`, whose slot size bounds
@@ -550,8 +615,15 @@ fn connect(
         .host
         .clone()
         .unwrap_or_else(|| cfg.addr.ip().to_string());
+    let auth = match &cfg.basic_auth {
+        Some((u, p)) => format!(
+            "Authorization: Basic {}\r\n",
+            base64(format!("{u}:{p}").as_bytes())
+        ),
+        None => String::new(),
+    };
     let req = format!(
-        "GET {} HTTP/1.1\r\nHost: {host}\r\nUser-Agent: forceact-daq\r\nAccept: \
+        "GET {} HTTP/1.1\r\nHost: {host}\r\n{auth}User-Agent: forceact-daq\r\nAccept: \
          multipart/x-mixed-replace, */*\r\nConnection: close\r\n\r\n",
         cfg.path
     );
@@ -818,6 +890,37 @@ mod tests {
         v.extend_from_slice(j);
         v.extend_from_slice(b"\r\n");
         v
+    }
+
+    #[test]
+    fn urls_and_basic_auth() {
+        assert_eq!(
+            base64(b"Aladdin:open sesame"),
+            "QWxhZGRpbjpvcGVuIHNlc2FtZQ=="
+        );
+        assert_eq!(base64(b""), "");
+        assert_eq!(base64(b"a"), "YQ==");
+        assert_eq!(base64(b"ab"), "YWI=");
+        let c = MjpegHttpConfig::from_url(Eye::Left, "http://127.0.0.1:8090/left").unwrap();
+        assert_eq!(c.addr, "127.0.0.1:8090".parse().unwrap());
+        assert_eq!(c.path, "/left");
+        assert!(c.basic_auth.is_none());
+        let c = MjpegHttpConfig::from_url(
+            Eye::Right,
+            "http://root:pa:ss@127.0.0.1/axis-cgi/mjpg/video.cgi?camera=1",
+        )
+        .unwrap();
+        assert_eq!(c.addr.port(), 80);
+        assert_eq!(c.path, "/axis-cgi/mjpg/video.cgi?camera=1");
+        assert_eq!(
+            c.basic_auth,
+            Some(("root".to_string(), "pa:ss".to_string()))
+        );
+        assert!(!c.url().contains("pa:ss"));
+        let c = MjpegHttpConfig::from_url(Eye::Left, "http://[::1]:81").unwrap();
+        assert_eq!((c.addr.port(), c.path.as_str()), (81, "/"));
+        assert!(MjpegHttpConfig::from_url(Eye::Left, "rtsp://x/y").is_err());
+        assert!(MjpegHttpConfig::from_url(Eye::Left, "http:///path").is_err());
     }
 
     #[test]
