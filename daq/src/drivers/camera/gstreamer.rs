@@ -2,7 +2,8 @@
 //!
 //! - the lab's DeckLink SDI grabber:
 //!   `decklinkvideosrc device-number=0 ! videoconvert ! jpegenc ! appsink name=sink`
-//! - CI: `videotestsrc ! video/x-raw,width=640,height=480,framerate=30/1 ! jpegenc !
+//! - the tests (`cargo test -p daq --features gstreamer`):
+//!   `videotestsrc ! video/x-raw,width=320,height=240,framerate=30/1 ! jpegenc !
 //!   appsink name=sink`
 //!
 //! One thread per pipeline (per eye) pulls samples from the appsink, stamps each with

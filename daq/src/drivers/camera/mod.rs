@@ -6,8 +6,8 @@
 //!   mjpg-streamer, the simulator.
 //! - [`v4l2`]: a V4L2 capture device (frame grabber, UVC camera), MJPEG kept as JPEG or
 //!   raw YUYV.
-//! - [`gstreamer`] (cargo feature `gstreamer`): any pipeline ending in an `appsink`
-//!   (DeckLink SDI in the lab, `videotestsrc ! jpegenc ! appsink` in CI).
+//! - `gstreamer` (cargo feature `gstreamer`): any pipeline ending in an `appsink`
+//!   (DeckLink SDI in the lab, `videotestsrc ! jpegenc ! appsink` in its tests).
 //! - [`pairing`]: left and right frames paired by nearest arrival time.
 //!
 //! Every driver runs as a [`CameraThread`], whose [`CameraStats`] (atomics) any thread
