@@ -99,7 +99,10 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 #[derive(Clone, Copy)]
 struct Summary {
     p50: f64,
+    p90: f64,
     p99: f64,
+    /// Share of calls over a 30 Hz period (33.3 ms).
+    over_30hz: f64,
     mean: f64,
     min: f64,
     max: f64,
@@ -110,7 +113,9 @@ fn summary(ms: &[f64]) -> Summary {
     s.sort_by(f64::total_cmp);
     Summary {
         p50: percentile(&s, 50.0),
+        p90: percentile(&s, 90.0),
         p99: percentile(&s, 99.0),
+        over_30hz: s.iter().filter(|&&x| x >= 1000.0 / 30.0).count() as f64 / s.len() as f64,
         mean: s.iter().sum::<f64>() / s.len() as f64,
         min: s[0],
         max: s[s.len() - 1],
@@ -333,12 +338,14 @@ fn main() {
     }
     for r in &results {
         println!(
-            "{}: rust mean {:.2} min {:.2} max {:.2} ms; python mean {:.2} min {:.2} max {:.2} ms; \
-             outputs differ by at most {:.2e}",
+            "{}: rust p90 {:.2} mean {:.2} min {:.2} max {:.2} ms; python p90 {:.2} mean {:.2} \
+             min {:.2} max {:.2} ms; outputs differ by at most {:.2e}",
             r.preset,
+            r.rust.p90,
             r.rust.mean,
             r.rust.min,
             r.rust.max,
+            r.python.p90,
             r.python.mean,
             r.python.min,
             r.python.max,
@@ -354,6 +361,11 @@ fn main() {
             }
         );
         if r.preset == "tiny" {
+            println!(
+                "tiny: calls over 33.3 ms: rust {:.1}%, python {:.1}%",
+                100.0 * r.rust.over_30hz,
+                100.0 * r.python.over_30hz
+            );
             println!(
                 "tiny: 30 Hz loop (p99 < 33.3 ms): rust {}, python {}",
                 if r.rust.p99 < 1000.0 / 30.0 {
@@ -371,7 +383,8 @@ fn main() {
     }
     if let Some(path) = &o.json {
         let s = |x: &Summary| {
-            serde_json::json!({"p50_ms": x.p50, "p99_ms": x.p99, "mean_ms": x.mean,
+            serde_json::json!({"p50_ms": x.p50, "p90_ms": x.p90, "p99_ms": x.p99,
+                               "share_over_33ms": x.over_30hz, "mean_ms": x.mean,
                                "min_ms": x.min, "max_ms": x.max})
         };
         let v: Vec<_> = results
