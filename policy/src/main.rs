@@ -173,38 +173,36 @@ fn main() -> Result<()> {
             let device = parse_device(&device)?
                 .resolve()
                 .map_err(anyhow::Error::msg)?;
-            let (policy, chunk, hw): (Box<dyn ChunkPolicy>, usize, (u32, u32)) = match (
-                checkpoint,
-                torchscript,
-            ) {
-                (Some(dir), _) => {
-                    let l = policy::checkpoint::load(&dir, device)?;
-                    let (c, hw) = (
-                        l.config.chunk_size as usize,
-                        (l.config.image_width as u32, l.config.image_height as u32),
-                    );
-                    (
-                        Box::new(NativePolicy {
-                            act: l.act,
-                            stats: l.stats,
-                            vs: l.vs,
-                        }),
-                        c,
-                        hw,
-                    )
-                }
-                (None, Some(ts)) => {
-                    let stats = stats.context("--torchscript needs --stats")?;
-                    (
-                        Box::new(ScriptedPolicy::load(&ts, &stats, device)?),
-                        chunk,
-                        parse_hw(&image)?,
-                    )
-                }
-                (None, None) => bail!(
+            let (policy, chunk, hw): (Box<dyn ChunkPolicy>, usize, (u32, u32)) =
+                match (checkpoint, torchscript) {
+                    (Some(dir), _) => {
+                        let l = policy::checkpoint::load(&dir, device)?;
+                        let (c, hw) = (
+                            l.config.chunk_size as usize,
+                            (l.config.image_width as u32, l.config.image_height as u32),
+                        );
+                        (
+                            Box::new(NativePolicy {
+                                act: l.act,
+                                stats: l.stats,
+                                vs: l.vs,
+                            }),
+                            c,
+                            hw,
+                        )
+                    }
+                    (None, Some(ts)) => {
+                        let stats = stats.context("--torchscript needs --stats")?;
+                        (
+                            Box::new(ScriptedPolicy::load(&ts, &stats, device)?),
+                            chunk,
+                            parse_hw(&image)?,
+                        )
+                    }
+                    (None, None) => bail!(
                     "give --checkpoint DIR (from policy train) or --torchscript FILE --stats FILE"
                 ),
-            };
+                };
             let mut cfg = policy::runner::default_config(&session, &ring_dir, hw);
             cfg.execution = if chunks {
                 Execution::Chunks

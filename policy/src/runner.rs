@@ -64,6 +64,8 @@ pub struct RunConfig {
     pub max_steps: u64,
     /// Give up if the rings have not all delivered within this time.
     pub warmup_timeout: Duration,
+    /// Late control ticks in a row tolerated before holding.
+    pub deadline_grace: u32,
 }
 
 /// What a run did.
@@ -153,7 +155,7 @@ pub fn run(
             let done = done.clone();
             let cfg = cfg.clone();
             s.spawn(move || {
-                control_loop(
+                let r = control_loop(
                     &cfg,
                     commands,
                     target_reader.reader(Start::Next),
@@ -161,7 +163,10 @@ pub fn run(
                     &last_frame_ns,
                     &done,
                     stop,
-                )
+                );
+                // However the control loop ends (a hold, an error), inference stops too.
+                done.store(true, Ordering::Release);
+                r
             })
         };
         let inf = inference_loop(
@@ -490,6 +495,9 @@ fn control_loop(
         SafetyGate::new(cfg.safety.clone(), Some(start[0])),
         SafetyGate::new(cfg.safety.clone(), Some(start[1])),
     ];
+    for g in &mut gates {
+        g.deadline_grace = cfg.deadline_grace;
+    }
     let mut flat = [0.0; 14];
     flat[..7].copy_from_slice(&start[0]);
     flat[7..].copy_from_slice(&start[1]);
@@ -633,5 +641,6 @@ pub fn default_config(session: &str, ring_dir: &Path, image_hw: (u32, u32)) -> R
         safety: SafetyConfig::default(),
         max_steps: 0,
         warmup_timeout: Duration::from_secs(10),
+        deadline_grace: 2,
     }
 }

@@ -4,9 +4,11 @@
 //! that frame (joints and wrench within 1e-6, images byte for byte).
 
 use host::build::{build, BuildOpts, Format};
+use host::read::FrameData;
 use host::synth::{write_episode, SynthSpec};
 use policy::runner::{obs_inputs, Frontend, Item, MERGE_HOLDBACK_NS};
-use schemas::preprocess::{ArmSlot, PreprocessConfig};
+use schemas::preprocess::{ArmSlot, FrameIn, PreprocessConfig};
+use std::sync::Arc;
 
 fn read2(f: &hdf5::File, name: &str) -> (Vec<f32>, Vec<usize>) {
     let ds = f.dataset(name).unwrap();
@@ -78,8 +80,16 @@ fn streamed_observations_equal_the_dataset_rows() {
             .iter()
             .map(|j| (j.t_ns, Item::Joints(ArmSlot::Psm2, *j))),
     );
-    items.extend(input.left.iter().map(|l| (l.t_ns, Item::Left(l.clone()))));
-    items.extend(input.right.iter().map(|r| (r.t_ns, Item::Right(r.clone()))));
+    // Live frames are JPEG as recorded (the sim and MJPEG cameras send JPEG).
+    let jpeg = |f: &FrameIn<Arc<FrameData>>| FrameIn {
+        t_ns: f.t_ns,
+        image: match &*f.image {
+            FrameData::Jpeg(b) => Arc::<[u8]>::from(b.as_slice()),
+            FrameData::Raw { .. } => panic!("the synthetic recording is JPEG"),
+        },
+    };
+    items.extend(input.left.iter().map(|l| (l.t_ns, Item::Left(jpeg(l)))));
+    items.extend(input.right.iter().map(|r| (r.t_ns, Item::Right(jpeg(r)))));
     items.sort_by_key(|(t, _)| *t);
     let mut front = Frontend::new(pre);
     let mut obs = Vec::new();
