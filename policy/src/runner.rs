@@ -72,6 +72,8 @@ pub struct RunConfig {
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct RunSummary {
     pub observations: u64,
+    /// Observations passed over because a newer one was already waiting.
+    pub skipped_observations: u64,
     pub commands: u64,
     pub ticks: u64,
     pub deadline_misses: u64,
@@ -87,14 +89,37 @@ fn path(cfg: &RunConfig, stream: &str) -> PathBuf {
         .join(format!("forceact.{}.{stream}", cfg.session))
 }
 
+/// Attaches to a daq ring, waiting up to the warm-up time for daq to create it (a
+/// runner started right after `daq record` finds its rings appearing one by one).
 fn open<T: schemas::Sample>(cfg: &RunConfig, stream: &str) -> Result<Reader<T>> {
+    retry(cfg, stream, |p| Reader::open(p, Start::Next))
+}
+
+fn open_frames(cfg: &RunConfig, stream: &str) -> Result<FrameReader<FrameMeta>> {
+    retry(cfg, stream, |p| FrameReader::open(p, Start::Next))
+}
+
+fn retry<R>(
+    cfg: &RunConfig,
+    stream: &str,
+    f: impl Fn(&Path) -> Result<R, daq::ring::RingError>,
+) -> Result<R> {
     let p = path(cfg, stream);
-    Reader::open(&p, Start::Next).with_context(|| {
-        format!(
-            "attaching to daq's {stream} stream; start `daq record` (session {}) first",
-            cfg.session
-        )
-    })
+    let deadline = std::time::Instant::now() + cfg.warmup_timeout;
+    loop {
+        match f(&p) {
+            Ok(r) => return Ok(r),
+            Err(e) if std::time::Instant::now() >= deadline => {
+                return Err(e).with_context(|| {
+                    format!(
+                        "attaching to daq's {stream} stream (session {}); start `daq record` first, with that session name",
+                        cfg.session
+                    )
+                })
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(20)),
+        }
+    }
 }
 
 /// The newest target the inference thread produced (14 joints), as a ring record.
@@ -134,10 +159,8 @@ pub fn run(
     let mut wrench = open::<WrenchSample>(cfg, streams::WRENCH)?;
     let mut psm1 = open::<JointSample>(cfg, streams::PSM1_MEASURED)?;
     let mut psm2 = open::<JointSample>(cfg, streams::PSM2_MEASURED)?;
-    let mut left = FrameReader::<FrameMeta>::open(path(cfg, streams::LEFT), Start::Next)
-        .with_context(|| format!("attaching to the left camera of session {}", cfg.session))?;
-    let mut right = FrameReader::<FrameMeta>::open(path(cfg, streams::RIGHT), Start::Next)
-        .with_context(|| format!("attaching to the right camera of session {}", cfg.session))?;
+    let mut left = open_frames(cfg, streams::LEFT)?;
+    let mut right = open_frames(cfg, streams::RIGHT)?;
     let commands =
         Producer::<CommandSample>::create(path(cfg, streams::COMMANDS), 1024, ShmAccess::default())
             .context("creating the command ring (is another runner active on this session?)")?;
@@ -183,10 +206,11 @@ pub fn run(
         let ctl = control
             .join()
             .map_err(|_| anyhow::anyhow!("control thread panicked"))??;
-        let (observations, mut lat) = inf?;
+        let (observations, mut lat, skipped) = inf?;
         lat.sort_by(|a, b| a.total_cmp(b));
         Ok(RunSummary {
             observations,
+            skipped_observations: skipped,
             inference_ms_p50: percentile(&lat, 0.5),
             inference_ms_p99: percentile(&lat, 0.99),
             inference_ms_max: lat.last().copied().unwrap_or(f64::NAN),
@@ -329,7 +353,7 @@ fn inference_loop(
     last_frame_ns: &AtomicU64,
     done: &AtomicBool,
     stop: &AtomicBool,
-) -> Result<(u64, Vec<f64>)> {
+) -> Result<(u64, Vec<f64>, u64)> {
     let (wrench, psm1, psm2, left, right) = rings;
     let mut front = Frontend::new(cfg.preprocess);
     let stats = policy.stats().clone();
@@ -341,6 +365,7 @@ fn inference_loop(
     let mut step = 0u64;
     let mut latencies = Vec::new();
     let mut buf = Vec::new();
+    let mut skipped = 0u64;
     let dev = policy.device();
     while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Acquire) {
         // Drain every ring.
@@ -387,7 +412,16 @@ fn inference_loop(
         }
         front.advance(mono_now_ns().saturating_sub(MERGE_HOLDBACK_NS));
         let mut any = false;
+        // Answer only the newest observation: a backlog (inference slower than the
+        // camera) is skipped, not queued, so the policy always sees the present. The
+        // ensembler blends what it has; skipped frames are counted.
+        let mut newest = None;
         while let Some(obs) = front.pop() {
+            if newest.replace(obs).is_some() {
+                skipped += 1;
+            }
+        }
+        if let Some(obs) = newest {
             any = true;
             let t0 = mono_now_ns();
             let need_query = match &ensembler {
@@ -418,7 +452,9 @@ fn inference_loop(
                 open_chunk = a.iter().map(|v| *v as f64).collect();
             }
             match &mut ensembler {
-                Some(e) => e.step(step, &open_chunk[..chunk * 14], &mut goal),
+                // Steps are camera frames, so skipped frames leave gaps the ensembler
+                // skips (ACT's t is the control step; here that is the frame index).
+                Some(e) => e.step(obs.left_index as u64, &open_chunk[..chunk * 14], &mut goal),
                 None => {
                     let k = (step % chunk as u64) as usize;
                     goal.copy_from_slice(&open_chunk[k * 14..(k + 1) * 14]);
@@ -437,7 +473,7 @@ fn inference_loop(
             targets.beat(made);
             step += 1;
             if cfg.max_steps > 0 && step >= cfg.max_steps {
-                return Ok((step, latencies));
+                return Ok((step, latencies, skipped));
             }
         }
         if !any {
@@ -452,7 +488,7 @@ fn inference_loop(
             std::thread::sleep(Duration::from_micros(500));
         }
     }
-    Ok((step, latencies))
+    Ok((step, latencies, skipped))
 }
 
 fn command(
