@@ -333,14 +333,31 @@ impl RigConfig {
             }
         }
         if let Some(c) = &self.camera {
-            if c.driver != "mjpeg_http" {
-                return Err(invalid(format!(
-                    "camera.driver = {:?}: `daq record` drives \"mjpeg_http\" so far",
-                    c.driver
-                )));
-            }
-            for (k, u) in [("camera.left", &c.left), ("camera.right", &c.right)] {
-                parse_http_url(u).map_err(|m| invalid(format!("{k}: {m}")))?;
+            match c.driver.as_str() {
+                "mjpeg_http" => {
+                    for (k, u) in [("camera.left", &c.left), ("camera.right", &c.right)] {
+                        parse_http_url(u).map_err(|m| invalid(format!("{k}: {m}")))?;
+                    }
+                }
+                "v4l2" | "gstreamer" => {
+                    for (k, u) in [("camera.left", &c.left), ("camera.right", &c.right)] {
+                        if u.trim().is_empty() {
+                            return Err(invalid(format!(
+                                "{k} is empty: give the device (v4l2, e.g. /dev/video0) or the pipeline ending in appsink (gstreamer)"
+                            )));
+                        }
+                    }
+                    if c.driver == "gstreamer" && !cfg!(feature = "gstreamer") {
+                        return Err(invalid(
+                            "camera.driver = \"gstreamer\": this daq was built without GStreamer; rebuild with `cargo build --release -p daq --features gstreamer`".into(),
+                        ));
+                    }
+                }
+                other => {
+                    return Err(invalid(format!(
+                        "camera.driver = {other:?}: use \"mjpeg_http\", \"v4l2\" or \"gstreamer\""
+                    )))
+                }
             }
             check_capacity("camera.slots", c.slots).map_err(invalid)?;
         }
@@ -486,6 +503,24 @@ mod tests {
             "{e}"
         );
         assert!(!e.contains('\n'), "{e}");
+    }
+
+    #[test]
+    fn camera_drivers_are_checked() {
+        let rig = |driver: &str, left: &str| {
+            RigConfig::parse(
+                &format!("[camera]\ndriver = \"{driver}\"\nleft = \"{left}\"\nright = \"{left}\"\n"),
+                Path::new("r.toml"),
+            )
+        };
+        assert!(rig("v4l2", "/dev/video0").is_ok());
+        assert!(rig("mjpeg_http", "http://127.0.0.1:8090/left").is_ok());
+        let e = rig("v4l2", "").unwrap_err().to_string();
+        assert!(e.contains("camera.left is empty"), "{e}");
+        let e = rig("webcam", "x").unwrap_err().to_string();
+        assert!(e.contains("\"mjpeg_http\", \"v4l2\" or \"gstreamer\""), "{e}");
+        let g = rig("gstreamer", "videotestsrc ! jpegenc ! appsink");
+        assert_eq!(g.is_ok(), cfg!(feature = "gstreamer"), "{g:?}");
     }
 
     #[test]

@@ -345,11 +345,28 @@ impl Rig {
                     source,
                 })?;
                 b.rings.push((name.to_owned(), path.clone()));
-                let (addr, http_path) =
-                    crate::config::parse_http_url(url).map_err(RigError::CameraUrl)?;
-                let mc =
-                    crate::drivers::camera::mjpeg_http::MjpegHttpConfig::new(eye, addr, http_path);
-                let t = crate::drivers::camera::mjpeg_http::start(mc, pool)?;
+                use crate::drivers::camera as cam;
+                let t = match c.driver.as_str() {
+                    "v4l2" => {
+                        let mut vc =
+                            cam::v4l2::V4l2Config::new(eye, url.as_str(), c.width, c.height);
+                        vc.fps = c.fps.round().max(1.0) as u32;
+                        cam::v4l2::start(vc, pool)?
+                    }
+                    #[cfg(feature = "gstreamer")]
+                    "gstreamer" => cam::gstreamer::start(
+                        cam::gstreamer::GstConfig::new(eye, url.as_str()),
+                        pool,
+                    )?,
+                    _ => {
+                        let (addr, http_path) =
+                            crate::config::parse_http_url(url).map_err(RigError::CameraUrl)?;
+                        cam::mjpeg_http::start(
+                            cam::mjpeg_http::MjpegHttpConfig::new(eye, addr, http_path),
+                            pool,
+                        )?
+                    }
+                };
                 cameras.push(CameraStream {
                     eye,
                     path,
