@@ -10,6 +10,7 @@ pub mod device;
 pub mod ensemble;
 pub mod interp;
 pub mod model;
+pub mod parity;
 pub mod plot;
 pub mod runner;
 pub mod safety;

@@ -115,6 +115,26 @@ enum Cmd {
         #[arg(long, default_value_t = 2)]
         threads: i32,
     },
+    /// Check train/serve parity on your own data: replay a recording through the
+    /// runner's streaming preprocessing and compare every observation with the ACT
+    /// episode `host build` made from it (exit 1 if any differs).
+    Parity {
+        /// The episode's MCAP.
+        #[arg(long)]
+        recording: PathBuf,
+        /// The episode_N.hdf5 built from it.
+        #[arg(long)]
+        episode: PathBuf,
+        /// The image size the dataset was built with (`host build --resize`), WxH.
+        #[arg(long)]
+        image: String,
+        /// `host build --ft-window` (e.g. 50ms, 0.05s, 40).
+        #[arg(long, default_value = "50ms")]
+        ft_window: String,
+        /// `host build --stereo-tolerance-ms`.
+        #[arg(long, default_value_t = 10.0)]
+        stereo_tolerance_ms: f64,
+    },
     /// Print a preset as TOML, to start a config file from.
     Config {
         #[arg(long, default_value = "tiny")]
@@ -215,6 +235,24 @@ fn main() -> Result<()> {
             let stop = std::sync::atomic::AtomicBool::new(false);
             let summary = policy::runner::run(policy.as_ref(), chunk, &cfg, &stop)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Cmd::Parity {
+            recording,
+            episode,
+            image,
+            ft_window,
+            stereo_tolerance_ms,
+        } => {
+            let pre = schemas::preprocess::PreprocessConfig {
+                ft_window: schemas::preprocess::FtWindow::parse(&ft_window)
+                    .with_context(|| format!("--ft-window {ft_window}: use 50ms, 0.05s or 40"))?,
+                stereo_tolerance_ns: (stereo_tolerance_ms * 1e6) as u64,
+            };
+            let rep = policy::parity::check(&recording, &episode, pre, parse_hw(&image)?)?;
+            println!("{}", serde_json::to_string_pretty(&rep)?);
+            if !rep.holds(1e-6) {
+                bail!("the runner would not see what the dataset holds (see the figures above)");
+            }
         }
         Cmd::Config { preset: p } => {
             print!("{}", toml::to_string(&preset(&p)?)?);
