@@ -287,7 +287,10 @@ pub fn histogram(x: &[f64], width: f64, bins: usize) -> Vec<f64> {
     h
 }
 
-fn font_once() -> Result<()> {
+/// Registers a TrueType font for plotters' text once per process (DejaVu or Liberation
+/// from the usual places, or `FORCEACT_FONT`). Every crate drawing figures calls it:
+/// with plotters' `ab_glyph` feature, text fails without a registered font.
+pub fn font_once() -> Result<()> {
     use std::sync::OnceLock;
     static FONT: OnceLock<Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {

@@ -9,6 +9,7 @@ pub fn loss_curve(path: &Path, history: &[LossPoint]) -> Result<()> {
     if history.is_empty() {
         return Ok(());
     }
+    host::report::font_once()?;
     let root = SVGBackend::new(path, (800, 480)).into_drawing_area();
     root.fill(&WHITE)?;
     let max_step = history.last().map(|p| p.step).unwrap_or(1).max(1);

@@ -156,7 +156,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
             });
             acc = (0.0, 0.0, 0);
             checkpoint::save(&opts.out, &vs, cfg, &stats, &state)?;
-            crate::plot::loss_curve(&opts.out.join("loss.svg"), &state.history)?;
+            // A figure that cannot be drawn (no font) must not stop a training run.
+            if let Err(e) = crate::plot::loss_curve(&opts.out.join("loss.svg"), &state.history) {
+                tracing::warn!("loss curve not drawn: {e:#}");
+            }
         }
     }
     if let Some(b) = bar {
