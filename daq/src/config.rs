@@ -509,7 +509,9 @@ mod tests {
     fn camera_drivers_are_checked() {
         let rig = |driver: &str, left: &str| {
             RigConfig::parse(
-                &format!("[camera]\ndriver = \"{driver}\"\nleft = \"{left}\"\nright = \"{left}\"\n"),
+                &format!(
+                    "[camera]\ndriver = \"{driver}\"\nleft = \"{left}\"\nright = \"{left}\"\n"
+                ),
                 Path::new("r.toml"),
             )
         };
@@ -518,7 +520,10 @@ mod tests {
         let e = rig("v4l2", "").unwrap_err().to_string();
         assert!(e.contains("camera.left is empty"), "{e}");
         let e = rig("webcam", "x").unwrap_err().to_string();
-        assert!(e.contains("\"mjpeg_http\", \"v4l2\" or \"gstreamer\""), "{e}");
+        assert!(
+            e.contains("\"mjpeg_http\", \"v4l2\" or \"gstreamer\""),
+            "{e}"
+        );
         let g = rig("gstreamer", "videotestsrc ! jpegenc ! appsink");
         assert_eq!(g.is_ok(), cfg!(feature = "gstreamer"), "{g:?}");
     }
