@@ -1,11 +1,22 @@
 //! forceact acquisition: device drivers, the shared-memory rings they publish into,
 //! the MCAP recorder and episode control.
+//!
+//! Under `--cfg loom` (the ring's model check) only the ring is built: everything else
+//! needs the shared-memory parts, which loom cannot model.
 
-pub mod cli;
-pub mod config;
-pub mod drivers;
-pub mod monitor;
-pub mod recorder;
-pub mod rig;
 pub mod ring;
+
+#[cfg(not(loom))]
+pub mod cli;
+#[cfg(not(loom))]
+pub mod config;
+#[cfg(not(loom))]
+pub mod drivers;
+#[cfg(not(loom))]
+pub mod monitor;
+#[cfg(not(loom))]
+pub mod recorder;
+#[cfg(not(loom))]
+pub mod rig;
+#[cfg(not(loom))]
 pub mod session;
