@@ -108,6 +108,21 @@ impl Core {
         self.word(W_STATE).store(STATE_CLOSED, Ordering::Release);
     }
 
+    /// A producer's shutdown: mark the ring closed and remove its file name, if it is a
+    /// shared-memory ring and no newer producer has replaced the file. Readers that
+    /// still map it keep reading and see the ring closed.
+    pub(crate) fn shut_down(&self, path: Option<&std::path::Path>) {
+        self.close();
+        #[cfg(not(loom))]
+        if let (Some(path), Some(file)) = (path, self.region.file()) {
+            if super::shm::same_file(path, file) {
+                let _ = std::fs::remove_file(path);
+            }
+        }
+        #[cfg(loom)]
+        let _ = path;
+    }
+
     pub(crate) fn is_closed(&self) -> bool {
         self.word(W_STATE).load(Ordering::Acquire) == STATE_CLOSED
     }
@@ -123,6 +138,19 @@ pub(crate) struct Cursor {
 }
 
 impl Cursor {
+    /// A cursor at the newest sample (`Next`) or the oldest still intact (`Oldest`).
+    pub(crate) fn at(core: &Core, start: super::Start) -> Self {
+        let head = core.head();
+        let next = match start {
+            super::Start::Next => head,
+            super::Start::Oldest => head.saturating_sub(core.geo.capacity - 1),
+        };
+        Cursor {
+            next,
+            ..Cursor::default()
+        }
+    }
+
     /// Reads the next sample with `copy`, skipping (and counting) whatever the producer
     /// has overwritten. Returns the number of samples lost just before this one.
     ///

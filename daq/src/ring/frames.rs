@@ -123,13 +123,10 @@ impl<M: Sample> FrameProducer<M> {
 
 impl<M: Sample> Drop for FrameProducer<M> {
     fn drop(&mut self) {
-        self.core.close();
         #[cfg(not(loom))]
-        if let (Some(path), Some(file)) = (&self.path, self.core.region.file()) {
-            if shm::same_file(path, file) {
-                let _ = std::fs::remove_file(path);
-            }
-        }
+        self.core.shut_down(self.path.as_deref());
+        #[cfg(loom)]
+        self.core.shut_down(None);
     }
 }
 
@@ -151,17 +148,9 @@ pub struct FrameReader<M: Sample> {
 
 impl<M: Sample> FrameReader<M> {
     fn new(core: Arc<Core>, start: Start) -> Self {
-        let head = core.head();
-        let next = match start {
-            Start::Next => head,
-            Start::Oldest => head.saturating_sub(core.geo.capacity - 1),
-        };
         FrameReader {
+            cursor: Cursor::at(&core, start),
             core,
-            cursor: Cursor {
-                next,
-                ..Cursor::default()
-            },
             _m: PhantomData,
         }
     }

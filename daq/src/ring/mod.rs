@@ -160,15 +160,10 @@ impl<T: Sample> Producer<T> {
 
 impl<T: Sample> Drop for Producer<T> {
     fn drop(&mut self) {
-        self.core.close();
         #[cfg(not(loom))]
-        if let (Some(path), Some(file)) = (&self.path, self.core.region.file()) {
-            // Remove the name only if no newer producer has replaced the file. Readers
-            // that still map it keep reading and see the ring closed.
-            if shm::same_file(path, file) {
-                let _ = std::fs::remove_file(path);
-            }
-        }
+        self.core.shut_down(self.path.as_deref());
+        #[cfg(loom)]
+        self.core.shut_down(None);
     }
 }
 
@@ -210,17 +205,9 @@ pub struct Reader<T: Sample> {
 
 impl<T: Sample> Reader<T> {
     fn new(core: Arc<Core>, start: Start) -> Self {
-        let head = core.head();
-        let next = match start {
-            Start::Next => head,
-            Start::Oldest => head.saturating_sub(core.geo.capacity - 1),
-        };
         Reader {
+            cursor: Cursor::at(&core, start),
             core,
-            cursor: Cursor {
-                next,
-                ..Cursor::default()
-            },
             _t: PhantomData,
         }
     }
