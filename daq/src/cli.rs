@@ -59,9 +59,14 @@ struct RecordArgs {
     /// With --sim: no simulated camera (wrench and joints only; saves the JPEG work).
     #[arg(long, requires = "sim")]
     no_camera: bool,
-    /// With --sim: seed of the first simulated episode (episode k uses seed + k).
+    /// With --sim: seed of the first simulated episode (episode k uses seed + k): the
+    /// tissue's position, orientation and height are drawn from it.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// With --sim: the simulated tissue, `seen` (55 kPa, the demonstrations' tissue) or
+    /// `unseen` (151 kPa, the paper's generalisation test).
+    #[arg(long, default_value = "seen", value_parser = ["seen", "unseen"], requires = "sim")]
+    sim_material: String,
     /// Unattended: record N episodes of --duration seconds, then quit.
     #[arg(long)]
     episodes: Option<u32>,
@@ -234,6 +239,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         sim_control,
         expert,
         seed: a.seed,
+        sim_material: a.sim_material.clone(),
         tui,
         // Without the monitor (no terminal, or --no-tui) stdin takes protocol lines.
         stdin_commands: !tui,

@@ -132,6 +132,9 @@ pub struct AtiSection {
     pub torque_units: String,
     /// Tare (host-side, averaging `bias_samples`) when daq starts.
     pub bias_at_start: bool,
+    /// Tare again at the start of every episode (the tool must be off the tissue then,
+    /// as a technician biases the sensor before each trial).
+    pub bias_each_episode: bool,
     pub bias_samples: u32,
     /// `frame_id` of the wrench messages.
     pub frame_id: String,
@@ -153,6 +156,7 @@ impl Default for AtiSection {
             force_units: "N".into(),
             torque_units: "Nm".into(),
             bias_at_start: false,
+            bias_each_episode: false,
             bias_samples: 100,
             frame_id: "ati_ft".into(),
             ring_capacity: 1 << 16,

@@ -133,6 +133,8 @@ pub struct Rig {
     psms: Vec<PsmDriver>,
     relay: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
     pub sim: Option<SimRig>,
+    /// `ati.bias_each_episode`.
+    bias_each_episode: bool,
 }
 
 /// `<dir>/forceact.<session>.<stream>`.
@@ -228,10 +230,14 @@ impl Rig {
             let sim = sim::rig::Sim::start(sc).map_err(|e| RigError::Sim(e.to_string()))?;
             let ports = sim.ports().clone();
             let missing = || RigError::Sim("a device did not report its port".into());
+            // Tared before every episode, as the lab biases the sensor before each trial:
+            // force is then the tool's load, without the board's weight or drift.
             let sec = crate::config::AtiSection {
                 sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
                 local: "127.0.0.1:0".into(),
                 rate_hz: opts.ati_rate_hz,
+                bias_at_start: true,
+                bias_each_episode: true,
                 ..Default::default()
             };
             let resolved = AtiResolved {
@@ -383,7 +389,9 @@ impl Rig {
         }
         let mut wrench = None;
         let mut ati = None;
+        let mut bias_each_episode = false;
         if let Some((r, sec)) = ati_plan {
+            bias_each_episode = sec.bias_each_episode;
             let ring = b.create::<WrenchSample>("wrench", sec.ring_capacity)?;
             let handle = ring.handle();
             let mut ac = AtiConfig::new(r.sensor);
@@ -449,7 +457,20 @@ impl Rig {
             psms,
             relay,
             sim,
+            bias_each_episode,
         })
+    }
+
+    /// Tares the F/T sensor if the rig asks for it at every episode
+    /// (`ati.bias_each_episode`); returns whether it did.
+    pub fn bias_for_episode(&self) -> bool {
+        match (&self.ati, self.bias_each_episode) {
+            (Some(a), true) => {
+                a.request_bias();
+                true
+            }
+            _ => false,
+        }
     }
 
     /// Whether every driver thread still runs.

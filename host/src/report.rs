@@ -35,6 +35,122 @@ pub struct ReportArgs {
     /// Ignore the tissue metadata: one table for everything.
     #[arg(long)]
     pub no_tissue_split: bool,
+    /// Published numbers to print beside each table: `paper` (the paper's Tables I and
+    /// II and its human demonstrator, built in) or a TOML file of the same shape
+    /// (host/reference/paper.toml).
+    #[arg(long)]
+    pub reference: Option<String>,
+}
+
+/// Published results to compare a run with (host/reference/paper.toml).
+#[derive(Clone, Debug, serde::Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Reference {
+    pub source: String,
+    #[serde(default)]
+    pub table: Vec<RefTable>,
+    #[serde(default)]
+    pub baseline: Vec<RefBaseline>,
+}
+
+/// One published table, matched to a run's table by tissue.
+#[derive(Clone, Debug, serde::Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefTable {
+    pub tissue: String,
+    pub title: String,
+    #[serde(default)]
+    pub welch: Option<String>,
+    pub rows: Vec<RefRow>,
+}
+
+#[derive(Clone, Debug, serde::Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefRow {
+    pub policy: String,
+    /// `all` or `successful` rollouts.
+    pub set: String,
+    pub mean: f64,
+    pub std: f64,
+    pub max: f64,
+    #[serde(default)]
+    pub success_rate: Option<f64>,
+}
+
+/// A published baseline without a table of its own (the human demonstrator).
+#[derive(Clone, Debug, serde::Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefBaseline {
+    pub name: String,
+    pub mean: f64,
+    pub std: f64,
+    pub success_rate: f64,
+}
+
+/// The paper's numbers, built in.
+pub const PAPER_REFERENCE: &str = include_str!("../reference/paper.toml");
+
+impl Reference {
+    /// `paper` or a path to a TOML file.
+    pub fn load(what: &str) -> Result<Reference> {
+        let (text, name) = if what == "paper" {
+            (
+                PAPER_REFERENCE.to_owned(),
+                "the built-in paper reference".to_owned(),
+            )
+        } else {
+            (
+                std::fs::read_to_string(what)
+                    .with_context(|| format!("--reference {what}: cannot read"))?,
+                what.to_owned(),
+            )
+        };
+        toml::from_str(&text).with_context(|| format!("{name}: not a valid reference file"))
+    }
+
+    /// The Markdown printed under a run's table of `tissue`.
+    pub fn markdown(&self, tissue: &str) -> String {
+        let mut s = String::new();
+        for t in self.table.iter().filter(|t| t.tissue == tissue) {
+            s += &format!(
+                "\n#### {}\n\n| Policy | Mean Force (N) | Std. Dev. of Force (N) | Max Force (N) | Success Rate |\n|---|---|---|---|---|\n",
+                t.title
+            );
+            for r in &t.rows {
+                let set = if r.set == "successful" {
+                    "Successful Rollouts"
+                } else {
+                    "All Rollouts"
+                };
+                s += &format!(
+                    "| {} ({set}) | {:.2} | {:.2} | {:.2} | {} |\n",
+                    r.policy,
+                    r.mean,
+                    r.std,
+                    r.max,
+                    r.success_rate
+                        .map(|v| format!("{:.0}%", v * 100.0))
+                        .unwrap_or_default()
+                );
+            }
+            if let Some(w) = &t.welch {
+                s += &format!("\nWelch t-test in the paper: {w}\n");
+            }
+        }
+        if !s.is_empty() {
+            for b in &self.baseline {
+                s += &format!(
+                    "\n{}: {:.0}% success, {:.2} ± {:.2} N.\n",
+                    b.name,
+                    b.success_rate * 100.0,
+                    b.mean,
+                    b.std
+                );
+            }
+            s += &format!("\nSource: {}.\n", self.source);
+        }
+        s
+    }
 }
 
 /// Pooled statistics of a set of force samples.
@@ -515,12 +631,14 @@ pub fn run(args: &ReportArgs) -> Result<()> {
         policies.push((name, ok));
     }
     let tables = tables(&policies, !args.no_tissue_split)?;
+    let reference = args.reference.as_deref().map(Reference::load).transpose()?;
     write_outputs(
         &args.out,
         &policies,
         &tables,
         args.bin_width,
         !args.no_tissue_split,
+        reference.as_ref(),
     )
 }
 
@@ -538,6 +656,7 @@ pub fn write_outputs(
     tables: &[Table],
     bin_width: f64,
     split_tissue: bool,
+    reference: Option<&Reference>,
 ) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
     let fonts = font_once();
@@ -553,9 +672,13 @@ pub fn write_outputs(
         };
         let stem = format!("table{}_{}", i + 1, tissue);
         let title = format!("Table {}: rollouts on the {} tissue", roman(i), tissue);
-        md += &t.markdown(&title);
+        let mut table_md = t.markdown(&title);
+        if let Some(r) = reference {
+            table_md += &r.markdown(&t.tissue);
+        }
+        md += &table_md;
         md.push('\n');
-        std::fs::write(out.join(format!("{stem}.md")), t.markdown(&title))?;
+        std::fs::write(out.join(format!("{stem}.md")), &table_md)?;
         std::fs::write(out.join(format!("{stem}.csv")), t.csv())?;
         if fonts.is_err() {
             continue;
@@ -633,7 +756,9 @@ pub fn write_outputs(
     }
     std::fs::write(
         out.join("report.json"),
-        serde_json::to_vec_pretty(&serde_json::json!({"tables": tables, "rollouts": by_policy}))?,
+        serde_json::to_vec_pretty(
+            &serde_json::json!({"tables": tables, "rollouts": by_policy, "reference": reference}),
+        )?,
     )?;
     Ok(())
 }

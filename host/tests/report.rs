@@ -88,6 +88,7 @@ fn tables_and_figures_from_rollouts() {
         out: out.clone(),
         bin_width: 0.5,
         no_tissue_split: false,
+        reference: Some("paper".into()),
     })
     .unwrap();
     let j: serde_json::Value =
@@ -117,6 +118,15 @@ fn tables_and_figures_from_rollouts() {
         "{md}"
     );
     assert!(md.contains("t = -4.076"), "{md}");
+    // The paper's Table I sits under the seen table, Table II under the unseen one.
+    assert!(
+        md.contains("| No Force Policy (All Rollouts) | 0.47 | 0.80 | 7.08 | 26% |"),
+        "{md}"
+    );
+    assert!(md.contains("100% success, 0.14 ± 0.30 N"), "{md}");
+    assert!(!md.contains("Table II"), "{md}");
+    let md2 = std::fs::read_to_string(out.join("table2_unseen.md")).unwrap();
+    assert!(md2.contains("t = -40.5"), "{md2}");
     let csv = std::fs::read_to_string(out.join("table2_unseen.csv")).unwrap();
     assert!(csv.starts_with("policy,rollouts,set,"), "{csv}");
     for stem in [
@@ -142,4 +152,19 @@ fn histogram_is_normalised() {
     let h = report::histogram(&[0.1, 0.2, 0.6, 1.4, 9.0], 0.5, 4);
     assert_eq!(h, vec![0.4, 0.2, 0.2, 0.2]);
     assert!((h.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+}
+
+#[test]
+fn a_bad_reference_file_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("ref.toml");
+    std::fs::write(&bad, "source = \"x\"\n[[table]]\ntissue = 1\n").unwrap();
+    let e = report::Reference::load(bad.to_str().unwrap()).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("ref.toml") && msg.contains("not a valid reference"),
+        "{msg}"
+    );
+    let e = report::Reference::load("/nonexistent/ref.toml").unwrap_err();
+    assert!(format!("{e:#}").contains("cannot read"), "{e:#}");
 }

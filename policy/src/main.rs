@@ -76,44 +76,35 @@ enum Cmd {
         /// The daq session to attach to (`daq record --session NAME`).
         #[arg(long)]
         session: String,
-        /// A `policy train` checkpoint folder.
-        #[arg(long, conflicts_with = "torchscript")]
-        checkpoint: Option<PathBuf>,
-        /// A TorchScript policy (see the contract in the README) ...
-        #[arg(long, requires = "stats")]
-        torchscript: Option<PathBuf>,
-        /// ... and its statistics file (stats.json format).
-        #[arg(long)]
-        stats: Option<PathBuf>,
-        /// Chunk length of the TorchScript policy (a checkpoint knows its own).
-        #[arg(long, default_value_t = 100)]
-        chunk: usize,
-        /// Image size the policy expects, WxH (a checkpoint knows its own).
-        #[arg(long, default_value = "640x480")]
-        image: String,
-        /// Folder of daq's rings.
-        #[arg(long, default_value = "/dev/shm")]
-        ring_dir: PathBuf,
-        /// Execute whole chunks open-loop instead of temporal ensembling.
-        #[arg(long)]
-        chunks: bool,
-        /// Temporal ensembling coefficient (ACT: 0.01; oldest prediction weighted most).
-        #[arg(long, default_value_t = 0.01)]
-        k: f64,
-        /// servo_jp rate, Hz.
-        #[arg(long, default_value_t = 100.0)]
-        command_hz: f64,
-        /// Hold when |F| exceeds this, N.
-        #[arg(long, default_value_t = 5.0)]
-        force_limit: f64,
+        #[command(flatten)]
+        policy: PolicyArgs,
         /// Stop after this many policy steps (0 = until Ctrl-C or a hold).
         #[arg(long, default_value_t = 0)]
         steps: u64,
-        #[arg(long, default_value = "auto")]
-        device: String,
-        /// CPU threads for libtorch.
-        #[arg(long, default_value_t = 2)]
-        threads: i32,
+    },
+    /// Judged rollouts: start an episode through daq's control socket, run the policy
+    /// for --seconds, stop the episode, repeat.
+    ///
+    /// Each rollout is one episode of the running `daq record` session (its MCAP holds
+    /// the sensors and every command with the runner's timing). With `daq record --sim
+    /// --no-expert` the simulator resets the tissue at every start and judges every
+    /// stop under the paper's three conditions; on the real rig the operator labels.
+    /// Prints one JSON line per rollout, then a summary.
+    Rollout {
+        /// The daq session folder, `<out>/<session>` (holds control.sock, session.json).
+        #[arg(long)]
+        session_dir: PathBuf,
+        #[command(flatten)]
+        policy: PolicyArgs,
+        /// Number of rollouts.
+        #[arg(long, default_value_t = 50)]
+        rollouts: u32,
+        /// Length of a rollout, seconds.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// When done, tell daq to quit (ends its session).
+        #[arg(long)]
+        quit_daq: bool,
     },
     /// Check train/serve parity on your own data: replay a recording through the
     /// runner's streaming preprocessing and compare every observation with the ACT
@@ -140,6 +131,104 @@ enum Cmd {
         #[arg(long, default_value = "tiny")]
         preset: String,
     },
+}
+
+/// Which policy to run and how (shared by `run` and `rollout`).
+#[derive(clap::Args)]
+struct PolicyArgs {
+    /// A `policy train` checkpoint folder.
+    #[arg(long, conflicts_with = "torchscript")]
+    checkpoint: Option<PathBuf>,
+    /// A TorchScript policy (see the contract in the README) ...
+    #[arg(long, requires = "stats")]
+    torchscript: Option<PathBuf>,
+    /// ... and its statistics file (stats.json format).
+    #[arg(long)]
+    stats: Option<PathBuf>,
+    /// Chunk length of the TorchScript policy (a checkpoint knows its own).
+    #[arg(long, default_value_t = 100)]
+    chunk: usize,
+    /// Image size the policy expects, WxH (a checkpoint knows its own).
+    #[arg(long, default_value = "640x480")]
+    image: String,
+    /// Folder of daq's rings.
+    #[arg(long, default_value = "/dev/shm")]
+    ring_dir: PathBuf,
+    /// Execute whole chunks open-loop instead of temporal ensembling.
+    #[arg(long)]
+    chunks: bool,
+    /// Temporal ensembling coefficient (ACT: 0.01; oldest prediction weighted most).
+    #[arg(long, default_value_t = 0.01)]
+    k: f64,
+    /// servo_jp rate, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    command_hz: f64,
+    /// Hold when |F| exceeds this, N.
+    #[arg(long, default_value_t = 5.0)]
+    force_limit: f64,
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// CPU threads for libtorch (1 is best for the tiny preset on a machine that also
+    /// runs daq: more threads fight the control loop and the recorder for cores).
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    /// SCHED_FIFO priority of the 100 Hz control thread (0 = normal scheduler). Needs
+    /// CAP_SYS_NICE (root, or LimitRTPRIO in a systemd unit); without it a warning
+    /// says so and the loop runs unprivileged.
+    #[arg(long, default_value_t = 50)]
+    rt_priority: i32,
+}
+
+type Loaded = (Box<dyn ChunkPolicy>, usize, policy::runner::RunConfig);
+
+/// Loads the policy and builds the runner's configuration for `session`.
+fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
+    tch::set_num_threads(a.threads.max(1));
+    let device = parse_device(&a.device)?
+        .resolve()
+        .map_err(anyhow::Error::msg)?;
+    let (policy, chunk, hw): (Box<dyn ChunkPolicy>, usize, (u32, u32)) =
+        match (a.checkpoint, a.torchscript) {
+            (Some(dir), _) => {
+                let l = policy::checkpoint::load(&dir, device)?;
+                let (c, hw) = (
+                    l.config.chunk_size as usize,
+                    (l.config.image_width as u32, l.config.image_height as u32),
+                );
+                (
+                    Box::new(NativePolicy {
+                        act: l.act,
+                        stats: l.stats,
+                        vs: l.vs,
+                    }),
+                    c,
+                    hw,
+                )
+            }
+            (None, Some(ts)) => {
+                let stats = a.stats.context("--torchscript needs --stats")?;
+                (
+                    Box::new(ScriptedPolicy::load(&ts, &stats, device)?),
+                    a.chunk,
+                    parse_hw(&a.image)?,
+                )
+            }
+            (None, None) => {
+                bail!(
+                    "give --checkpoint DIR (from policy train) or --torchscript FILE --stats FILE"
+                )
+            }
+        };
+    let mut cfg = policy::runner::default_config(session, &a.ring_dir, hw);
+    cfg.execution = if a.chunks {
+        Execution::Chunks
+    } else {
+        Execution::Ensemble { k: a.k }
+    };
+    cfg.command_hz = a.command_hz;
+    cfg.safety.force_limit_n = a.force_limit;
+    cfg.rt_priority = a.rt_priority;
+    Ok((policy, chunk, cfg))
 }
 
 fn parse_device(s: &str) -> Result<DeviceChoice> {
@@ -175,66 +264,58 @@ fn main() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Run {
             session,
-            checkpoint,
-            torchscript,
-            stats,
-            chunk,
-            image,
-            ring_dir,
-            chunks,
-            k,
-            command_hz,
-            force_limit,
+            policy: a,
             steps,
-            device,
-            threads,
         } => {
-            tch::set_num_threads(threads.max(1));
-            let device = parse_device(&device)?
-                .resolve()
-                .map_err(anyhow::Error::msg)?;
-            let (policy, chunk, hw): (Box<dyn ChunkPolicy>, usize, (u32, u32)) =
-                match (checkpoint, torchscript) {
-                    (Some(dir), _) => {
-                        let l = policy::checkpoint::load(&dir, device)?;
-                        let (c, hw) = (
-                            l.config.chunk_size as usize,
-                            (l.config.image_width as u32, l.config.image_height as u32),
-                        );
-                        (
-                            Box::new(NativePolicy {
-                                act: l.act,
-                                stats: l.stats,
-                                vs: l.vs,
-                            }),
-                            c,
-                            hw,
-                        )
-                    }
-                    (None, Some(ts)) => {
-                        let stats = stats.context("--torchscript needs --stats")?;
-                        (
-                            Box::new(ScriptedPolicy::load(&ts, &stats, device)?),
-                            chunk,
-                            parse_hw(&image)?,
-                        )
-                    }
-                    (None, None) => bail!(
-                    "give --checkpoint DIR (from policy train) or --torchscript FILE --stats FILE"
-                ),
-                };
-            let mut cfg = policy::runner::default_config(&session, &ring_dir, hw);
-            cfg.execution = if chunks {
-                Execution::Chunks
-            } else {
-                Execution::Ensemble { k }
-            };
-            cfg.command_hz = command_hz;
-            cfg.safety.force_limit_n = force_limit;
+            let (policy, chunk, mut cfg) = load_policy(a, &session)?;
             cfg.max_steps = steps;
             let stop = std::sync::atomic::AtomicBool::new(false);
             let summary = policy::runner::run(policy.as_ref(), chunk, &cfg, &stop)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+        Cmd::Rollout {
+            session_dir,
+            policy: a,
+            rollouts,
+            seconds,
+            quit_daq,
+        } => {
+            let session = session_dir
+                .file_name()
+                .and_then(|n| n.to_str())
+                .with_context(|| {
+                    format!(
+                        "--session-dir {}: give <out>/<session>",
+                        session_dir.display()
+                    )
+                })?
+                .to_owned();
+            let (policy, chunk, cfg) = load_policy(a, &session)?;
+            let opts = policy::rollout::RolloutOptions {
+                session_dir: session_dir.clone(),
+                rollouts,
+                seconds,
+            };
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let results =
+                policy::rollout::rollouts(policy.as_ref(), chunk, &cfg, &opts, &stop, |r| {
+                    println!("{}", serde_json::to_string(r).unwrap_or_default());
+                })?;
+            let ok = results.iter().filter(|r| r.label == "success").count();
+            let misses: u64 = results.iter().map(|r| r.runner.deadline_misses).sum();
+            let held = results.iter().filter(|r| r.runner.held.is_some()).count();
+            eprintln!(
+                "policy rollout: {} rollouts, {ok} successful, {held} held by the safety gate, \
+                 {misses} missed control deadlines",
+                results.len()
+            );
+            if quit_daq {
+                let ctl = policy::rollout::DaqControl::connect(
+                    &session_dir,
+                    std::time::Duration::from_secs(5),
+                )?;
+                eprintln!("daq: {}", ctl.send("quit")?);
+            }
         }
         Cmd::Parity {
             recording,

@@ -66,6 +66,14 @@ pub struct RunConfig {
     pub warmup_timeout: Duration,
     /// Late control ticks in a row tolerated before holding.
     pub deadline_grace: u32,
+    /// Start only from setpoints stamped at or after this (`CLOCK_MONOTONIC` ns): a
+    /// rollout begun right after a simulator reset must not start from the previous
+    /// episode's pose.
+    pub not_before_ns: u64,
+    /// `SCHED_FIFO` priority of the control thread (1–99; 0 = the normal scheduler). If
+    /// the process may not raise it (no `CAP_SYS_NICE` / `LimitRTPRIO`), the run goes on
+    /// under the normal scheduler with a warning.
+    pub rt_priority: i32,
 }
 
 /// What a run did.
@@ -226,7 +234,8 @@ fn wait_start(cfg: &RunConfig) -> Result<[[f64; PSM_JOINTS]; 2]> {
     let deadline = std::time::Instant::now() + cfg.warmup_timeout;
     loop {
         if let (Some(a), Some(b)) = (sp1.latest(), sp2.latest()) {
-            if a.position.iter().chain(&b.position).all(|v| v.is_finite()) {
+            let fresh = a.t_mono_ns >= cfg.not_before_ns && b.t_mono_ns >= cfg.not_before_ns;
+            if fresh && a.position.iter().chain(&b.position).all(|v| v.is_finite()) {
                 return Ok([a.position, b.position]);
             }
         }
@@ -525,6 +534,15 @@ fn control_loop(
     let wrench = open::<WrenchSample>(cfg, streams::WRENCH)?;
     let psm1 = open::<JointSample>(cfg, streams::PSM1_MEASURED)?;
     let psm2 = open::<JointSample>(cfg, streams::PSM2_MEASURED)?;
+    if cfg.rt_priority > 0 {
+        if let Err(e) = realtime(cfg.rt_priority) {
+            tracing::warn!(
+                "control thread stays on the normal scheduler: SCHED_FIFO {} refused ({e}); \
+                 grant CAP_SYS_NICE or LimitRTPRIO, or pass --rt-priority 0",
+                cfg.rt_priority
+            );
+        }
+    }
     let period_ns = (1e9 / cfg.command_hz) as u64;
     let policy_period_ns = (1e9 / cfg.camera_hz) as u64;
     let mut gates = [
@@ -660,6 +678,21 @@ fn control_loop(
     Ok(sum)
 }
 
+/// Puts the calling thread under `SCHED_FIFO` at `priority`: on a loaded machine the
+/// 100 Hz control tick then preempts inference, image decoding and the recorder.
+fn realtime(priority: i32) -> std::io::Result<()> {
+    let param = libc::sched_param {
+        sched_priority: priority.clamp(1, 99),
+    };
+    // SAFETY: plain syscall on the calling thread with a valid parameter struct.
+    let r = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::from_raw_os_error(r))
+    }
+}
+
 fn describe(arm: Arm, r: HoldReason) -> String {
     format!("{}: {r}", arm.name())
 }
@@ -678,5 +711,7 @@ pub fn default_config(session: &str, ring_dir: &Path, image_hw: (u32, u32)) -> R
         max_steps: 0,
         warmup_timeout: Duration::from_secs(10),
         deadline_grace: 2,
+        not_before_ns: 0,
+        rt_priority: 0,
     }
 }

@@ -9,9 +9,11 @@
 //! is the authority for labels). `discard` while recording stops the episode and marks
 //! it discarded; after a stop it marks the last one. Files are never deleted.
 //!
-//! With the simulated rig and the scripted expert, every start also starts a simulator
-//! episode (seeded by the episode number) and runs the expert in a thread; at the stop
-//! the simulator's judge labels the episode (the operator can still relabel it).
+//! With the simulated rig, every start also starts a simulator episode (seeded by the
+//! episode number, on the chosen material) and, unless `--no-expert`, runs the scripted
+//! expert in a thread; at the stop the simulator's judge labels the episode (the
+//! operator can still relabel it). Without the expert something else drives the arms
+//! through the command ring: a policy rollout is judged like a demonstration.
 
 pub mod control;
 pub mod expert;
@@ -66,6 +68,8 @@ pub struct SessionOptions {
     pub sim_control: Option<SocketAddr>,
     pub expert: bool,
     pub seed: u64,
+    /// The simulated tissue (`seen` or `unseen`).
+    pub sim_material: String,
     pub tui: bool,
     pub stdin_commands: bool,
 }
@@ -510,9 +514,10 @@ impl Controller<'_> {
         }
         self.join_expert();
         let episode = self.next_episode;
-        if let (Some(control), true) = (self.opts.sim_control, self.opts.expert) {
+        if let Some(control) = self.opts.sim_control {
             let seed = self.opts.seed + episode as u64;
-            let body = serde_json::json!({"seed": seed, "material": "seen"}).to_string();
+            let body =
+                serde_json::json!({"seed": seed, "material": self.opts.sim_material}).to_string();
             match sim::http::request(
                 control,
                 "POST",
@@ -530,6 +535,8 @@ impl Controller<'_> {
                 Err(e) => return format!("error: the simulator did not answer: {e}"),
             }
         }
+        // After the simulator reset (the tool is off the tissue), before the first sample.
+        self.rig.bias_for_episode();
         let file = rec::episode_file_name(&self.opts.session, episode);
         let path = self.opts.dir.join(&file);
         let start = mono_now_ns();
@@ -572,9 +579,7 @@ impl Controller<'_> {
         let stop = mono_now_ns();
         let mut label = label;
         let mut judged = String::new();
-        if let (Some(control), true, Label::Unlabelled) =
-            (self.opts.sim_control, self.opts.expert, label)
-        {
+        if let (Some(control), Label::Unlabelled) = (self.opts.sim_control, label) {
             match judge(control) {
                 Ok((ok, text)) => {
                     label = if ok { Label::Success } else { Label::Failure };
