@@ -2,7 +2,8 @@
 """A straightforward Python version of `host build --format act`, as a data engineer
 would write it (mcap + mcap-ros2-support + numpy + Pillow + h5py), for the benchmark.
 
-usage: python_build.py OUT_DIR FILE.mcap...     (or --read-only FILE... to only read+decode)
+usage: python_build.py [--resize WxH] OUT_DIR FILE.mcap...
+       python_build.py --read-only FILE...       (only read + decode the MCAP)
 """
 import io
 import os
@@ -17,6 +18,14 @@ from PIL import Image
 
 WINDOW_NS = 50_000_000
 TOL_NS = 10_000_000
+RESIZE = None  # (w, h) or None
+
+
+def image(jpeg):
+    im = Image.open(io.BytesIO(jpeg)).convert("RGB")
+    if RESIZE is not None and im.size != RESIZE:
+        im = im.resize(RESIZE, Image.BILINEAR)
+    return np.asarray(im)
 
 
 def read(path):
@@ -72,8 +81,8 @@ def convert(path, out):
     # action = qpos at the next left frame: qpos of the next row (approximately)
     qpos = np.array([r[1] for r in rows], dtype=np.float32)
     action = np.vstack([qpos[1:], qpos[-1:]])
-    left = np.stack([np.asarray(Image.open(io.BytesIO(limgs[r[0]])).convert("RGB")) for r in rows])
-    right = np.stack([np.asarray(Image.open(io.BytesIO(rimgs[r[4]])).convert("RGB")) for r in rows])
+    left = np.stack([image(limgs[r[0]]) for r in rows])
+    right = np.stack([image(rimgs[r[4]]) for r in rows])
     name = os.path.join(out, os.path.basename(path).replace(".mcap", ".hdf5"))
     with h5py.File(name, "w") as h:
         h.attrs["sim"] = True
@@ -89,6 +98,11 @@ def convert(path, out):
 
 
 def main():
+    global RESIZE
+    if sys.argv[1] == "--resize":
+        w, h = sys.argv[2].split("x")
+        RESIZE = (int(w), int(h))
+        del sys.argv[1:3]
     if sys.argv[1] == "--read-only":
         t0 = time.time()
         for p in sys.argv[2:]:

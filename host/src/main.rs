@@ -128,6 +128,10 @@ enum Cmd {
         /// baseline of the benchmark.
         #[arg(long)]
         read_only: bool,
+        /// With --read-only: also decode (and --resize) every camera frame, as build
+        /// does, and drop it: the cost of reading and decoding the whole input.
+        #[arg(long, requires = "read_only")]
+        decode_images: bool,
     },
     /// Rollouts to the paper's Tables I/II and Figures 3/4 (PNG, SVG, Markdown, CSV).
     Report(host::report::ReportArgs),
@@ -275,6 +279,7 @@ fn run() -> Result<ExitCode> {
             jobs,
             quiet,
             read_only,
+            decode_images,
         } => {
             let ft_window = FtWindow::parse(&ft_window)
                 .with_context(|| format!("--ft-window {ft_window:?}: use 50ms, 0.05s or 40"))?;
@@ -321,12 +326,24 @@ fn run() -> Result<ExitCode> {
                 .sum();
             if read_only {
                 use rayon::prelude::*;
+                let size = opts.resize;
                 let msgs: usize = found
                     .par_iter()
                     .map(|f| {
-                        host::read::load(&f.path, true)
-                            .map(|(_, st)| st.input.wrench.len() + st.input.left.len())
-                            .unwrap_or(0)
+                        let Ok((_, st)) = host::read::load(&f.path, true) else {
+                            return 0;
+                        };
+                        if decode_images {
+                            let frames: Vec<_> =
+                                st.input.left.iter().chain(&st.input.right).collect();
+                            frames.par_iter().for_each(|fr| {
+                                if let host::read::FrameData::Jpeg(b) = &*fr.image {
+                                    let _ =
+                                        std::hint::black_box(host::build::decode_frame(b, size));
+                                }
+                            });
+                        }
+                        st.input.wrench.len() + st.input.left.len()
                     })
                     .sum();
                 let dt = t0.elapsed().as_secs_f64();

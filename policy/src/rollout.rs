@@ -114,7 +114,7 @@ pub fn rollouts(
     stop: &AtomicBool,
     mut on_result: impl FnMut(&RolloutResult),
 ) -> Result<Vec<RolloutResult>> {
-    if !(opts.seconds > 0.0) {
+    if opts.seconds.is_nan() || opts.seconds <= 0.0 {
         bail!("--seconds must be > 0");
     }
     let ctl = DaqControl::connect(&opts.session_dir, Duration::from_secs(60))?;

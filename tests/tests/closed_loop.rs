@@ -22,6 +22,10 @@ use tch::{nn, Device};
 
 const DAQ: &str = env!("CARGO_BIN_EXE_forceact-daq");
 
+/// One simulated rig at a time: each renders and encodes stereo 640×480 at 30 Hz (slow
+/// in a debug build), and two at once on a 2-core machine starve both cameras.
+static ONE_RIG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn ring(session: &str, stream: &str) -> PathBuf {
     Path::new("/dev/shm").join(format!("forceact.{session}.{stream}"))
 }
@@ -71,6 +75,7 @@ fn model(start: [f64; 7], start2: [f64; 7]) -> NativePolicy {
 
 #[test]
 fn runner_commands_move_the_simulated_arm_and_are_recorded() {
+    let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
     let out = tempfile::tempdir().unwrap();
     let session = format!("loop{}", std::process::id());
     let daq = Command::new(DAQ)
@@ -158,4 +163,101 @@ fn runner_commands_move_the_simulated_arm_and_are_recorded() {
         "closed loop: {summary:?}; PSM1 insertion +{:.1} mm; {servo} commands recorded",
         moved * 1e3
     );
+}
+
+/// `policy rollout`'s loop: episodes started and stopped through daq's control socket,
+/// each reset by the simulator on the chosen material and judged at the stop, with the
+/// F/T tared at every start (the board's 1.47 N weight must not read as tool force).
+#[test]
+fn rollouts_are_daq_episodes_judged_by_the_simulator() {
+    let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tempfile::tempdir().unwrap();
+    let session = format!("roll{}", std::process::id());
+    let daq = Command::new(DAQ)
+        .args(["record", "--sim", "--no-expert", "--sim-material", "unseen"])
+        .args(["--tissue", "unseen", "--no-tui", "--seed", "40"])
+        .args(["--session", &session, "--out", out.path().to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let sp1 = wait_reader(&session, "psm1.setpoint")
+        .latest()
+        .unwrap()
+        .position;
+    let sp2 = wait_reader(&session, "psm2.setpoint")
+        .latest()
+        .unwrap()
+        .position;
+    let p = model(sp1, sp2);
+    let mut cfg = default_config(&session, Path::new("/dev/shm"), (64, 48));
+    cfg.safety.stale_camera_ms = 2_000.0;
+    cfg.safety.stale_joints_ms = 2_000.0;
+    cfg.safety.stale_force_ms = 2_000.0;
+    cfg.safety.stale_target_ms = 5_000.0;
+    cfg.safety.force_limit_n = 50.0;
+    cfg.deadline_grace = u32::MAX;
+    cfg.warmup_timeout = Duration::from_secs(30);
+    let dir = out.path().join(&session);
+    let opts = policy::rollout::RolloutOptions {
+        session_dir: dir.clone(),
+        rollouts: 2,
+        seconds: 1.0,
+    };
+    let stop = AtomicBool::new(false);
+    let mut seen = Vec::new();
+    let results =
+        policy::rollout::rollouts(&p, 5, &cfg, &opts, &stop, |r| seen.push(r.rollout)).unwrap();
+    assert_eq!(seen, vec![0, 1]);
+    let ctl = policy::rollout::DaqControl::connect(&dir, Duration::from_secs(5)).unwrap();
+    assert!(ctl.send("quit").unwrap().starts_with("ok"));
+    let o = daq.wait_with_output().unwrap();
+    assert!(
+        o.status.success(),
+        "daq: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+
+    let idx: schemas::recording::SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join("session.json")).unwrap()).unwrap();
+    assert_eq!(idx.episodes.len(), 2);
+    assert_eq!(idx.tissue, "unseen");
+    for (r, e) in results.iter().zip(&idx.episodes) {
+        assert_eq!(r.episode, Some(e.episode));
+        // The judge labelled it (an untrained model lifts nothing: a failure).
+        assert_eq!(e.label, schemas::recording::Label::Failure, "{r:?}");
+        assert_eq!(r.label, "failure");
+        assert!(r.daq.contains("judge: success=false"), "{}", r.daq);
+        assert!(r.runner.observations > 0 && r.runner.commands > 0, "{r:?}");
+        // Commands recorded, and the tared wrench is near zero away from the tissue.
+        let bytes = std::fs::read(dir.join(&e.file)).unwrap();
+        let mut forces = Vec::new();
+        let mut servo = 0;
+        for m in mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .filter_map(|m| m.ok())
+        {
+            match m.channel.topic.as_str() {
+                "/psm1/servo_jp" => servo += 1,
+                "/ati/wrench" => {
+                    let w: schemas::msgs::geometry_msgs::WrenchStamped =
+                        schemas::cdr::decode(&m.data).unwrap();
+                    let f = w.wrench.force;
+                    forces.push((f.x * f.x + f.y * f.y + f.z * f.z).sqrt());
+                }
+                _ => {}
+            }
+        }
+        assert!(servo > 0, "no commands recorded in {}", e.file);
+        // Skip the first 0.2 s: the tare averages the first samples after the start.
+        let tail = &forces[forces.len().min(200)..];
+        let mean = tail.iter().sum::<f64>() / tail.len().max(1) as f64;
+        assert!(
+            !tail.is_empty() && mean < 0.3,
+            "mean |F| {mean:.3} N in {}",
+            e.file
+        );
+    }
 }
