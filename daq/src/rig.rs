@@ -462,15 +462,25 @@ impl Rig {
     }
 
     /// Tares the F/T sensor if the rig asks for it at every episode
-    /// (`ati.bias_each_episode`); returns whether it did.
-    pub fn bias_for_episode(&self) -> bool {
-        match (&self.ati, self.bias_each_episode) {
-            (Some(a), true) => {
-                a.request_bias();
-                true
+    /// (`ati.bias_each_episode`) and waits until the tare is in place, so that nothing
+    /// moves (and no contact enters the average) while it is taken. `Ok(false)`: not
+    /// asked for.
+    pub fn bias_for_episode(&self, timeout: std::time::Duration) -> Result<bool, String> {
+        let (Some(a), true) = (&self.ati, self.bias_each_episode) else {
+            return Ok(false);
+        };
+        let before = a.stats().biases.load(Ordering::Acquire);
+        a.request_bias();
+        let deadline = std::time::Instant::now() + timeout;
+        while a.stats().biases.load(Ordering::Acquire) == before {
+            if std::time::Instant::now() >= deadline {
+                return Err(format!(
+                    "the F/T tare did not complete within {timeout:?}; is the sensor streaming?"
+                ));
             }
-            _ => false,
+            std::thread::sleep(std::time::Duration::from_millis(2));
         }
+        Ok(true)
     }
 
     /// Whether every driver thread still runs.

@@ -535,8 +535,11 @@ impl Controller<'_> {
                 Err(e) => return format!("error: the simulator did not answer: {e}"),
             }
         }
-        // After the simulator reset (the tool is off the tissue), before the first sample.
-        self.rig.bias_for_episode();
+        // After the simulator reset (the tool is off the tissue) and before the episode
+        // starts: whoever drives the arms starts on our reply, after the tare.
+        if let Err(e) = self.rig.bias_for_episode(Duration::from_secs(2)) {
+            return format!("error: episode not started: {e}");
+        }
         let file = rec::episode_file_name(&self.opts.session, episode);
         let path = self.opts.dir.join(&file);
         let start = mono_now_ns();
