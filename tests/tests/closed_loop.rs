@@ -73,47 +73,30 @@ fn model(start: [f64; 7], start2: [f64; 7]) -> NativePolicy {
     }
 }
 
-#[test]
-fn runner_commands_move_the_simulated_arm_and_are_recorded() {
-    let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
-    let out = tempfile::tempdir().unwrap();
-    let session = format!("loop{}", std::process::id());
-    let daq = Command::new(DAQ)
-        .args([
-            "record",
-            "--sim",
-            "--no-expert",
-            "--episodes",
-            "1",
-            "--duration",
-            "20",
-            "--pause",
-            "0",
-        ])
-        .args(["--session", &session, "--out", out.path().to_str().unwrap()])
+/// `daq record --sim --no-expert <extra>` for `session` into `out`, quiet.
+fn spawn_daq(session: &str, out: &Path, extra: &[&str]) -> std::process::Child {
+    Command::new(DAQ)
+        .args(["record", "--sim", "--no-expert"])
+        .args(extra)
+        .args(["--session", session, "--out", out.to_str().unwrap()])
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap();
-
-    let measured = wait_reader(&session, "psm1.measured");
-    let sp1 = wait_reader(&session, "psm1.setpoint")
-        .latest()
         .unwrap()
-        .position;
-    let sp2 = wait_reader(&session, "psm2.setpoint")
-        .latest()
-        .unwrap()
-        .position;
-    let before = measured.latest().unwrap().position;
+}
 
-    let p = model(sp1, sp2);
-    let mut cfg = default_config(&session, Path::new("/dev/shm"), (64, 48));
-    cfg.max_steps = 30;
-    // A debug build renders and decodes the simulator's JPEGs slowly; the watchdogs are
-    // the safety tests' subject, not this one's.
+/// Both arms' setpoints once daq publishes them.
+fn start_pose(session: &str) -> ([f64; 7], [f64; 7]) {
+    let sp = |s| wait_reader(session, s).latest().unwrap().position;
+    (sp("psm1.setpoint"), sp("psm2.setpoint"))
+}
+
+/// The runner's config for these tests. A debug build renders and decodes the
+/// simulator's JPEGs slowly; the watchdogs are the safety tests' subject, not these.
+fn loop_config(session: &str) -> policy::runner::RunConfig {
+    let mut cfg = default_config(session, Path::new("/dev/shm"), (64, 48));
     cfg.safety.stale_camera_ms = 2_000.0;
     cfg.safety.stale_joints_ms = 2_000.0;
     cfg.safety.stale_force_ms = 2_000.0;
@@ -121,6 +104,26 @@ fn runner_commands_move_the_simulated_arm_and_are_recorded() {
     cfg.safety.force_limit_n = 50.0;
     cfg.deadline_grace = u32::MAX;
     cfg.warmup_timeout = Duration::from_secs(30);
+    cfg
+}
+
+#[test]
+fn runner_commands_move_the_simulated_arm_and_are_recorded() {
+    let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tempfile::tempdir().unwrap();
+    let session = format!("loop{}", std::process::id());
+    let daq = spawn_daq(
+        &session,
+        out.path(),
+        &["--episodes", "1", "--duration", "20", "--pause", "0"],
+    );
+    let measured = wait_reader(&session, "psm1.measured");
+    let (sp1, sp2) = start_pose(&session);
+    let before = measured.latest().unwrap().position;
+
+    let p = model(sp1, sp2);
+    let mut cfg = loop_config(&session);
+    cfg.max_steps = 30;
     let stop = AtomicBool::new(false);
     let summary = run(&p, 5, &cfg, &stop).expect("runner");
     assert!(summary.held.is_none(), "held: {:?}", summary.held);
@@ -173,33 +176,22 @@ fn rollouts_are_daq_episodes_judged_by_the_simulator() {
     let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
     let out = tempfile::tempdir().unwrap();
     let session = format!("roll{}", std::process::id());
-    let daq = Command::new(DAQ)
-        .args(["record", "--sim", "--no-expert", "--sim-material", "unseen"])
-        .args(["--tissue", "unseen", "--no-tui", "--seed", "40"])
-        .args(["--session", &session, "--out", out.path().to_str().unwrap()])
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let sp1 = wait_reader(&session, "psm1.setpoint")
-        .latest()
-        .unwrap()
-        .position;
-    let sp2 = wait_reader(&session, "psm2.setpoint")
-        .latest()
-        .unwrap()
-        .position;
+    let daq = spawn_daq(
+        &session,
+        out.path(),
+        &[
+            "--sim-material",
+            "unseen",
+            "--tissue",
+            "unseen",
+            "--no-tui",
+            "--seed",
+            "40",
+        ],
+    );
+    let (sp1, sp2) = start_pose(&session);
     let p = model(sp1, sp2);
-    let mut cfg = default_config(&session, Path::new("/dev/shm"), (64, 48));
-    cfg.safety.stale_camera_ms = 2_000.0;
-    cfg.safety.stale_joints_ms = 2_000.0;
-    cfg.safety.stale_force_ms = 2_000.0;
-    cfg.safety.stale_target_ms = 5_000.0;
-    cfg.safety.force_limit_n = 50.0;
-    cfg.deadline_grace = u32::MAX;
-    cfg.warmup_timeout = Duration::from_secs(30);
+    let cfg = loop_config(&session);
     let dir = out.path().join(&session);
     let opts = policy::rollout::RolloutOptions {
         session_dir: dir.clone(),
