@@ -24,7 +24,10 @@ use schemas::recording::Label;
 use serde::Serialize;
 use serde_json::json;
 
+use crate::jpeg::{JpegDecoder, JpegError};
 use crate::read::{self, Found, FrameData};
+use schemas::preprocess::AlignedEpisode;
+use std::sync::Arc;
 
 /// Which outputs to write.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -165,13 +168,11 @@ const FEATURES: [(&str, usize, bool); 11] = [
     ("task_index", 1, false),
 ];
 
-/// A converted episode in memory.
+/// A converted episode's rows in memory (images are streamed, never held whole).
 struct Episode {
     frames: usize,
     width: u32,
     height: u32,
-    left: Vec<u8>,
-    right: Vec<u8>,
     qpos: Vec<f32>,
     qvel: Vec<f32>,
     force: Vec<f32>,
@@ -251,17 +252,8 @@ pub fn build(opts: &BuildOpts) -> Result<BuildSummary> {
     let converted: Vec<(usize, Found, Result<Episode>)> = selected
         .into_par_iter()
         .map(|(idx, f)| {
-            let r = convert(&f.path, opts).and_then(|ep| {
-                if want_act {
-                    write_act(
-                        &act_dir.join(format!("episode_{idx}.hdf5")),
-                        &ep,
-                        &f.path,
-                        opts,
-                    )?;
-                }
-                Ok(ep)
-            });
+            let act = want_act.then(|| act_dir.join(format!("episode_{idx}.hdf5")));
+            let r = convert(&f.path, opts, act.as_deref());
             bar.inc(1);
             if let Err(e) = &r {
                 bar.println(format!("error: {e:#}"));
@@ -341,29 +333,21 @@ fn quick_label(path: &Path) -> Label {
     read::label_of(&s, Some(&st))
 }
 
-/// Decodes one recorded JPEG frame and resizes it exactly as `host build` does
-/// (triangle filter). `policy run` calls this on live frames, so the policy sees the
-/// pixels the dataset holds.
+/// Decodes one recorded JPEG frame and resizes it exactly as `host build` does.
+/// `policy run` calls this on live frames, so the policy sees the pixels the dataset
+/// holds.
 pub fn decode_frame(
     bytes: &[u8],
     resize: Option<(u32, u32)>,
-) -> image::ImageResult<image::RgbImage> {
-    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)?.to_rgb8();
-    Ok(match resize {
-        Some((w, h)) if (w, h) != img.dimensions() => {
-            image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
-        }
-        _ => img,
-    })
+) -> Result<image::RgbImage, JpegError> {
+    JpegDecoder::new()?.decode(bytes, resize)
 }
 
 fn frame_size(path: &Path, what: &str, f: &FrameData) -> Result<(u32, u32)> {
     Ok(match f {
-        FrameData::Jpeg(b) => {
-            let d = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(&b[..]))
-                .with_context(|| format!("{}: {what} is not a decodable JPEG", path.display()))?;
-            image::ImageDecoder::dimensions(&d)
-        }
+        FrameData::Jpeg(b) => JpegDecoder::new()?
+            .dimensions(b)
+            .with_context(|| format!("{}: {what}", path.display()))?,
         FrameData::Raw { width, height, .. } => (*width, *height),
     })
 }
@@ -421,6 +405,7 @@ fn raw_to_rgb(
 /// Decodes a frame into `out` (RGB8, `size`), resizing if `resize` and the size differs;
 /// without `resize` a frame of another size is an error.
 fn decode_into(
+    jpeg: &mut JpegDecoder,
     path: &Path,
     what: &str,
     frame: &FrameData,
@@ -428,29 +413,10 @@ fn decode_into(
     resize: bool,
     out: &mut [u8],
 ) -> Result<()> {
-    let bad = || format!("{}: {what} is not a decodable JPEG", path.display());
-    let (img, dims) = match frame {
-        FrameData::Jpeg(bytes) => {
-            let dec = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(&bytes[..]))
-                .with_context(bad)?;
-            let dims = image::ImageDecoder::dimensions(&dec);
-            if dims == size && image::ImageDecoder::color_type(&dec) == image::ColorType::Rgb8 {
-                image::ImageDecoder::read_image(dec, out).with_context(bad)?;
-                return Ok(());
-            }
-            if dims != size && !resize {
-                (None, dims)
-            } else {
-                (
-                    Some(
-                        image::DynamicImage::from_decoder(dec)
-                            .with_context(bad)?
-                            .to_rgb8(),
-                    ),
-                    dims,
-                )
-            }
-        }
+    match frame {
+        FrameData::Jpeg(bytes) => jpeg
+            .decode_into(bytes, size, resize, out)
+            .with_context(|| format!("{}: {what}", path.display())),
         FrameData::Raw {
             width,
             height,
@@ -460,39 +426,42 @@ fn decode_into(
         } => {
             let dims = (*width, *height);
             if dims != size && !resize {
-                (None, dims)
+                return Err(JpegError::Size {
+                    got: dims,
+                    want: size,
+                })
+                .with_context(|| format!("{}: {what}", path.display()));
+            }
+            let img = raw_to_rgb(path, what, (*width, *height, encoding, *step, data))?;
+            if dims == size {
+                out.copy_from_slice(img.as_raw());
+                Ok(())
             } else {
-                (
-                    Some(raw_to_rgb(
-                        path,
-                        what,
-                        (*width, *height, encoding, *step, data),
-                    )?),
-                    dims,
-                )
+                jpeg.resize(img.as_raw(), dims, out, size)
+                    .with_context(|| format!("{}: {what}", path.display()))
             }
         }
-    };
-    let Some(img) = img else {
-        bail!(
-            "{}: {what} is {}x{}, the episode's first frame {}x{} (use --resize)",
-            path.display(),
-            dims.0,
-            dims.1,
-            size.0,
-            size.1
-        );
-    };
-    let img = if dims == size {
-        img
-    } else {
-        image::imageops::resize(&img, size.0, size.1, image::imageops::FilterType::Triangle)
-    };
-    out.copy_from_slice(img.as_raw());
-    Ok(())
+    }
 }
 
-fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
+/// Frames decoded per block. Memory stays at 2 × BLOCK frames per episode in flight
+/// whatever the episode's length (a 10-minute 640×480 episode is 33 GB of pixels), and a
+/// block is enough work to spread over the cores.
+const BLOCK: usize = 32;
+
+thread_local! {
+    /// One libjpeg-turbo decoder per thread, made on first use.
+    static DECODER: std::cell::RefCell<Option<JpegDecoder>> = const { std::cell::RefCell::new(None) };
+}
+
+/// An episode read and aligned, its frames still compressed.
+struct Prepared {
+    aligned: AlignedEpisode<Arc<FrameData>>,
+    width: u32,
+    height: u32,
+}
+
+fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
     let (_scan, streams) = read::load(path, false)?;
     for (what, n) in [
         ("F/T (/ati/wrench)", streams.input.wrench.len()),
@@ -506,8 +475,7 @@ fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
         }
     }
     let aligned = align_episode(streams.input, &opts.preprocess);
-    let n = aligned.observations.len();
-    if n == 0 {
+    if aligned.observations.is_empty() {
         bail!(
             "{}: no frames left after alignment ({:?})",
             path.display(),
@@ -524,50 +492,85 @@ fn convert(path: &Path, opts: &BuildOpts) -> Result<Episode> {
             &first.left,
         )?,
     };
-    let px = width as usize * height as usize * 3;
-    let mut ep = Episode {
-        frames: n,
+    Ok(Prepared {
+        aligned,
         width,
         height,
-        left: vec![0u8; n * px],
-        right: vec![0u8; n * px],
+    })
+}
+
+/// The episode's rows without images.
+fn low_dim(p: &Prepared) -> Episode {
+    let n = p.aligned.observations.len();
+    let mut ep = Episode {
+        frames: n,
+        width: p.width,
+        height: p.height,
         qpos: Vec::with_capacity(n * QPOS_DIM),
         qvel: Vec::with_capacity(n * QPOS_DIM),
         force: Vec::with_capacity(n * WRENCH_DIM),
         action: Vec::with_capacity(n * QPOS_DIM),
         t_ns: Vec::with_capacity(n),
-        align: aligned.stats,
+        align: p.aligned.stats,
     };
-    // Decode in parallel within the episode too (frames are independent), straight into
-    // the episode's buffers.
-    ep.left
-        .par_chunks_mut(px)
-        .zip(ep.right.par_chunks_mut(px))
-        .zip(aligned.observations.par_iter())
-        .try_for_each(|((l, r), o)| -> Result<()> {
-            decode_into(
-                path,
-                &format!("left frame {}", o.left_index),
-                &o.left,
-                (width, height),
-                opts.resize.is_some(),
-                l,
-            )?;
-            decode_into(
-                path,
-                &format!("right frame at {} ns", o.t_right_ns),
-                &o.right,
-                (width, height),
-                opts.resize.is_some(),
-                r,
-            )
-        })?;
-    for (o, a) in aligned.observations.iter().zip(&aligned.actions) {
+    for (o, a) in p.aligned.observations.iter().zip(&p.aligned.actions) {
         ep.qpos.extend(o.qpos.iter().map(|v| *v as f32));
         ep.qvel.extend(o.qvel.iter().map(|v| *v as f32));
         ep.force.extend(o.wrench.iter().map(|v| *v as f32));
         ep.action.extend(a.iter().map(|v| *v as f32));
         ep.t_ns.push(o.t_ns);
+    }
+    ep
+}
+
+/// Decodes the episode's frames block by block (in parallel within a block) into reused
+/// buffers and hands each block to `sink` in order: (first row, left pixels, right pixels).
+fn for_each_block(
+    path: &Path,
+    p: &Prepared,
+    resize: bool,
+    mut sink: impl FnMut(usize, &[u8], &[u8]) -> Result<()>,
+) -> Result<()> {
+    let size = (p.width, p.height);
+    let px = p.width as usize * p.height as usize * 3;
+    let obs = &p.aligned.observations;
+    let mut left = vec![0u8; BLOCK.min(obs.len()) * px];
+    let mut right = left.clone();
+    for (b, block) in obs.chunks(BLOCK).enumerate() {
+        let (l, r) = (
+            &mut left[..block.len() * px],
+            &mut right[..block.len() * px],
+        );
+        l.par_chunks_mut(px)
+            .zip(r.par_chunks_mut(px))
+            .zip(block.par_iter())
+            .try_for_each(|((l, r), o)| -> Result<()> {
+                DECODER.with(|d| {
+                    let mut d = d.borrow_mut();
+                    if d.is_none() {
+                        *d = Some(JpegDecoder::new().context("starting the JPEG decoder")?);
+                    }
+                    let jpeg = d.as_mut().expect("made above");
+                    let left = format!("left frame {}", o.left_index);
+                    decode_into(jpeg, path, &left, &o.left, size, resize, l)?;
+                    let right = format!("right frame at {} ns", o.t_right_ns);
+                    decode_into(jpeg, path, &right, &o.right, size, resize, r)
+                })
+            })?;
+        sink(b * BLOCK, l, r)?;
+    }
+    Ok(())
+}
+
+/// Reads, aligns and decodes one recording, writing its ACT file when `act` is given
+/// (otherwise every frame is still decoded, so an episode that converts here converts in
+/// the LeRobot pass too). Returns the rows without images.
+fn convert(path: &Path, opts: &BuildOpts, act: Option<&Path>) -> Result<Episode> {
+    let p = prepare(path, opts)?;
+    let ep = low_dim(&p);
+    match act {
+        Some(out) => write_act(out, &ep, &p, path, opts)?,
+        None => for_each_block(path, &p, opts.resize.is_some(), |_, _, _| Ok(()))?,
     }
     Ok(ep)
 }
@@ -580,7 +583,13 @@ fn str_attr(loc: &hdf5::Location, name: &str, v: &str) -> Result<()> {
     Ok(())
 }
 
-fn write_act(path: &Path, ep: &Episode, source: &Path, opts: &BuildOpts) -> Result<()> {
+fn write_act(
+    path: &Path,
+    ep: &Episode,
+    p: &Prepared,
+    source: &Path,
+    opts: &BuildOpts,
+) -> Result<()> {
     let tmp = path.with_extension("hdf5.part");
     let r = (|| -> Result<()> {
         let f = hdf5::File::create(&tmp)?;
@@ -611,22 +620,32 @@ fn write_act(path: &Path, ep: &Episode, source: &Path, opts: &BuildOpts) -> Resu
         obs.new_dataset_builder()
             .with_data(&a2(&ep.force, WRENCH_DIM)?)
             .create("force")?;
-        let t: Vec<u64> = ep.t_ns.clone();
         obs.new_dataset_builder()
-            .with_data(&ndarray::Array1::from(t))
+            .with_data(&ndarray::ArrayView1::from(&ep.t_ns[..]))
             .create("t_ns")?;
         let imgs = obs.create_group("images")?;
         let (h, w) = (ep.height as usize, ep.width as usize);
-        for (name, data) in [("left", &ep.left), ("right", &ep.right)] {
-            let arr = ndarray::ArrayView4::from_shape((n, h, w, 3), data.as_slice())?;
-            imgs.new_dataset_builder()
+        let image_ds = |name: &str| {
+            imgs.new_dataset::<u8>()
+                .shape((n, h, w, 3))
                 .chunk((1, h, w, 3))
-                .with_data(&arr)
-                .create(name)?;
-        }
+                // Whole chunks are written once: straight to the file, not via the cache.
+                .chunk_cache(0, 0, 1.0)
+                .create(name)
+        };
+        let (left, right) = (image_ds("left")?, image_ds("right")?);
         f.new_dataset_builder()
             .with_data(&a2(&ep.action, QPOS_DIM)?)
             .create("action")?;
+        // The images, a block at a time as they are decoded.
+        for_each_block(source, p, opts.resize.is_some(), |row, l, r| {
+            let m = l.len() / (h * w * 3);
+            for (ds, px) in [(&left, l), (&right, r)] {
+                let arr = ndarray::ArrayView4::from_shape((m, h, w, 3), px)?;
+                ds.write_slice(&arr, ndarray::s![row..row + m, .., .., ..])?;
+            }
+            Ok(())
+        })?;
         f.close()?;
         Ok(())
     })();
@@ -698,10 +717,30 @@ fn write_lerobot(dir: &Path, eps: &[(usize, &Found, &Episode)], opts: &BuildOpts
             Some(s)
         })
         .collect();
+    // Indices are final (every episode here decoded in the first pass), so the episodes
+    // are read and decoded again, in parallel, and streamed into their parquet files.
     let per_ep: Vec<Result<BTreeMap<String, Feat>>> = eps
         .par_iter()
         .enumerate()
-        .map(|(i, (_, _, e))| crate::lerobot::write_episode(dir, i, starts[i], (*e).into(), opts))
+        .map(|(i, (_, f, e))| {
+            let view = EpisodeView::from(*e);
+            let p = prepare(&f.path, opts)?;
+            anyhow::ensure!(
+                p.aligned.observations.len() == e.frames,
+                "{}: changed since the first pass",
+                f.path.display()
+            );
+            let mut out = crate::lerobot::EpisodeWriter::create(dir, i, starts[i], (w, h), opts)?;
+            match for_each_block(&f.path, &p, opts.resize.is_some(), |row, l, r| {
+                out.push(row, l, r, &view)
+            }) {
+                Ok(()) => out.finish(&view),
+                Err(e) => {
+                    crate::lerobot::discard(out);
+                    Err(e)
+                }
+            }
+        })
         .collect();
     let mut total = BTreeMap::<String, Feat>::new();
     let mut ep_lines = String::new();
@@ -742,13 +781,9 @@ fn write_lerobot(dir: &Path, eps: &[(usize, &Found, &Episode)], opts: &BuildOpts
     Ok(())
 }
 
-/// The borrowed view of an episode the LeRobot writer takes.
+/// The borrowed rows of an episode the LeRobot writer takes (images are streamed).
 pub struct EpisodeView<'a> {
     pub frames: usize,
-    pub width: u32,
-    pub height: u32,
-    pub left: &'a [u8],
-    pub right: &'a [u8],
     pub qpos: &'a [f32],
     pub qvel: &'a [f32],
     pub force: &'a [f32],
@@ -759,10 +794,6 @@ impl<'a> From<&'a Episode> for EpisodeView<'a> {
     fn from(e: &'a Episode) -> Self {
         EpisodeView {
             frames: e.frames,
-            width: e.width,
-            height: e.height,
-            left: &e.left,
-            right: &e.right,
             qpos: &e.qpos,
             qvel: &e.qvel,
             force: &e.force,

@@ -168,95 +168,190 @@ fn png(w: u32, h: u32, rgb: &[u8]) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-/// Writes episode `i` (global frames from `start`); returns its feature statistics.
-pub fn write_episode(
-    dir: &Path,
+/// Per-channel statistics of one frame's pixels in [0, 1], from exact integer sums.
+fn frame_stats(rgb: &[u8]) -> Feat {
+    let mut sum = [0u64; 3];
+    let mut sq = [0u64; 3];
+    let mut lo = [255u8; 3];
+    let mut hi = [0u8; 3];
+    for p in rgb.chunks_exact(3) {
+        for c in 0..3 {
+            let v = p[c];
+            sum[c] += v as u64;
+            sq[c] += v as u64 * v as u64;
+            lo[c] = lo[c].min(v);
+            hi[c] = hi[c].max(v);
+        }
+    }
+    let n = (rgb.len() / 3) as u64;
+    let mut f = new_feat(3);
+    f.n = n;
+    for c in 0..3 {
+        let (s, q, nf) = (sum[c] as f64, sq[c] as f64, n.max(1) as f64);
+        f.mean[c] = s / nf / 255.0;
+        f.m2[c] = (q - s * s / nf).max(0.0) / (255.0 * 255.0);
+        f.min[c] = lo[c] as f64 / 255.0;
+        f.max[c] = hi[c] as f64 / 255.0;
+    }
+    f
+}
+
+/// Parquet buffered before a row group is flushed: bounds memory on long episodes.
+const ROW_GROUP_BYTES: usize = 64 << 20;
+
+/// Writes episode `i` (global frames from `start`) as its images arrive, a block of rows
+/// at a time; [`EpisodeWriter::finish`] returns its feature statistics.
+pub struct EpisodeWriter {
+    path: std::path::PathBuf,
+    tmp: std::path::PathBuf,
+    writer: ArrowWriter<std::fs::File>,
+    schema: Arc<Schema>,
     i: usize,
     start: usize,
-    e: EpisodeView,
-    opts: &BuildOpts,
-) -> Result<BTreeMap<String, Feat>> {
-    let n = e.frames;
-    let px = (e.width * e.height * 3) as usize;
-    let mut st = BTreeMap::new();
-    let mut cols: Vec<ArrayRef> = Vec::new();
-    for (name, data) in [
-        ("observation.images.left", e.left),
-        ("observation.images.right", e.right),
-    ] {
-        let mut bytes = BinaryBuilder::new();
-        let mut paths = StringBuilder::new();
-        let mut f = new_feat(3);
-        for k in 0..n {
-            let frame = &data[k * px..(k + 1) * px];
-            bytes.append_value(png(e.width, e.height, frame)?);
-            paths.append_null();
-            // Per-channel statistics in [0, 1] over every pixel.
-            let mut c = new_feat(3);
-            for p in frame.chunks_exact(3) {
-                c.push(&[
-                    p[0] as f64 / 255.0,
-                    p[1] as f64 / 255.0,
-                    p[2] as f64 / 255.0,
-                ]);
-            }
-            f.merge(&c);
-        }
-        st.insert(name.to_string(), f);
-        cols.push(Arc::new(StructArray::try_new(
-            image_fields(),
-            vec![Arc::new(bytes.finish()), Arc::new(paths.finish())],
-            None,
-        )?));
-    }
-    for (name, v, d) in [
-        ("observation.state", e.qpos, QPOS_DIM),
-        ("observation.velocity", e.qvel, QPOS_DIM),
-        ("observation.force", e.force, WRENCH_DIM),
-        ("action", e.action, QPOS_DIM),
-    ] {
-        st.insert(name.to_string(), feat_from(v, d));
-        cols.push(fsl(v, d)?);
-    }
-    let ts: Vec<f32> = (0..n).map(|k| k as f32 / opts.fps as f32).collect();
-    let fi: Vec<i64> = (0..n as i64).collect();
-    let ei = vec![i as i64; n];
-    let gi: Vec<i64> = (start as i64..(start + n) as i64).collect();
-    let ti = vec![0i64; n];
-    st.insert("timestamp".into(), feat_from(&ts, 1));
-    for (name, v) in [
-        ("frame_index", &fi),
-        ("episode_index", &ei),
-        ("index", &gi),
-        ("task_index", &ti),
-    ] {
-        let mut f = new_feat(1);
-        for x in v.iter() {
-            f.push(&[*x as f64]);
-        }
-        st.insert(name.into(), f);
-    }
-    cols.push(Arc::new(Float32Array::from(ts)));
-    cols.push(Arc::new(Int64Array::from(fi)));
-    cols.push(Arc::new(Int64Array::from(ei)));
-    cols.push(Arc::new(Int64Array::from(gi)));
-    cols.push(Arc::new(Int64Array::from(ti)));
-    debug_assert_eq!(cols.len(), features().len());
+    width: u32,
+    height: u32,
+    fps: u32,
+    images: [Feat; 2],
+    rows: usize,
+}
 
-    let schema = Arc::new(schema());
-    let batch = RecordBatch::try_new(schema.clone(), cols)?;
-    let chunk = i / CHUNKS_SIZE;
-    let sub = dir.join(format!("data/chunk-{chunk:03}"));
-    std::fs::create_dir_all(&sub)?;
-    let path = sub.join(format!("episode_{i:06}.parquet"));
-    let file = std::fs::File::create(&path)
-        .with_context(|| format!("{}: cannot create", path.display()))?;
-    let props = WriterProperties::builder()
-        .set_compression(Compression::SNAPPY)
-        .set_created_by("forceact host".into())
-        .build();
-    let mut w = ArrowWriter::try_new(file, schema, Some(props))?;
-    w.write(&batch)?;
-    w.close()?;
-    Ok(st)
+impl EpisodeWriter {
+    pub fn create(
+        dir: &Path,
+        i: usize,
+        start: usize,
+        (width, height): (u32, u32),
+        opts: &BuildOpts,
+    ) -> Result<Self> {
+        let sub = dir.join(format!("data/chunk-{:03}", i / CHUNKS_SIZE));
+        std::fs::create_dir_all(&sub)
+            .with_context(|| format!("{}: cannot create", sub.display()))?;
+        let path = sub.join(format!("episode_{i:06}.parquet"));
+        let tmp = path.with_extension("parquet.part");
+        let file = std::fs::File::create(&tmp)
+            .with_context(|| format!("{}: cannot create", tmp.display()))?;
+        let props = WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .set_created_by("forceact host".into())
+            .build();
+        let schema = Arc::new(schema());
+        let writer = ArrowWriter::try_new(file, schema.clone(), Some(props))?;
+        Ok(Self {
+            path,
+            tmp,
+            writer,
+            schema,
+            i,
+            start,
+            width,
+            height,
+            fps: opts.fps,
+            images: [new_feat(3), new_feat(3)],
+            rows: 0,
+        })
+    }
+
+    /// Appends rows `row..row + m` of `e`, with their images (m packed RGB8 frames each).
+    pub fn push(&mut self, row: usize, left: &[u8], right: &[u8], e: &EpisodeView) -> Result<()> {
+        use rayon::prelude::*;
+        anyhow::ensure!(row == self.rows, "LeRobot rows out of order");
+        let px = self.width as usize * self.height as usize * 3;
+        let m = left.len() / px;
+        let mut cols: Vec<ArrayRef> = Vec::new();
+        for (k, data) in [left, right].into_iter().enumerate() {
+            let frames: Vec<(Vec<u8>, Feat)> = data
+                .par_chunks(px)
+                .map(|f| Ok((png(self.width, self.height, f)?, frame_stats(f))))
+                .collect::<Result<_>>()?;
+            let mut bytes = BinaryBuilder::new();
+            let mut paths = StringBuilder::new();
+            for (b, st) in &frames {
+                bytes.append_value(b);
+                paths.append_null();
+                self.images[k].merge(st);
+            }
+            cols.push(Arc::new(StructArray::try_new(
+                image_fields(),
+                vec![Arc::new(bytes.finish()), Arc::new(paths.finish())],
+                None,
+            )?));
+        }
+        let rows = row..row + m;
+        for (v, d) in [
+            (e.qpos, QPOS_DIM),
+            (e.qvel, QPOS_DIM),
+            (e.force, WRENCH_DIM),
+            (e.action, QPOS_DIM),
+        ] {
+            cols.push(fsl(&v[rows.start * d..rows.end * d], d)?);
+        }
+        let fps = self.fps as f32;
+        cols.push(Arc::new(Float32Array::from_iter_values(
+            rows.clone().map(|k| k as f32 / fps),
+        )));
+        cols.push(Arc::new(Int64Array::from_iter_values(
+            rows.clone().map(|k| k as i64),
+        )));
+        cols.push(Arc::new(Int64Array::from(vec![self.i as i64; m])));
+        cols.push(Arc::new(Int64Array::from_iter_values(
+            rows.clone().map(|k| (self.start + k) as i64),
+        )));
+        cols.push(Arc::new(Int64Array::from(vec![0i64; m])));
+        debug_assert_eq!(cols.len(), features().len());
+        self.writer
+            .write(&RecordBatch::try_new(self.schema.clone(), cols)?)?;
+        if self.writer.in_progress_size() > ROW_GROUP_BYTES {
+            self.writer.flush()?;
+        }
+        self.rows += m;
+        Ok(())
+    }
+
+    /// Closes the file and returns the episode's statistics.
+    pub fn finish(self, e: &EpisodeView) -> Result<BTreeMap<String, Feat>> {
+        anyhow::ensure!(
+            self.rows == e.frames,
+            "LeRobot episode {} incomplete",
+            self.i
+        );
+        self.writer.close()?;
+        std::fs::rename(&self.tmp, &self.path)
+            .with_context(|| format!("{}: cannot write", self.path.display()))?;
+        let n = e.frames;
+        let mut st = BTreeMap::new();
+        let [l, r] = self.images;
+        st.insert("observation.images.left".to_string(), l);
+        st.insert("observation.images.right".to_string(), r);
+        for (name, v, d) in [
+            ("observation.state", e.qpos, QPOS_DIM),
+            ("observation.velocity", e.qvel, QPOS_DIM),
+            ("observation.force", e.force, WRENCH_DIM),
+            ("action", e.action, QPOS_DIM),
+        ] {
+            st.insert(name.to_string(), feat_from(v, d));
+        }
+        let ts: Vec<f32> = (0..n).map(|k| k as f32 / self.fps as f32).collect();
+        st.insert("timestamp".into(), feat_from(&ts, 1));
+        // x = base + step * frame for the index columns.
+        for (name, base, step) in [
+            ("frame_index", 0, 1),
+            ("episode_index", self.i, 0),
+            ("index", self.start, 1),
+            ("task_index", 0, 0),
+        ] {
+            let mut f = new_feat(1);
+            for k in 0..n {
+                f.push(&[(base + step * k) as f64]);
+            }
+            st.insert(name.into(), f);
+        }
+        Ok(st)
+    }
+}
+
+/// Removes a partly written episode (after an error).
+pub fn discard(w: EpisodeWriter) {
+    let tmp = w.tmp.clone();
+    drop(w);
+    let _ = std::fs::remove_file(tmp);
 }

@@ -4,6 +4,7 @@
 
 pub mod build;
 pub mod check;
+pub mod jpeg;
 pub mod lerobot;
 pub mod read;
 pub mod recover;
