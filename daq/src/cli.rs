@@ -96,6 +96,11 @@ struct RecordArgs {
     /// recorder.min_free_mib).
     #[arg(long)]
     min_free_mib: Option<u64>,
+    /// SCHED_FIFO priority of the driver threads, 1-99, or 0 for the normal scheduler
+    /// (overrides session.rt_priority, default 40). Needs CAP_SYS_NICE or LimitRTPRIO;
+    /// without, a warning and the drivers run normally.
+    #[arg(long, value_parser = clap::value_parser!(i32).range(0..=99))]
+    rt_priority: Option<i32>,
     /// Plain status lines even when stdout is a terminal.
     #[arg(long)]
     no_tui: bool,
@@ -187,6 +192,10 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     if let Some(r) = &a.ring_dir {
         cfg.session.ring_dir = r.clone();
     }
+    if let Some(p) = a.rt_priority {
+        cfg.session.rt_priority = p;
+    }
+
     let session = match &a.session {
         Some(s) => {
             if s.is_empty()
@@ -210,6 +219,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     let operator = a.operator.clone().unwrap_or(cfg.session.operator.clone());
     let tissue = a.tissue.clone().unwrap_or(cfg.session.tissue.clone());
     let expert = a.sim && !a.no_expert;
+    crate::drivers::set_driver_priority(cfg.session.rt_priority);
     let rig = if a.sim {
         Rig::start_sim(
             &cfg,

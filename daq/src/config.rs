@@ -64,6 +64,9 @@ pub struct SessionConfig {
     pub ring_dir: PathBuf,
     pub operator: String,
     pub tissue: String,
+    /// `SCHED_FIFO` priority of the driver threads (1–99; 0 = the normal scheduler).
+    /// Below the policy runner's control thread (50): it must never wait for a driver.
+    pub rt_priority: i32,
 }
 
 impl Default for SessionConfig {
@@ -73,6 +76,7 @@ impl Default for SessionConfig {
             ring_dir: PathBuf::from(crate::ring::DEFAULT_DIR),
             operator: String::new(),
             tissue: String::new(),
+            rt_priority: 40,
         }
     }
 }
@@ -301,6 +305,12 @@ impl RigConfig {
             path: path.to_owned(),
             msg,
         };
+        if !(0..=99).contains(&self.session.rt_priority) {
+            return Err(invalid(format!(
+                "session.rt_priority = {} must be 0 (the normal scheduler) to 99",
+                self.session.rt_priority
+            )));
+        }
         if let Some(a) = &self.ati {
             self.resolve_ati(a, path)?;
             if a.transport != "rdt" {
@@ -492,6 +502,16 @@ mod tests {
         assert!(cfg.ati.is_some() && cfg.camera.is_some());
         let sim = include_str!("../rigs/sim-loopback.toml");
         RigConfig::parse(sim, Path::new("sim-loopback.toml")).unwrap();
+    }
+
+    #[test]
+    fn rt_priority_out_of_range_is_named() {
+        let cfg = RigConfig::parse("[session]\nrt_priority = 120\n", Path::new("r.toml"));
+        let e = cfg.unwrap_err().to_string();
+        assert!(e.contains("session.rt_priority = 120"), "{e}");
+        let ok = RigConfig::parse("[session]\nrt_priority = 0\n", Path::new("r.toml")).unwrap();
+        assert_eq!(ok.session.rt_priority, 0);
+        assert_eq!(RigConfig::default().session.rt_priority, 40);
     }
 
     #[test]

@@ -535,7 +535,9 @@ fn control_loop(
     let psm1 = open::<JointSample>(cfg, streams::PSM1_MEASURED)?;
     let psm2 = open::<JointSample>(cfg, streams::PSM2_MEASURED)?;
     if cfg.rt_priority > 0 {
-        if let Err(e) = realtime(cfg.rt_priority) {
+        // On a loaded machine the 100 Hz tick then preempts inference, image decoding and
+        // the recorder.
+        if let Err(e) = schemas::clock::set_thread_realtime(cfg.rt_priority) {
             tracing::warn!(
                 "control thread stays on the normal scheduler: SCHED_FIFO {} refused ({e}); \
                  grant CAP_SYS_NICE or LimitRTPRIO, or pass --rt-priority 0",
@@ -676,21 +678,6 @@ fn control_loop(
         }
     }
     Ok(sum)
-}
-
-/// Puts the calling thread under `SCHED_FIFO` at `priority`: on a loaded machine the
-/// 100 Hz control tick then preempts inference, image decoding and the recorder.
-fn realtime(priority: i32) -> std::io::Result<()> {
-    let param = libc::sched_param {
-        sched_priority: priority.clamp(1, 99),
-    };
-    // SAFETY: plain syscall on the calling thread with a valid parameter struct.
-    let r = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
-    if r == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::from_raw_os_error(r))
-    }
 }
 
 fn describe(arm: Arm, r: HoldReason) -> String {

@@ -75,6 +75,23 @@ pub fn ros_time(ns: u64) -> (i32, u32) {
     ((ns / 1_000_000_000) as i32, (ns % 1_000_000_000) as u32)
 }
 
+/// Puts the calling thread under `SCHED_FIFO` at `priority` (clamped to 1–99), so that on a
+/// loaded machine it preempts everything on the normal scheduler when it wakes. Only for
+/// threads that block between events (a socket read, a timed sleep): a spinning FIFO thread
+/// would own its core. Fails without `CAP_SYS_NICE` or an `RLIMIT_RTPRIO` allowing it.
+pub fn set_thread_realtime(priority: i32) -> std::io::Result<()> {
+    let param = libc::sched_param {
+        sched_priority: priority.clamp(1, 99),
+    };
+    // SAFETY: plain syscall on the calling thread with a valid parameter struct.
+    let r = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::from_raw_os_error(r))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

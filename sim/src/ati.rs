@@ -229,7 +229,7 @@ pub(crate) fn spawn(
         let live = live.clone();
         threads.push(
             std::thread::Builder::new()
-                .name("ati-rdt".into())
+                .name("sim-ati-rdt".into())
                 .spawn(move || rdt_loop(shared, sock, live))
                 .map_err(|e| SimError::io("spawn", e))?,
         );

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -278,9 +278,40 @@ fn wait_for(path: &Path, secs: u64) {
     }
 }
 
-fn kill_and_wait(mut c: Child) -> Output {
-    let _ = c.kill();
-    c.wait_with_output().unwrap()
+/// Kills the child when dropped: a failed assertion must not leave a daq running (and
+/// loading the machine) after the test.
+struct Reap(Child);
+
+impl Drop for Reap {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// (name, scheduling policy, real-time priority) of every thread of process `pid`.
+fn threads(pid: u32) -> Vec<(String, u32, u32)> {
+    let mut v = Vec::new();
+    for t in std::fs::read_dir(format!("/proc/{pid}/task")).unwrap() {
+        let stat = std::fs::read_to_string(t.unwrap().path().join("stat")).unwrap();
+        let (name, rest) = stat.split_once(" (").unwrap().1.rsplit_once(") ").unwrap();
+        // Fields from the 3rd on; rt_priority is the 40th, policy the 41st (proc(5)).
+        let f: Vec<&str> = rest.split(' ').collect();
+        v.push((
+            name.to_owned(),
+            f[41 - 3].parse().unwrap(),
+            f[40 - 3].parse().unwrap(),
+        ));
+    }
+    v
+}
+
+/// Whether this process may use SCHED_FIFO (CAP_SYS_NICE or RLIMIT_RTPRIO), tried on a
+/// scratch thread.
+fn may_use_fifo() -> bool {
+    std::thread::spawn(|| schemas::clock::set_thread_realtime(1).is_ok())
+        .join()
+        .unwrap()
 }
 
 #[test]
@@ -288,20 +319,44 @@ fn control_socket_drives_and_labels_episodes() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("sock");
     let session = session_name("sock");
-    let child = daq(&[
-        "record",
-        "--sim",
-        "--no-expert",
-        "--out",
-        out.0.to_str().unwrap(),
-        "--session",
-        &session,
-    ])
-    .spawn()
-    .unwrap();
+    let mut child = Reap(
+        daq(&[
+            "record",
+            "--sim",
+            "--no-expert",
+            "--out",
+            out.0.to_str().unwrap(),
+            "--session",
+            &session,
+        ])
+        .spawn()
+        .unwrap(),
+    );
     let dir = out.0.join(&session);
     let sock = dir.join("control.sock");
     wait_for(&sock, 20);
+    // Driver threads run under SCHED_FIFO 40 (session.rt_priority's default) where the
+    // machine allows it, on the normal scheduler (with a warning) where it does not; the
+    // recorder never does.
+    let th = threads(child.0.id());
+    let drivers: Vec<_> = th
+        .iter()
+        .filter(|t| t.0 == "ati-rdt" || t.0.starts_with("dvrk-psm") || t.0.starts_with("cam-"))
+        .collect();
+    assert_eq!(
+        drivers.len(),
+        7,
+        "ATI, 2 x PSM (telemetry, commands), 2 cameras: {th:?}"
+    );
+    let want = if may_use_fifo() { (1, 40) } else { (0, 0) };
+    for d in &drivers {
+        assert_eq!((d.1, d.2), want, "{d:?} (policy, priority)");
+    }
+    let recorder = th
+        .iter()
+        .find(|t| t.0 == "recorder")
+        .expect("a recorder thread");
+    assert_eq!(recorder.1, 0, "{recorder:?}");
     let status: serde_json::Value = serde_json::from_str(&ask(&sock, "status")).unwrap();
     assert_eq!(status["state"], "idle");
     let r = ask(&sock, "start");
@@ -323,14 +378,12 @@ fn control_socket_drives_and_labels_episodes() {
     assert!(r.starts_with("error: unknown command"), "{r}");
     assert_eq!(ask(&sock, "quit"), "ok quitting");
     let end = Instant::now() + Duration::from_secs(20);
-    let mut child = child;
     let st = loop {
-        if let Some(st) = child.try_wait().unwrap() {
+        if let Some(st) = child.0.try_wait().unwrap() {
             break st;
         }
         if Instant::now() > end {
-            let o = kill_and_wait(child);
-            panic!("daq did not quit: {}", String::from_utf8_lossy(&o.stderr));
+            panic!("daq did not quit");
         }
         std::thread::sleep(Duration::from_millis(50));
     };

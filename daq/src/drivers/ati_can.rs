@@ -724,7 +724,10 @@ impl AtiCan {
             let (stats, control) = (stats.clone(), control.clone());
             std::thread::Builder::new()
                 .name("ati-can".into())
-                .spawn(move || run(bus, cfg, conv, out, stats, control))
+                .spawn(move || {
+                    super::enter_driver_thread();
+                    run(bus, cfg, conv, out, stats, control)
+                })
                 .map_err(|source| AtiCanError::Spawn {
                     device: device.clone(),
                     source,

@@ -720,7 +720,10 @@ impl AtiRdt {
             let cfg = cfg.clone();
             std::thread::Builder::new()
                 .name("ati-rdt".into())
-                .spawn(move || run(cfg, stream, dec, out, control, stats, start_cmd))
+                .spawn(move || {
+                    super::enter_driver_thread();
+                    run(cfg, stream, dec, out, control, stats, start_cmd)
+                })
                 .map_err(|source| DriverError::Spawn {
                     device: device.clone(),
                     source,

@@ -477,6 +477,7 @@ impl AtiSerial {
             std::thread::Builder::new()
                 .name("ati-serial".into())
                 .spawn(move || {
+                    super::enter_driver_thread();
                     run(
                         port,
                         cfg,

@@ -631,7 +631,10 @@ impl PsmDriver {
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("dvrk-{}-cmd", cfg.arm.name().to_lowercase()))
-                    .spawn(move || command_loop(cfg, tx, cmds, stats, control))
+                    .spawn(move || {
+                        super::enter_driver_thread();
+                        command_loop(cfg, tx, cmds, stats, control)
+                    })
                     .map_err(spawn_err)?,
             );
         }
@@ -639,7 +642,10 @@ impl PsmDriver {
             let (cfg, stats, ctl) = (cfg.clone(), stats.clone(), control.clone());
             let th = std::thread::Builder::new()
                 .name(format!("dvrk-{}", cfg.arm.name().to_lowercase()))
-                .spawn(move || telemetry_loop(cfg, sock, rings, stats, ctl))
+                .spawn(move || {
+                    super::enter_driver_thread();
+                    telemetry_loop(cfg, sock, rings, stats, ctl)
+                })
                 .map_err(spawn_err);
             match th {
                 Ok(t) => threads.push(t),

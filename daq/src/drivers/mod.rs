@@ -17,7 +17,37 @@ pub mod http;
 mod net;
 
 use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 use std::time::Duration;
+
+/// `SCHED_FIFO` priority of driver threads started from now on (0: normal scheduler).
+static DRIVER_PRIORITY: AtomicI32 = AtomicI32::new(0);
+static PRIORITY_REFUSED: AtomicBool = AtomicBool::new(false);
+
+/// Sets the `SCHED_FIFO` priority (1–99; 0 = the normal scheduler) that driver threads
+/// take when they start. Drivers block on their device between samples, so a real-time
+/// driver costs nothing idle and is not starved by the recorder, the simulator or a
+/// policy's inference on a loaded machine (stale F/T or joints make the runner hold).
+pub fn set_driver_priority(priority: i32) {
+    DRIVER_PRIORITY.store(priority.clamp(0, 99), Ordering::Relaxed);
+}
+
+/// First thing in every driver thread: take the configured priority. A refusal (no
+/// `CAP_SYS_NICE`, no `LimitRTPRIO`) is logged once and the driver runs normally.
+pub(crate) fn enter_driver_thread() {
+    let p = DRIVER_PRIORITY.load(Ordering::Relaxed);
+    if p == 0 {
+        return;
+    }
+    if let Err(e) = schemas::clock::set_thread_realtime(p) {
+        if !PRIORITY_REFUSED.swap(true, Ordering::Relaxed) {
+            tracing::warn!(
+                "driver threads stay on the normal scheduler: SCHED_FIFO {p} refused ({e}); \
+                 grant CAP_SYS_NICE or LimitRTPRIO, or set session.rt_priority = 0"
+            );
+        }
+    }
+}
 
 /// Why a driver could not start or stopped.
 #[derive(Debug, thiserror::Error)]

@@ -183,7 +183,10 @@ impl CameraThread {
             let (stop, stats) = (stop.clone(), stats.clone());
             std::thread::Builder::new()
                 .name(name)
-                .spawn(move || body(stop, stats))
+                .spawn(move || {
+                    super::enter_driver_thread();
+                    body(stop, stats)
+                })
                 .map_err(|source| CameraError::Spawn {
                     device: device.clone(),
                     source,
