@@ -407,21 +407,23 @@ fn kill_9_mid_episode_loses_at_most_the_last_second() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("kill");
     let session = session_name("kill");
-    let child = daq(&[
-        "record",
-        "--sim",
-        "--no-expert",
-        "--episodes",
-        "1",
-        "--duration",
-        "60",
-        "--out",
-        out.0.to_str().unwrap(),
-        "--session",
-        &session,
-    ])
-    .spawn()
-    .unwrap();
+    let mut child = Reap(
+        daq(&[
+            "record",
+            "--sim",
+            "--no-expert",
+            "--episodes",
+            "1",
+            "--duration",
+            "60",
+            "--out",
+            out.0.to_str().unwrap(),
+            "--session",
+            &session,
+        ])
+        .spawn()
+        .unwrap(),
+    );
     let dir = out.0.join(&session);
     let sock = dir.join("control.sock");
     wait_for(&sock, 20);
@@ -436,11 +438,10 @@ fn kill_9_mid_episode_loses_at_most_the_last_second() {
     }
     // SIGKILL: no destructor, no finish, no flush.
     let kill_wall = schemas::clock::wall_now_ns();
-    let pid = child.id() as libc::pid_t;
+    let pid = child.0.id() as libc::pid_t;
     // SAFETY: plain syscall on our own child's pid.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
-    let o = child.wait_with_output().unwrap();
-    assert!(!o.status.success());
+    assert!(!child.0.wait().unwrap().success());
 
     let file = dir.join(rec::episode_file_name(&session, 0));
     let bytes = std::fs::read(&file).unwrap();
@@ -682,17 +683,19 @@ fn injected_packet_loss_shows_in_the_recording() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("loss");
     let session = session_name("loss");
-    let mut child = daq(&[
-        "record",
-        "--sim",
-        "--no-expert",
-        "--out",
-        out.0.to_str().unwrap(),
-        "--session",
-        &session,
-    ])
-    .spawn()
-    .unwrap();
+    let mut child = Reap(
+        daq(&[
+            "record",
+            "--sim",
+            "--no-expert",
+            "--out",
+            out.0.to_str().unwrap(),
+            "--session",
+            &session,
+        ])
+        .spawn()
+        .unwrap(),
+    );
     let dir = out.0.join(&session);
     let sock = dir.join("control.sock");
     wait_for(&sock, 20);
@@ -717,7 +720,7 @@ fn injected_packet_loss_shows_in_the_recording() {
     assert!(ask(&sock, "stop").starts_with("ok"));
     std::thread::sleep(Duration::from_millis(500));
     assert_eq!(ask(&sock, "quit"), "ok quitting");
-    assert!(child.wait().unwrap().success());
+    assert!(child.0.wait().unwrap().success());
     let idx: SessionIndex =
         serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
     let e = &idx.episodes[0];
