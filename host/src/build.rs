@@ -24,7 +24,7 @@ use schemas::recording::Label;
 use serde::Serialize;
 use serde_json::json;
 
-use crate::jpeg::{JpegDecoder, JpegError};
+use crate::jpeg::JpegError;
 use crate::read::{self, Found, FrameData};
 use schemas::preprocess::AlignedEpisode;
 use std::sync::Arc;
@@ -340,13 +340,12 @@ pub fn decode_frame(
     bytes: &[u8],
     resize: Option<(u32, u32)>,
 ) -> Result<image::RgbImage, JpegError> {
-    JpegDecoder::new()?.decode(bytes, resize)
+    crate::jpeg::with_decoder(|d| d.decode(bytes, resize))
 }
 
 fn frame_size(path: &Path, what: &str, f: &FrameData) -> Result<(u32, u32)> {
     Ok(match f {
-        FrameData::Jpeg(b) => JpegDecoder::new()?
-            .dimensions(b)
+        FrameData::Jpeg(b) => crate::jpeg::with_decoder(|d| d.dimensions(b))
             .with_context(|| format!("{}: {what}", path.display()))?,
         FrameData::Raw { width, height, .. } => (*width, *height),
     })
@@ -405,7 +404,6 @@ fn raw_to_rgb(
 /// Decodes a frame into `out` (RGB8, `size`), resizing if `resize` and the size differs;
 /// without `resize` a frame of another size is an error.
 fn decode_into(
-    jpeg: &mut JpegDecoder,
     path: &Path,
     what: &str,
     frame: &FrameData,
@@ -414,9 +412,10 @@ fn decode_into(
     out: &mut [u8],
 ) -> Result<()> {
     match frame {
-        FrameData::Jpeg(bytes) => jpeg
-            .decode_into(bytes, size, resize, out)
-            .with_context(|| format!("{}: {what}", path.display())),
+        FrameData::Jpeg(bytes) => {
+            crate::jpeg::with_decoder(|d| d.decode_into(bytes, size, resize, out))
+                .with_context(|| format!("{}: {what}", path.display()))
+        }
         FrameData::Raw {
             width,
             height,
@@ -437,7 +436,7 @@ fn decode_into(
                 out.copy_from_slice(img.as_raw());
                 Ok(())
             } else {
-                jpeg.resize(img.as_raw(), dims, out, size)
+                crate::jpeg::with_decoder(|d| d.resize(img.as_raw(), dims, out, size))
                     .with_context(|| format!("{}: {what}", path.display()))
             }
         }
@@ -448,11 +447,6 @@ fn decode_into(
 /// whatever the episode's length (a 10-minute 640×480 episode is 33 GB of pixels), and a
 /// block is enough work to spread over the cores.
 const BLOCK: usize = 32;
-
-thread_local! {
-    /// One libjpeg-turbo decoder per thread, made on first use.
-    static DECODER: std::cell::RefCell<Option<JpegDecoder>> = const { std::cell::RefCell::new(None) };
-}
 
 /// An episode read and aligned, its frames still compressed.
 struct Prepared {
@@ -545,17 +539,10 @@ fn for_each_block(
             .zip(r.par_chunks_mut(px))
             .zip(block.par_iter())
             .try_for_each(|((l, r), o)| -> Result<()> {
-                DECODER.with(|d| {
-                    let mut d = d.borrow_mut();
-                    if d.is_none() {
-                        *d = Some(JpegDecoder::new().context("starting the JPEG decoder")?);
-                    }
-                    let jpeg = d.as_mut().expect("made above");
-                    let left = format!("left frame {}", o.left_index);
-                    decode_into(jpeg, path, &left, &o.left, size, resize, l)?;
-                    let right = format!("right frame at {} ns", o.t_right_ns);
-                    decode_into(jpeg, path, &right, &o.right, size, resize, r)
-                })
+                let left = format!("left frame {}", o.left_index);
+                decode_into(path, &left, &o.left, size, resize, l)?;
+                let right = format!("right frame at {} ns", o.t_right_ns);
+                decode_into(path, &right, &o.right, size, resize, r)
             })?;
         sink(b * BLOCK, l, r)?;
     }

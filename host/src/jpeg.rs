@@ -28,6 +28,25 @@ impl From<turbojpeg::Error> for JpegError {
     }
 }
 
+thread_local! {
+    /// This thread's decoder, made on first use.
+    static DECODER: std::cell::RefCell<Option<JpegDecoder>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f` with this thread's decoder (libjpeg-turbo handles are not shared between
+/// threads; one per thread is reused for every frame it decodes).
+pub fn with_decoder<R>(
+    f: impl FnOnce(&mut JpegDecoder) -> Result<R, JpegError>,
+) -> Result<R, JpegError> {
+    DECODER.with(|d| {
+        let mut d = d.borrow_mut();
+        if d.is_none() {
+            *d = Some(JpegDecoder::new()?);
+        }
+        f(d.as_mut().expect("made above"))
+    })
+}
+
 /// A reusable decoder (one per thread: libjpeg-turbo handles are not shared).
 pub struct JpegDecoder {
     tj: Decompressor,

@@ -336,22 +336,16 @@ fn run() -> Result<ExitCode> {
                         if decode_images {
                             let frames: Vec<_> =
                                 st.input.left.iter().chain(&st.input.right).collect();
-                            // The build's decoder, one per thread, into a reused buffer.
-                            frames.par_iter().for_each_init(
-                                || (host::jpeg::JpegDecoder::new().ok(), Vec::new()),
-                                |(dec, out), fr| {
-                                    let (Some(dec), host::read::FrameData::Jpeg(b)) =
-                                        (dec.as_mut(), &*fr.image)
-                                    else {
-                                        return;
-                                    };
-                                    let Ok(wh) = size.map_or_else(|| dec.dimensions(b), Ok) else {
-                                        return;
-                                    };
-                                    out.resize(wh.0 as usize * wh.1 as usize * 3, 0);
-                                    let _ = std::hint::black_box(dec.decode_into(b, wh, true, out));
-                                },
-                            );
+                            // The build's per-thread decoder, into a reused buffer.
+                            frames.par_iter().for_each_init(Vec::new, |out, fr| {
+                                if let host::read::FrameData::Jpeg(b) = &*fr.image {
+                                    let _ = std::hint::black_box(host::jpeg::with_decoder(|d| {
+                                        let wh = size.map_or_else(|| d.dimensions(b), Ok)?;
+                                        out.resize(wh.0 as usize * wh.1 as usize * 3, 0);
+                                        d.decode_into(b, wh, true, out)
+                                    }));
+                                }
+                            });
                         }
                         st.input.wrench.len() + st.input.left.len()
                     })

@@ -289,6 +289,15 @@ impl Drop for Reap {
     }
 }
 
+/// `daq record --sim --no-expert <extra> --out <out> --session <session>`, started and
+/// reaped by the returned guard.
+fn sim_daq(out: &Path, session: &str, extra: &[&str]) -> Reap {
+    let mut args = vec!["record", "--sim", "--no-expert"];
+    args.extend_from_slice(extra);
+    args.extend(["--out", out.to_str().unwrap(), "--session", session]);
+    Reap(daq(&args).spawn().unwrap())
+}
+
 /// (name, scheduling policy, real-time priority) of every thread of process `pid`.
 fn threads(pid: u32) -> Vec<(String, u32, u32)> {
     let mut v = Vec::new();
@@ -319,19 +328,7 @@ fn control_socket_drives_and_labels_episodes() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("sock");
     let session = session_name("sock");
-    let mut child = Reap(
-        daq(&[
-            "record",
-            "--sim",
-            "--no-expert",
-            "--out",
-            out.0.to_str().unwrap(),
-            "--session",
-            &session,
-        ])
-        .spawn()
-        .unwrap(),
-    );
+    let mut child = sim_daq(&out.0, &session, &[]);
     let dir = out.0.join(&session);
     let sock = dir.join("control.sock");
     wait_for(&sock, 20);
@@ -407,23 +404,7 @@ fn kill_9_mid_episode_loses_at_most_the_last_second() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("kill");
     let session = session_name("kill");
-    let mut child = Reap(
-        daq(&[
-            "record",
-            "--sim",
-            "--no-expert",
-            "--episodes",
-            "1",
-            "--duration",
-            "60",
-            "--out",
-            out.0.to_str().unwrap(),
-            "--session",
-            &session,
-        ])
-        .spawn()
-        .unwrap(),
-    );
+    let mut child = sim_daq(&out.0, &session, &["--episodes", "1", "--duration", "60"]);
     let dir = out.0.join(&session);
     let sock = dir.join("control.sock");
     wait_for(&sock, 20);
@@ -683,19 +664,7 @@ fn injected_packet_loss_shows_in_the_recording() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("loss");
     let session = session_name("loss");
-    let mut child = Reap(
-        daq(&[
-            "record",
-            "--sim",
-            "--no-expert",
-            "--out",
-            out.0.to_str().unwrap(),
-            "--session",
-            &session,
-        ])
-        .spawn()
-        .unwrap(),
-    );
+    let mut child = sim_daq(&out.0, &session, &[]);
     let dir = out.0.join(&session);
     let sock = dir.join("control.sock");
     wait_for(&sock, 20);
