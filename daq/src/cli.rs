@@ -1,11 +1,13 @@
 //! The `daq` command line: `daq record`, `daq check`, `daq recover`.
 
 use crate::config::RigConfig;
-use crate::monitor::Live;
-use crate::rig::{Rig, SimOptions};
+use crate::live::Live;
+use crate::rig::Rig;
+use crate::session::hooks::EpisodeHooks;
 use crate::session::{self, SessionOptions};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use schemas::sim_api::{EpisodeSpec, Material, Ranges};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -65,8 +67,8 @@ struct RecordArgs {
     seed: u64,
     /// With --sim: the simulated tissue, `seen` (55 kPa, the demonstrations' tissue) or
     /// `unseen` (151 kPa, the paper's generalisation test).
-    #[arg(long, default_value = "seen", value_parser = ["seen", "unseen"], requires = "sim")]
-    sim_material: String,
+    #[arg(long, default_value = "seen", requires = "sim")]
+    sim_material: Material,
     /// Unattended: record N episodes of --duration seconds, then quit.
     #[arg(long)]
     episodes: Option<u32>,
@@ -218,22 +220,13 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
 
     let operator = a.operator.clone().unwrap_or(cfg.session.operator.clone());
     let tissue = a.tissue.clone().unwrap_or(cfg.session.tissue.clone());
-    let expert = a.sim && !a.no_expert;
     crate::drivers::set_driver_priority(cfg.session.rt_priority);
-    let rig = if a.sim {
-        Rig::start_sim(
-            &cfg,
-            &session,
-            &SimOptions {
-                ati_rate_hz: a.sim_rate,
-                camera: !a.no_camera,
-            },
-        )?
+    let (rig, world) = if a.sim {
+        start_simulated(&cfg, &session, &a)?
     } else {
-        Rig::start(&cfg, &cfg_path, &session)?
+        (Rig::start(&cfg, &cfg_path, &session)?, None)
     };
-    let sim_control = rig.sim.as_ref().map(|s| s.control);
-    if let Some(c) = sim_control {
+    if let Some(c) = rig.sim_control() {
         tracing::info!("simulator control endpoint http://{c}");
     }
     let opts = SessionOptions {
@@ -246,22 +239,54 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         episodes: a.episodes,
         duration_s: a.duration,
         pause_s: a.pause,
-        sim_control,
-        expert,
-        seed: a.seed,
-        sim_material: a.sim_material.clone(),
+        world_spec: EpisodeSpec {
+            seed: a.seed,
+            material: a.sim_material,
+            ranges: Ranges::default(),
+        },
         tui,
         // Without the monitor (no terminal, or --no-tui) stdin takes protocol lines.
         stdin_commands: !tui,
     };
     let live = Arc::new(Mutex::new(Live::default()));
-    let idx = session::run(&cfg, rig, opts, live).context("the session ended with an error")?;
+    let idx =
+        session::run(&cfg, rig, opts, world, live).context("the session ended with an error")?;
     tracing::info!(
         "session {}: {} episode(s) recorded",
         idx.session,
         idx.episodes.len()
     );
     Ok(())
+}
+
+/// The built-in simulated rig and its episode hooks (the judge; the expert unless
+/// `--no-expert`).
+#[cfg(feature = "sim")]
+fn start_simulated(
+    cfg: &RigConfig,
+    session: &str,
+    a: &RecordArgs,
+) -> anyhow::Result<(Rig, Option<Box<dyn EpisodeHooks>>)> {
+    let opts = crate::simulated::SimOptions {
+        ati_rate_hz: a.sim_rate,
+        camera: !a.no_camera,
+    };
+    let rig = crate::simulated::start(cfg, session, &opts)?;
+    let hooks =
+        crate::simulated::SimEpisodes::new(&rig, !a.no_expert).map_err(anyhow::Error::msg)?;
+    Ok((rig, Some(Box::new(hooks))))
+}
+
+#[cfg(not(feature = "sim"))]
+fn start_simulated(
+    _: &RigConfig,
+    _: &str,
+    _: &RecordArgs,
+) -> anyhow::Result<(Rig, Option<Box<dyn EpisodeHooks>>)> {
+    anyhow::bail!(
+        "this daq was built without the simulated rig; build it with the `sim` feature \
+         (on by default) to use --sim"
+    )
 }
 
 fn init_logging(tui: bool, dir: &Path) -> anyhow::Result<()> {

@@ -13,6 +13,8 @@ pub mod config;
 #[cfg(not(loom))]
 pub mod drivers;
 #[cfg(not(loom))]
+pub mod live;
+#[cfg(not(loom))]
 pub mod monitor;
 #[cfg(not(loom))]
 pub mod recorder;
@@ -20,3 +22,6 @@ pub mod recorder;
 pub mod rig;
 #[cfg(not(loom))]
 pub mod session;
+/// The built-in simulated rig (`daq record --sim`).
+#[cfg(all(not(loom), feature = "sim"))]
+pub mod simulated;

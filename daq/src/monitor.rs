@@ -1,108 +1,29 @@
 //! The live monitor: a ratatui terminal UI when stdout is a terminal, plain status lines
 //! (tracing, to stderr, once a second) otherwise.
 //!
-//! It reads [`Live`], which the recorder refreshes ten times a second and the session
-//! controller updates on every episode change; it never touches a ring or a driver.
+//! It reads [`Live`] (the live-status model, `crate::live`), which the recorder refreshes
+//! ten times a second and the session controller updates on every episode change; it
+//! never touches a ring or a driver.
 
-use crate::session::Cmd;
+use crate::live::{human_bytes, CommandTx, Live};
 use crossterm::event::{self, Event as TermEvent, KeyCode, KeyEventKind, KeyModifiers};
 use ratatui::layout::{Constraint, Direction, Layout};
 use ratatui::style::{Color, Modifier, Style};
 use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Borders, Cell, Paragraph, Row, Sparkline, Table};
-use std::collections::VecDeque;
-use std::sync::mpsc::Sender;
+use schemas::control::{Command, SessionState};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-/// One stream as the monitor shows it.
-#[derive(Clone, Debug, Default)]
-pub struct StreamLive {
-    pub name: String,
-    pub expected_hz: f64,
-    pub rate_hz: f64,
-    /// Samples the recorder lost (it fell behind the ring).
-    pub recorder_lost: u64,
-    /// Samples the device's sequence numbers say were lost on the wire.
-    pub device_lost: u64,
-    /// Datagrams rejected by the driver (malformed, foreign, duplicate...).
-    pub rejected: u64,
-    pub latest: String,
-    /// Arrival jitter over the last second: p50, p99, max, µs.
-    pub jitter_us: [f64; 3],
-}
-
-/// Everything the monitor shows.
-#[derive(Clone, Debug, Default)]
-pub struct Live {
-    pub session: String,
-    pub session_dir: String,
-    pub streams: Vec<StreamLive>,
-    /// |F| history, N (10 Hz, last 120).
-    pub force: VecDeque<f64>,
-    pub disk_free: Option<u64>,
-    pub bytes_written: u64,
-    /// `idle`, `recording`, ...
-    pub state: String,
-    pub episode: Option<u32>,
-    pub episode_since_s: f64,
-    pub episodes_done: u32,
-    pub last_label: String,
-    pub message: String,
-    pub cameras: Vec<(String, f64)>,
-    pub command_ring: String,
-    pub unattended: bool,
-}
-
-impl Live {
-    pub fn push_force(&mut self, f: f64) {
-        if self.force.len() >= 120 {
-            self.force.pop_front();
-        }
-        self.force.push_back(f);
-    }
-
-    /// The one-line status printed without a terminal.
-    pub fn status_line(&self) -> String {
-        let mut s = match self.episode {
-            Some(e) if self.state == "recording" => {
-                format!("ep {e} REC {:5.1}s", self.episode_since_s)
-            }
-            _ => format!("{} ({} done)", self.state, self.episodes_done),
-        };
-        for st in &self.streams {
-            s.push_str(&format!(
-                " | {} {:.1}/{:.0} Hz lost {}+{}",
-                st.name, st.rate_hz, st.expected_hz, st.recorder_lost, st.device_lost
-            ));
-        }
-        s.push_str(&format!(
-            " | {:.1} MB written | disk {} free",
-            self.bytes_written as f64 / 1e6,
-            self.disk_free.map_or("?".into(), human)
-        ));
-        s
-    }
-}
-
-fn human(b: u64) -> String {
-    let b = b as f64;
-    if b >= 1e9 {
-        format!("{:.1} GB", b / 1e9)
-    } else {
-        format!("{:.0} MB", b / 1e6)
-    }
-}
-
 /// Maps a key to a session command.
-pub fn key_command(code: KeyCode, mods: KeyModifiers) -> Option<Cmd> {
+pub fn key_command(code: KeyCode, mods: KeyModifiers) -> Option<Command> {
     match code {
-        KeyCode::Char('c') if mods.contains(KeyModifiers::CONTROL) => Some(Cmd::Quit),
-        KeyCode::Char('s') | KeyCode::Char(' ') => Some(Cmd::Toggle),
-        KeyCode::Char('d') => Some(Cmd::Discard),
-        KeyCode::Char('y') => Some(Cmd::Success),
-        KeyCode::Char('n') => Some(Cmd::Failure),
-        KeyCode::Char('q') | KeyCode::Esc => Some(Cmd::Quit),
+        KeyCode::Char('c') if mods.contains(KeyModifiers::CONTROL) => Some(Command::Quit),
+        KeyCode::Char('s') | KeyCode::Char(' ') => Some(Command::Toggle),
+        KeyCode::Char('d') => Some(Command::Discard),
+        KeyCode::Char('y') => Some(Command::Success),
+        KeyCode::Char('n') => Some(Command::Failure),
+        KeyCode::Char('q') | KeyCode::Esc => Some(Command::Quit),
         _ => None,
     }
 }
@@ -111,7 +32,7 @@ pub fn key_command(code: KeyCode, mods: KeyModifiers) -> Option<Cmd> {
 /// on the way out (also on error).
 pub fn run_tui(
     live: Arc<Mutex<Live>>,
-    cmds: Sender<(Cmd, Option<Sender<String>>)>,
+    cmds: CommandTx,
     done: Arc<std::sync::atomic::AtomicBool>,
 ) -> std::io::Result<()> {
     let mut terminal = ratatui::init();
@@ -123,7 +44,7 @@ pub fn run_tui(
 fn tui_loop(
     terminal: &mut ratatui::DefaultTerminal,
     live: &Mutex<Live>,
-    cmds: &Sender<(Cmd, Option<Sender<String>>)>,
+    cmds: &CommandTx,
     done: &std::sync::atomic::AtomicBool,
 ) -> std::io::Result<()> {
     while !done.load(std::sync::atomic::Ordering::Relaxed) {
@@ -153,8 +74,8 @@ fn draw(f: &mut ratatui::Frame, l: &Live) {
             Constraint::Length(3),
         ])
         .split(area);
-    let (state_style, state) = match (l.state.as_str(), l.episode) {
-        ("recording", Some(e)) => (
+    let (state_style, state) = match (l.state, l.episode) {
+        (SessionState::Recording, Some(e)) => (
             Style::default()
                 .fg(Color::White)
                 .bg(Color::Red)
@@ -163,7 +84,7 @@ fn draw(f: &mut ratatui::Frame, l: &Live) {
         ),
         (s, _) => (
             Style::default().fg(Color::Black).bg(Color::Green),
-            format!(" {} ", s.to_uppercase()),
+            format!(" {} ", s.as_str().to_uppercase()),
         ),
     };
     let head = Paragraph::new(Line::from(vec![
@@ -178,7 +99,7 @@ fn draw(f: &mut ratatui::Frame, l: &Live) {
                 &l.last_label
             },
             l.bytes_written as f64 / 1e6,
-            l.disk_free.map_or("?".into(), human)
+            l.disk_free.map_or("?".into(), human_bytes)
         )),
     ]))
     .block(

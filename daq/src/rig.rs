@@ -12,9 +12,10 @@
 //! telemetry socket and publishes what it sent on `psmN.sent`, which the recorder
 //! writes to `/psmN/servo_jp`.
 //!
-//! **Simulated rig.** [`Rig::start_sim`] starts the simulator (`sim::rig::Sim`) in this
-//! process on ephemeral loopback ports, wires its streamers to the drivers' sockets and
-//! starts the same drivers against it: the data path is the real one, byte for byte.
+//! **Simulated rig.** `crate::simulated` (the `sim` feature) starts a simulator in this
+//! process through [`Rig::assemble`] and hands it back as a [`SimulatedWorld`]: the same
+//! drivers read it, so the data path is the real one, byte for byte. This file knows no
+//! simulator.
 
 use crate::config::{AtiResolved, RigConfig};
 use crate::drivers::ati_rdt::AtiStats;
@@ -22,6 +23,7 @@ use crate::drivers::ati_rdt::{AtiConfig, AtiRdt, BiasMode, Calibration, StreamMo
 use crate::drivers::dvrk::{PsmCommands, PsmConfig, PsmDriver, PsmRings, PsmStats};
 use crate::drivers::DriverError;
 use crate::ring::{Producer, ProducerStatus, Reader, RingError, RingHandle, ShmAccess, Start};
+use schemas::rings::{ArmStream, Stream};
 use schemas::{Arm, ArmStateSample, CommandSample, EpisodeEvent, JointSample, WrenchSample};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -53,15 +55,6 @@ pub enum RigError {
     Sim(String),
     #[error("{0}")]
     Config(#[from] crate::config::ConfigError),
-}
-
-/// Options of the built-in simulated rig.
-#[derive(Clone, Debug)]
-pub struct SimOptions {
-    /// RDT rate of the simulated Net F/T, Hz.
-    pub ati_rate_hz: f64,
-    /// Serve and record the simulated stereo camera (MJPEG over HTTP).
-    pub camera: bool,
 }
 
 /// The F/T stream.
@@ -97,10 +90,14 @@ pub struct CameraStream {
     pub source: String,
 }
 
-/// The simulator of a simulated rig.
-pub struct SimRig {
-    pub sim: sim::rig::Sim,
+/// The simulated world behind a simulated rig's devices (see `crate::simulated`): kept
+/// alive until the drivers reading it have stopped. The rig knows only its control
+/// endpoint; what it is stays with the adapter that started it.
+pub struct SimulatedWorld {
+    /// Its HTTP control endpoint (episodes, judge, faults).
     pub control: SocketAddr,
+    /// The running simulator, dropped after the drivers.
+    pub alive: Box<dyn Send>,
 }
 
 /// Counters of the command relay.
@@ -126,50 +123,46 @@ pub struct Rig {
     pub command_ring: PathBuf,
     pub relay_stats: Arc<RelayStats>,
     /// Every ring this rig created: (stream, path).
-    pub rings: Vec<(String, PathBuf)>,
+    pub rings: Vec<(Stream, PathBuf)>,
     // Field order is drop order: drivers before the relay, the simulator last.
     cams: Vec<crate::drivers::camera::CameraThread>,
     ati: Option<AtiRdt>,
     psms: Vec<PsmDriver>,
     relay: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
-    pub sim: Option<SimRig>,
+    world: Option<SimulatedWorld>,
     /// `ati.bias_each_episode`.
     bias_each_episode: bool,
-}
-
-/// `<dir>/forceact.<session>.<stream>`.
-pub fn ring_path(dir: &Path, session: &str, stream: &str) -> PathBuf {
-    dir.join(format!("forceact.{session}.{stream}"))
 }
 
 struct Builder<'a> {
     dir: &'a Path,
     session: &'a str,
-    rings: Vec<(String, PathBuf)>,
+    rings: Vec<(Stream, PathBuf)>,
 }
 
 impl Builder<'_> {
     fn create<T: schemas::Sample>(
         &mut self,
-        stream: &str,
+        stream: Stream,
         capacity: usize,
     ) -> Result<Producer<T>, RigError> {
-        let path = ring_path(self.dir, self.session, stream);
+        let path = stream.path(self.dir, self.session);
         let p = Producer::create(&path, capacity, ShmAccess::default()).map_err(|source| {
             RigError::Ring {
                 path: path.clone(),
                 source,
             }
         })?;
-        self.rings.push((stream.to_owned(), path));
+        self.rings.push((stream, path));
         Ok(p)
     }
 }
 
-struct ArmPlan {
-    cfg: PsmConfig,
-    forward: bool,
-    expected_hz: f64,
+/// One arm to start: its driver's configuration and what to expect of it.
+pub(crate) struct ArmPlan {
+    pub cfg: PsmConfig,
+    pub forward: bool,
+    pub expected_hz: f64,
 }
 
 impl Rig {
@@ -194,80 +187,22 @@ impl Rig {
         Rig::assemble(cfg, session, arms, |_| Ok((ati, camera, None)))
     }
 
-    /// Starts the simulator in this process and the drivers against it.
-    pub fn start_sim(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, RigError> {
-        let lo = |p: u16| SocketAddr::from(([127, 0, 0, 1], p));
-        let arms = [Arm::Psm1, Arm::Psm2]
-            .into_iter()
-            .map(|arm| {
-                let mut pc = PsmConfig::new(arm, lo(0), lo(0).ip());
-                pc.max_command_age = Some(Duration::from_millis(100));
-                ArmPlan {
-                    cfg: pc,
-                    forward: true,
-                    expected_hz: 100.0,
-                }
-            })
-            .collect();
-        let opts = opts.clone();
-        Rig::assemble(cfg, session, arms, move |psm_locals| {
-            let mut sc = sim::config::Scenario::ephemeral();
-            sc.ati.rate_hz = opts.ati_rate_hz;
-            sc.camera.enabled = opts.camera;
-            sc.dvrk.streamers.clear();
-            for (i, local) in psm_locals.iter().enumerate() {
-                let n = i + 1;
-                // One streamer per arm, sending to the driver; the expert commands
-                // through daq's command path, so no teleop streamer is needed.
-                sc.dvrk.streamers.push(sim::config::StreamerConfig {
-                    name: format!("streamerPSM{n}"),
-                    arm: format!("PSM{n}"),
-                    fault_key: format!("psm{n}"),
-                    dest: local.to_string(),
-                    bind: "127.0.0.1:0".into(),
-                });
-            }
-            let sim = sim::rig::Sim::start(sc).map_err(|e| RigError::Sim(e.to_string()))?;
-            let ports = sim.ports().clone();
-            let missing = || RigError::Sim("a device did not report its port".into());
-            // Tared before every episode, as the lab biases the sensor before each trial:
-            // force is then the tool's load, without the board's weight or drift.
-            let sec = crate::config::AtiSection {
-                sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
-                local: "127.0.0.1:0".into(),
-                rate_hz: opts.ati_rate_hz,
-                bias_at_start: true,
-                bias_each_episode: true,
-                ..Default::default()
-            };
-            let resolved = AtiResolved {
-                sensor: ports.ati_rdt.ok_or_else(missing)?,
-                local: lo(0),
-                http: Some(ports.ati_http.ok_or_else(missing)?),
-            };
-            let control = ports.control.ok_or_else(missing)?;
-            let camera = ports.camera.map(|c| crate::config::CameraSection {
-                left: format!("http://{c}/left"),
-                right: format!("http://{c}/right"),
-                ..Default::default()
-            });
-            Ok((Some((resolved, sec)), camera, Some(SimRig { sim, control })))
-        })
-    }
-
+    /// Creates the rings and starts the drivers: the arms first, then (given their bound
+    /// addresses, which a simulated rig's streamers send to) whatever `middle` returns.
     #[allow(clippy::type_complexity)]
-    fn assemble(
+    pub(crate) fn assemble(
         cfg: &RigConfig,
         session: &str,
         arms: Vec<ArmPlan>,
-        // Given the bound PSM addresses: the ATI to start and the simulator, if any.
+        // Given the bound PSM addresses: the ATI and camera to start, and the simulated
+        // world serving them, if any.
         middle: impl FnOnce(
             &[SocketAddr],
         ) -> Result<
             (
                 Option<(AtiResolved, crate::config::AtiSection)>,
                 Option<crate::config::CameraSection>,
-                Option<SimRig>,
+                Option<SimulatedWorld>,
             ),
             RigError,
         >,
@@ -279,9 +214,9 @@ impl Rig {
             rings: Vec::new(),
         };
         let cap = cfg.commands.ring_capacity;
-        let episode = b.create::<EpisodeEvent>("episode", 256)?;
+        let episode = b.create::<EpisodeEvent>(Stream::Episode, 256)?;
         let episode_handle = episode.handle();
-        let command_ring = ring_path(dir, session, "commands");
+        let command_ring = Stream::Commands.path(dir, session);
         // The relay: runner's ring (attached when it appears) → one in-process ring.
         let relay_ring = Producer::<CommandSample>::heap(cap).map_err(|source| RigError::Ring {
             path: PathBuf::from("(heap) command relay"),
@@ -294,18 +229,17 @@ impl Rig {
         let mut locals = Vec::new();
         for plan in arms {
             let arm = plan.cfg.arm;
-            let name = arm.name().to_lowercase();
             let capacity = cfg
                 .psm
                 .iter()
                 .find(|p| p.arm == arm.name())
                 .map_or(1 << 12, |p| p.ring_capacity);
             let rings = PsmRings {
-                measured: b.create(&format!("{name}.measured"), capacity)?,
-                setpoint: b.create(&format!("{name}.setpoint"), capacity)?,
-                state: b.create(&format!("{name}.state"), 256)?,
+                measured: b.create(Stream::Arm(arm, ArmStream::Measured), capacity)?,
+                setpoint: b.create(Stream::Arm(arm, ArmStream::Setpoint), capacity)?,
+                state: b.create(Stream::Arm(arm, ArmStream::State), 256)?,
             };
-            let sent = b.create::<CommandSample>(&format!("{name}.sent"), cap)?;
+            let sent = b.create::<CommandSample>(Stream::Arm(arm, ArmStream::Sent), cap)?;
             let (measured, setpoint, state, sent_h) = (
                 rings.measured.handle(),
                 rings.setpoint.handle(),
@@ -331,15 +265,15 @@ impl Rig {
             psms.push(drv);
         }
 
-        let (ati_plan, camera, sim) = middle(&locals)?;
+        let (ati_plan, camera, world) = middle(&locals)?;
         let mut cams = Vec::new();
         let mut cameras = Vec::new();
         if let Some(c) = camera {
-            for (eye, url, name) in [
-                (schemas::Eye::Left, &c.left, "camera.left"),
-                (schemas::Eye::Right, &c.right, "camera.right"),
+            for (eye, url) in [
+                (schemas::Eye::Left, &c.left),
+                (schemas::Eye::Right, &c.right),
             ] {
-                let path = ring_path(dir, session, name);
+                let path = Stream::Camera(eye).path(dir, session);
                 let pool = crate::ring::FrameProducer::<schemas::FrameMeta>::create(
                     &path,
                     c.slots,
@@ -350,7 +284,7 @@ impl Rig {
                     path: path.clone(),
                     source,
                 })?;
-                b.rings.push((name.to_owned(), path.clone()));
+                b.rings.push((Stream::Camera(eye), path.clone()));
                 use crate::drivers::camera as cam;
                 let t = match c.driver.as_str() {
                     "v4l2" => {
@@ -392,7 +326,7 @@ impl Rig {
         let mut bias_each_episode = false;
         if let Some((r, sec)) = ati_plan {
             bias_each_episode = sec.bias_each_episode;
-            let ring = b.create::<WrenchSample>("wrench", sec.ring_capacity)?;
+            let ring = b.create::<WrenchSample>(Stream::Wrench, sec.ring_capacity)?;
             let handle = ring.handle();
             let mut ac = AtiConfig::new(r.sensor);
             ac.local = r.local;
@@ -456,7 +390,7 @@ impl Rig {
             ati,
             psms,
             relay,
-            sim,
+            world,
             bias_each_episode,
         })
     }
@@ -483,6 +417,11 @@ impl Rig {
         Ok(true)
     }
 
+    /// The simulated world's control endpoint, when the rig is simulated.
+    pub fn sim_control(&self) -> Option<SocketAddr> {
+        self.world.as_ref().map(|w| w.control)
+    }
+
     /// Whether every driver thread still runs.
     pub fn drivers_running(&self) -> bool {
         self.ati.as_ref().is_none_or(|a| a.is_running())
@@ -494,14 +433,14 @@ impl Rig {
     pub fn rings_json(&self) -> serde_json::Value {
         let mut m = serde_json::Map::new();
         for (s, p) in &self.rings {
-            m.insert(s.clone(), p.display().to_string().into());
+            m.insert(s.name(), p.display().to_string().into());
         }
         serde_json::json!({
             "session": self.session,
             "rings": m,
             "commands": self.command_ring.display().to_string(),
             // The simulator's control endpoint (faults, judge) when the rig is simulated.
-            "sim_control": self.sim.as_ref().map(|s| s.control.to_string()),
+            "sim_control": self.sim_control().map(|c| c.to_string()),
         })
     }
 

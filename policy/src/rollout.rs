@@ -12,14 +12,16 @@ use crate::model::ChunkPolicy;
 use crate::runner::{run, RunConfig, RunSummary};
 use anyhow::{bail, Context, Result};
 use schemas::clock::mono_now_ns;
+use schemas::control::{Command, Reply, Request, SessionState};
 use schemas::recording::{Label, SessionIndex, SESSION_INDEX};
+use schemas::sim_api::Outcome;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// A line-protocol client of `<session dir>/control.sock`.
+/// A client of `<session dir>/control.sock` (`schemas::control`).
 pub struct DaqControl {
     path: PathBuf,
 }
@@ -46,7 +48,15 @@ impl DaqControl {
         }
     }
 
-    /// Sends one command line and returns daq's one reply line.
+    /// Sends one request and returns daq's typed reply (the protocol's JSON form).
+    pub fn request(&self, cmd: Command) -> Result<Reply> {
+        let line = serde_json::to_string(&Request { cmd })?;
+        let reply = self.send(&line)?;
+        serde_json::from_str(&reply)
+            .with_context(|| format!("daq's reply to {cmd:?} is not a reply: {reply}"))
+    }
+
+    /// Sends one protocol line and returns daq's one reply line.
     pub fn send(&self, cmd: &str) -> Result<String> {
         let mut s = UnixStream::connect(&self.path)
             .with_context(|| format!("connecting to {}", self.path.display()))?;
@@ -59,12 +69,13 @@ impl DaqControl {
         Ok(line.trim_end().to_owned())
     }
 
-    /// daq's state: `idle`, `recording` or `closing`.
-    pub fn state(&self) -> Result<String> {
-        let reply = self.send("status")?;
-        let v: serde_json::Value = serde_json::from_str(&reply)
-            .with_context(|| format!("daq's status is not JSON: {reply}"))?;
-        Ok(v["state"].as_str().unwrap_or("").to_owned())
+    /// daq's state.
+    pub fn state(&self) -> Result<SessionState> {
+        let reply = self.request(Command::Status)?;
+        match reply.status {
+            Some(s) => Ok(s.state),
+            None => bail!("daq answered status without one: {}", reply.text()),
+        }
     }
 
     /// Polls the status until daq is idle (the last episode's file closed).
@@ -72,11 +83,11 @@ impl DaqControl {
         let deadline = Instant::now() + timeout;
         loop {
             let st = self.state()?;
-            if st == "idle" {
+            if st == SessionState::Idle {
                 return Ok(());
             }
             if Instant::now() >= deadline {
-                bail!("daq still {st} after {timeout:?}");
+                bail!("daq still {} after {timeout:?}", st.as_str());
             }
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -100,8 +111,10 @@ pub struct RolloutResult {
     pub episode: Option<u32>,
     pub file: Option<String>,
     pub label: String,
-    /// daq's reply to `stop` (on the simulated rig it carries the judge's verdict).
+    /// daq's reply to `stop`, as text.
     pub daq: String,
+    /// The simulated rig's judge at the stop (`None` on a real rig).
+    pub outcome: Option<Outcome>,
     pub runner: RunSummary,
 }
 
@@ -126,16 +139,16 @@ pub fn rollouts(
         ctl.wait_idle(Duration::from_secs(60))?;
         let before = read_index(&opts.session_dir)?.map_or(0, |x| x.episodes.len());
         let t0 = mono_now_ns();
-        let started = ctl.send("start")?;
-        if !started.starts_with("ok") {
-            bail!("daq refused to start rollout {i}: {started}");
+        let started = ctl.request(Command::Start)?;
+        if !started.ok {
+            bail!("daq refused to start rollout {i}: {}", started.message);
         }
         let mut cfg = base.clone();
         cfg.not_before_ns = t0;
         cfg.max_steps = (opts.seconds * cfg.camera_hz).round().max(1.0) as u64;
         let summary = run(policy, chunk, &cfg, stop);
         // Whatever the runner did, the episode ends here and is judged.
-        let stopped = ctl.send("stop")?;
+        let stopped = ctl.request(Command::Stop)?;
         let summary = summary.with_context(|| format!("rollout {i}: the runner failed"))?;
         ctl.wait_idle(Duration::from_secs(60))?;
         let entry = read_index(&opts.session_dir)?.and_then(|x| x.episodes.get(before).cloned());
@@ -148,7 +161,8 @@ pub fn rollouts(
                 .map_or(Label::Unlabelled, |e| e.label)
                 .as_str()
                 .to_owned(),
-            daq: stopped,
+            daq: stopped.text(),
+            outcome: stopped.outcome,
             runner: summary,
         };
         on_result(&r);

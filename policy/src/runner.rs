@@ -20,6 +20,7 @@ use schemas::clock::mono_now_ns;
 use schemas::preprocess::{
     ArmSlot, FrameIn, JointsIn, Observation, PreprocessConfig, StreamAligner, WrenchIn,
 };
+use schemas::rings::Stream;
 use schemas::{Arm, CommandKind, CommandSample, FrameMeta, JointSample, WrenchSample, PSM_JOINTS};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -27,16 +28,19 @@ use std::sync::Arc;
 use std::time::Duration;
 use tch::{Kind, Tensor};
 
-/// Ring stream names, as daq's rig creates them (`forceact.<session>.<stream>`).
+/// The rings the runner reads and the one it writes, named as daq's rig names them
+/// (`schemas::rings`).
 pub mod streams {
-    pub const WRENCH: &str = "wrench";
-    pub const PSM1_MEASURED: &str = "psm1.measured";
-    pub const PSM2_MEASURED: &str = "psm2.measured";
-    pub const PSM1_SETPOINT: &str = "psm1.setpoint";
-    pub const PSM2_SETPOINT: &str = "psm2.setpoint";
-    pub const LEFT: &str = "camera.left";
-    pub const RIGHT: &str = "camera.right";
-    pub const COMMANDS: &str = "commands";
+    use schemas::rings::{ArmStream, Stream};
+    use schemas::{Arm, Eye};
+    pub const WRENCH: Stream = Stream::Wrench;
+    pub const PSM1_MEASURED: Stream = Stream::Arm(Arm::Psm1, ArmStream::Measured);
+    pub const PSM2_MEASURED: Stream = Stream::Arm(Arm::Psm2, ArmStream::Measured);
+    pub const PSM1_SETPOINT: Stream = Stream::Arm(Arm::Psm1, ArmStream::Setpoint);
+    pub const PSM2_SETPOINT: Stream = Stream::Arm(Arm::Psm2, ArmStream::Setpoint);
+    pub const LEFT: Stream = Stream::Camera(Eye::Left);
+    pub const RIGHT: Stream = Stream::Camera(Eye::Right);
+    pub const COMMANDS: Stream = Stream::Commands;
 }
 
 /// How chunks become actions.
@@ -92,24 +96,23 @@ pub struct RunSummary {
     pub inference_ms_max: f64,
 }
 
-fn path(cfg: &RunConfig, stream: &str) -> PathBuf {
-    cfg.ring_dir
-        .join(format!("forceact.{}.{stream}", cfg.session))
+fn path(cfg: &RunConfig, stream: Stream) -> PathBuf {
+    stream.path(&cfg.ring_dir, &cfg.session)
 }
 
 /// Attaches to a daq ring, waiting up to the warm-up time for daq to create it (a
 /// runner started right after `daq record` finds its rings appearing one by one).
-fn open<T: schemas::Sample>(cfg: &RunConfig, stream: &str) -> Result<Reader<T>> {
+fn open<T: schemas::Sample>(cfg: &RunConfig, stream: Stream) -> Result<Reader<T>> {
     retry(cfg, stream, |p| Reader::open(p, Start::Next))
 }
 
-fn open_frames(cfg: &RunConfig, stream: &str) -> Result<FrameReader<FrameMeta>> {
+fn open_frames(cfg: &RunConfig, stream: Stream) -> Result<FrameReader<FrameMeta>> {
     retry(cfg, stream, |p| FrameReader::open(p, Start::Next))
 }
 
 fn retry<R>(
     cfg: &RunConfig,
-    stream: &str,
+    stream: Stream,
     f: impl Fn(&Path) -> Result<R, daq::ring::RingError>,
 ) -> Result<R> {
     let p = path(cfg, stream);

@@ -6,11 +6,14 @@ pub mod clock;
 pub mod samples;
 
 pub mod cdr;
+pub mod control;
 pub mod convert;
 pub mod msgs;
 pub mod preprocess;
 pub mod recording;
+pub mod rings;
 pub mod ros2msg;
+pub mod sim_api;
 pub mod topics;
 
 pub use samples::*;

@@ -21,7 +21,7 @@ pub mod recover;
 pub mod stats;
 
 use crate::config::RecorderConfig;
-use crate::monitor::{Live, StreamLive};
+use crate::live::{Live, StreamLive};
 use crate::rig::Rig;
 use crate::ring::{Reader, Start};
 use episode::FileEpisode;

@@ -1,10 +1,9 @@
-//! The line protocol that drives a session from a script, a foot pedal or another
-//! program: one command per line — `start`, `stop`, `discard`, `success`, `failure`,
-//! `status`, `quit` (also `toggle`) — and one reply line per command (`ok ...`,
-//! `error: ...`, or for `status` a JSON object). Served on the Unix socket
+//! Serving the session control protocol (`schemas::control`: words for a foot pedal or
+//! a person, JSON lines for programs; one reply line per request) on the Unix socket
 //! `<session dir>/control.sock` and, when stdin is not a terminal, on stdin/stdout.
 
-use super::Cmd;
+use crate::live::CommandTx;
+use schemas::control::{parse_line, Command, Reply};
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
@@ -12,44 +11,39 @@ use std::sync::mpsc::Sender;
 use std::time::Duration;
 
 /// A command and where its reply goes.
-pub type Request = (Cmd, Option<Sender<String>>);
+pub type Request = (Command, Option<Sender<Reply>>);
 
-/// Parses one protocol line.
-pub fn parse(line: &str) -> Result<Cmd, String> {
-    Ok(match line.trim() {
-        "start" => Cmd::Start,
-        "stop" => Cmd::Stop,
-        "toggle" => Cmd::Toggle,
-        "discard" => Cmd::Discard,
-        "success" | "y" => Cmd::Success,
-        "failure" | "n" => Cmd::Failure,
-        "status" => Cmd::Status,
-        "quit" | "q" => Cmd::Quit,
-        other => {
-            return Err(format!(
-                "error: unknown command {other:?}; one of start, stop, toggle, discard, \
-                 success, failure, status, quit"
-            ))
-        }
-    })
+/// The command of one protocol line (words or JSON); the error is the reply text.
+pub fn parse(line: &str) -> Result<Command, String> {
+    parse_line(line).map(|p| p.cmd)
 }
 
-fn answer(line: &str, tx: &Sender<Request>) -> String {
-    match parse(line) {
-        Ok(cmd) => {
-            let (rtx, rrx) = std::sync::mpsc::channel();
-            if tx.send((cmd, Some(rtx))).is_err() {
-                return "error: the session has ended".into();
-            }
-            rrx.recv_timeout(Duration::from_secs(30))
-                .unwrap_or_else(|_| "error: no answer from the session".into())
+/// The reply line to one request line: text for words, JSON for JSON.
+fn answer(line: &str, tx: &CommandTx) -> String {
+    let p = match parse_line(line) {
+        Ok(p) => p,
+        Err(e) if line.trim_start().starts_with('{') => {
+            let msg = e.trim_start_matches("error: ").to_owned();
+            return serde_json::to_string(&Reply::error(msg)).unwrap_or_default();
         }
-        Err(e) => e,
+        Err(e) => return e,
+    };
+    let (rtx, rrx) = std::sync::mpsc::channel();
+    let reply = if tx.send((p.cmd, Some(rtx))).is_err() {
+        Reply::error("the session has ended")
+    } else {
+        rrx.recv_timeout(Duration::from_secs(30))
+            .unwrap_or_else(|_| Reply::error("no answer from the session"))
+    };
+    if p.json {
+        serde_json::to_string(&reply).unwrap_or_default()
+    } else {
+        reply.text()
     }
 }
 
 /// Serves the socket at `path` (replacing a stale one) until the process ends.
-pub fn serve_socket(path: &Path, tx: Sender<Request>) -> std::io::Result<PathBuf> {
+pub fn serve_socket(path: &Path, tx: CommandTx) -> std::io::Result<PathBuf> {
     if path.exists() {
         if UnixStream::connect(path).is_ok() {
             return Err(std::io::Error::new(
@@ -88,7 +82,7 @@ pub fn serve_socket(path: &Path, tx: Sender<Request>) -> std::io::Result<PathBuf
 
 /// Reads commands from stdin, replies on stdout; returns at end of input (which does
 /// not end the session: an unattended run or the socket may still drive it).
-pub fn serve_stdin(tx: Sender<Request>) {
+pub fn serve_stdin(tx: CommandTx) {
     let _ = std::thread::Builder::new()
         .name("control-stdin".into())
         .spawn(move || {
@@ -112,8 +106,8 @@ mod tests {
 
     #[test]
     fn parses_the_protocol() {
-        assert_eq!(parse("start\n"), Ok(Cmd::Start));
-        assert_eq!(parse(" quit "), Ok(Cmd::Quit));
+        assert_eq!(parse("start\n"), Ok(Command::Start));
+        assert_eq!(parse(" quit "), Ok(Command::Quit));
         assert!(parse("begin").unwrap_err().contains("one of start"));
     }
 }

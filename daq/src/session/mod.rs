@@ -16,40 +16,28 @@
 //! through the command ring: a policy rollout is judged like a demonstration.
 
 pub mod control;
-pub mod expert;
+pub mod hooks;
 pub mod index;
 
 use crate::config::RigConfig;
-use crate::monitor::Live;
+use crate::live::Live;
 use crate::recorder::{Event, Recorder};
 use crate::rig::Rig;
 use anyhow::Context;
+use hooks::EpisodeHooks;
 use mcap::records::Metadata;
 use schemas::clock::{mono_now_ns, wall_now_ns, WallOffset};
+use schemas::control::{Command, Reply, SessionState, Status, StreamStatus};
 use schemas::recording::{self as rec, EpisodeEntry, Label, SessionIndex};
+use schemas::sim_api::EpisodeSpec;
 use schemas::{EpisodeEvent, EpisodeEventKind};
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::Duration;
-
-/// A session command (from a key, a socket line, stdin, or the schedule).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Cmd {
-    Start,
-    Stop,
-    Toggle,
-    Discard,
-    Success,
-    Failure,
-    Status,
-    Quit,
-}
 
 /// How the session runs.
 #[derive(Clone, Debug)]
@@ -64,12 +52,8 @@ pub struct SessionOptions {
     pub episodes: Option<u32>,
     pub duration_s: f64,
     pub pause_s: f64,
-    /// The simulator's control endpoint, when the rig is simulated.
-    pub sim_control: Option<SocketAddr>,
-    pub expert: bool,
-    pub seed: u64,
-    /// The simulated tissue (`seen` or `unseen`).
-    pub sim_material: String,
+    /// With a simulated world: episode k is `world_spec` with seed `world_spec.seed + k`.
+    pub world_spec: EpisodeSpec,
     pub tui: bool,
     pub stdin_commands: bool,
 }
@@ -94,15 +78,13 @@ enum State {
     },
 }
 
-struct Expert {
-    thread: JoinHandle<(expert::RingIo, Result<String, String>)>,
-}
-
-/// Runs the session until quit (or the schedule ends). Returns the final index.
+/// Runs the session until quit (or the schedule ends). Returns the final index. `world`:
+/// the simulated world's episode hooks, when the rig is simulated.
 pub fn run(
     cfg: &RigConfig,
     mut rig: Rig,
     opts: SessionOptions,
+    world: Option<Box<dyn EpisodeHooks>>,
     live: Arc<Mutex<Live>>,
 ) -> anyhow::Result<SessionIndex> {
     let dir = opts.dir.clone();
@@ -168,7 +150,7 @@ pub fn run(
         let mut l = live.lock().unwrap_or_else(|e| e.into_inner());
         l.session = opts.session.clone();
         l.session_dir = dir.display().to_string();
-        l.state = "idle".into();
+        l.state = SessionState::Idle;
         l.command_ring = rig.command_ring.display().to_string();
         l.unattended = opts.episodes.is_some();
     }
@@ -180,12 +162,8 @@ pub fn run(
         rig.command_ring.display()
     );
 
-    let expert_io = match (opts.sim_control, opts.expert) {
-        (Some(c), true) => Some(expert::ring_io(&rig, c).map_err(anyhow::Error::msg)?),
-        _ => None,
-    };
     let mut ctl = Controller {
-        expert_io,
+        world,
         opts,
         cfg,
         wall,
@@ -193,7 +171,6 @@ pub fn run(
         idx: &mut idx,
         episode_ring: rig.episode.take(),
         next_episode: 0,
-        expert: None,
         live: live.clone(),
         recorder: &recorder,
         rig: &rig,
@@ -229,8 +206,7 @@ struct Controller<'a> {
     idx: &'a mut SessionIndex,
     episode_ring: Option<crate::ring::Producer<EpisodeEvent>>,
     next_episode: u32,
-    expert: Option<Expert>,
-    expert_io: Option<expert::RingIo>,
+    world: Option<Box<dyn EpisodeHooks>>,
     live: Arc<Mutex<Live>>,
     recorder: &'a Recorder,
     rig: &'a Rig,
@@ -255,7 +231,7 @@ impl Controller<'_> {
                         Some(r) => {
                             let _ = r.send(answer);
                         }
-                        None => self.message(&answer),
+                        None => self.message(&answer.text()),
                     }
                 }
                 Err(RecvTimeoutError::Timeout) => {}
@@ -278,10 +254,10 @@ impl Controller<'_> {
             }
             if !self.rig.drivers_running() && matches!(self.state, State::Recording { .. }) {
                 self.message("a driver thread stopped (see the log); stopping the episode");
-                self.handle(Cmd::Stop);
+                self.handle(Command::Stop);
             }
             if self.quit && matches!(self.state, State::Idle) {
-                self.join_expert();
+                self.finish_world();
                 return Ok(());
             }
         }
@@ -294,9 +270,9 @@ impl Controller<'_> {
                 if self.next_episode >= n {
                     self.quit = true;
                 } else if now >= self.next_auto {
-                    let a = self.handle(Cmd::Start);
-                    self.message(&a);
-                    if a.starts_with("error") {
+                    let a = self.handle(Command::Start);
+                    self.message(&a.text());
+                    if !a.ok {
                         self.quit = true;
                     }
                 }
@@ -305,14 +281,11 @@ impl Controller<'_> {
                 let due = start + (self.opts.duration_s * 1e9) as u64;
                 // With the expert, an episode holds the whole retraction: it runs past
                 // --duration until the script ends (at most EXPERT_GRACE_S more).
-                let expert_busy = self
-                    .expert
-                    .as_ref()
-                    .is_some_and(|e| !e.thread.is_finished())
+                let expert_busy = self.world.as_ref().is_some_and(|w| w.busy())
                     && now < due + (EXPERT_GRACE_S * 1e9) as u64;
                 if now >= due && !expert_busy {
-                    let a = self.handle(Cmd::Stop);
-                    self.message(&a);
+                    let a = self.handle(Command::Stop);
+                    self.message(&a.text());
                     self.next_auto = now + (self.opts.pause_s * 1e9) as u64;
                 }
             }
@@ -334,14 +307,14 @@ impl Controller<'_> {
         l.episodes_done = self.idx.episodes.len() as u32;
         match self.state {
             State::Idle => {
-                l.state = "idle".into();
+                l.state = SessionState::Idle;
             }
             State::Recording { episode, start, .. } => {
-                l.state = "recording".into();
+                l.state = SessionState::Recording;
                 l.episode = Some(episode);
                 l.episode_since_s = now.saturating_sub(start) as f64 / 1e9;
             }
-            State::Closing { .. } => l.state = "closing".into(),
+            State::Closing { .. } => l.state = SessionState::Closing,
         }
         if let Some(e) = self.idx.episodes.last() {
             l.last_label = format!("ep {} {}", e.episode, e.label.as_str());
@@ -358,93 +331,124 @@ impl Controller<'_> {
         }
     }
 
-    fn handle(&mut self, cmd: Cmd) -> String {
+    fn handle(&mut self, cmd: Command) -> Reply {
         match (cmd, &self.state) {
-            (Cmd::Toggle, State::Idle) => self.handle(Cmd::Start),
-            (Cmd::Toggle, State::Recording { .. }) => self.handle(Cmd::Stop),
-            (Cmd::Toggle, State::Closing { .. }) => {
-                "error: the last episode is still closing".into()
+            (Command::Toggle, State::Idle) => self.handle(Command::Start),
+            (Command::Toggle, State::Recording { .. }) => self.handle(Command::Stop),
+            (Command::Toggle, State::Closing { .. }) => {
+                Reply::error("the last episode is still closing")
             }
-            (Cmd::Start, State::Idle) => {
+            (Command::Start, State::Idle) => {
                 if self.quit {
-                    return "error: the session is ending".into();
+                    return Reply::error("the session is ending");
                 }
                 self.start()
             }
-            (Cmd::Start, _) => "error: an episode is already running; stop it first".into(),
-            (Cmd::Stop, State::Recording { .. }) => self.stop(false),
-            (Cmd::Stop, _) => "error: no episode is running".into(),
-            (Cmd::Discard, State::Recording { .. }) => self.stop(true),
-            (Cmd::Success | Cmd::Failure | Cmd::Discard, State::Closing { .. }) => {
+            (Command::Start, _) => Reply::error("an episode is already running; stop it first"),
+            (Command::Stop, State::Recording { .. }) => self.stop(false),
+            (Command::Stop, _) => Reply::error("no episode is running"),
+            (Command::Discard, State::Recording { .. }) => self.stop(true),
+            (Command::Success | Command::Failure | Command::Discard, State::Closing { .. }) => {
                 let l = label_of(cmd);
-                if let State::Closing { label, discard, .. } = &mut self.state {
+                let mut ep = None;
+                if let State::Closing {
+                    label,
+                    discard,
+                    episode,
+                } = &mut self.state
+                {
                     if l == Label::Discarded {
                         *discard = true;
                     } else {
                         *label = l;
                     }
+                    ep = Some(*episode);
                 }
-                format!("ok label {} (episode closing)", l.as_str())
+                Reply {
+                    episode: ep,
+                    label: Some(l),
+                    ..Reply::ok(format!("label {} (episode closing)", l.as_str()))
+                }
             }
-            (Cmd::Success | Cmd::Failure, State::Recording { episode, .. }) => {
+            (Command::Success | Command::Failure, State::Recording { episode, .. }) => {
                 let ep = *episode;
                 let l = label_of(cmd);
                 if let State::Recording { label, .. } = &mut self.state {
                     *label = l;
                 }
                 self.event(ep, kind_of(cmd));
-                format!("ok episode {ep} labelled {}", l.as_str())
-            }
-            (Cmd::Success | Cmd::Failure | Cmd::Discard, State::Idle) => {
-                let l = label_of(cmd);
-                let Some(e) = self.idx.episodes.last_mut() else {
-                    return "error: no episode recorded yet".into();
-                };
-                e.label = l;
-                let ep = e.episode;
-                if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
-                    return format!("error: cannot rewrite session.json: {err}");
+                Reply {
+                    label: Some(l),
+                    ..Reply::ok(format!("episode {ep} labelled {}", l.as_str())).episode(ep)
                 }
-                format!("ok episode {ep} labelled {}", l.as_str())
             }
-            (Cmd::Status, _) => self.status(),
-            (Cmd::Quit, State::Recording { .. }) => {
+            (Command::Success | Command::Failure | Command::Discard, State::Idle) => {
+                self.relabel_last(label_of(cmd))
+            }
+            (Command::Status, _) => self.status(),
+            (Command::Quit, State::Recording { .. }) => {
                 self.quit = true;
                 let a = self.stop(false);
-                format!("ok quitting after this episode ({a})")
+                Reply {
+                    message: format!("quitting after this episode ({})", a.text()),
+                    ..a
+                }
             }
-            (Cmd::Quit, _) => {
+            (Command::Quit, _) => {
                 self.quit = true;
-                "ok quitting".into()
+                Reply::ok("quitting")
             }
         }
     }
 
-    fn status(&self) -> String {
+    /// Labels the last episode after its stop (`session.json` is the authority).
+    fn relabel_last(&mut self, l: Label) -> Reply {
+        let Some(e) = self.idx.episodes.last_mut() else {
+            return Reply::error("no episode recorded yet");
+        };
+        e.label = l;
+        let ep = e.episode;
+        if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
+            return Reply::error(format!("cannot rewrite session.json: {err}"));
+        }
+        Reply {
+            label: Some(l),
+            ..Reply::ok(format!("episode {ep} labelled {}", l.as_str())).episode(ep)
+        }
+    }
+
+    fn status(&self) -> Reply {
         let l = self.live.lock().unwrap_or_else(|e| e.into_inner()).clone();
-        let streams: Vec<_> = l
+        let streams = l
             .streams
             .iter()
-            .map(|s| {
-                serde_json::json!({"name": s.name, "rate_hz": s.rate_hz, "expected_hz": s.expected_hz,
-                "recorder_lost": s.recorder_lost, "device_lost": s.device_lost, "rejected": s.rejected})
+            .map(|s| StreamStatus {
+                name: s.name.clone(),
+                rate_hz: s.rate_hz,
+                expected_hz: s.expected_hz,
+                recorder_lost: s.recorder_lost,
+                device_lost: s.device_lost,
+                rejected: s.rejected,
             })
             .collect();
         let (state, episode) = match self.state {
-            State::Idle => ("idle", None),
-            State::Recording { episode, .. } => ("recording", Some(episode)),
-            State::Closing { episode, .. } => ("closing", Some(episode)),
+            State::Idle => (SessionState::Idle, None),
+            State::Recording { episode, .. } => (SessionState::Recording, Some(episode)),
+            State::Closing { episode, .. } => (SessionState::Closing, Some(episode)),
         };
-        serde_json::json!({
-            "state": state,
-            "episode": episode,
-            "elapsed_s": l.episode_since_s,
-            "episodes": self.idx.episodes.len(),
-            "bytes_written": l.bytes_written,
-            "disk_free": l.disk_free,
-            "streams": streams,
-        })
-        .to_string()
+        Reply {
+            episode,
+            status: Some(Status {
+                state,
+                episode,
+                elapsed_s: l.episode_since_s,
+                episodes: self.idx.episodes.len(),
+                bytes_written: l.bytes_written,
+                disk_free: l.disk_free,
+                streams,
+            }),
+            ..Reply::ok(state.as_str())
+        }
     }
 
     fn metadata(&self, episode: u32) -> Vec<Metadata> {
@@ -500,45 +504,30 @@ impl Controller<'_> {
         v
     }
 
-    fn start(&mut self) -> String {
+    fn start(&mut self) -> Reply {
         if let Some(free) = crate::recorder::stats::disk_free(&self.opts.dir) {
             if free < self.cfg.recorder.min_free_mib << 20 {
-                return format!(
-                    "error: only {} MiB free in {} (recorder.min_free_mib = {}); free space \
+                return Reply::error(format!(
+                    "only {} MiB free in {} (recorder.min_free_mib = {}); free space \
                      or record elsewhere (--out)",
                     free >> 20,
                     self.opts.dir.display(),
                     self.cfg.recorder.min_free_mib
-                );
+                ));
             }
         }
-        self.join_expert();
+        self.finish_world();
         let episode = self.next_episode;
-        if let Some(control) = self.opts.sim_control {
-            let seed = self.opts.seed + episode as u64;
-            let body =
-                serde_json::json!({"seed": seed, "material": self.opts.sim_material}).to_string();
-            match sim::http::request(
-                control,
-                "POST",
-                "/episode/start",
-                body.as_bytes(),
-                Duration::from_secs(2),
-            ) {
-                Ok((200, _)) => {}
-                Ok((st, b)) => {
-                    return format!(
-                        "error: the simulator refused the episode: {st} {}",
-                        String::from_utf8_lossy(&b)
-                    )
-                }
-                Err(e) => return format!("error: the simulator did not answer: {e}"),
+        let spec = self.world_spec(episode);
+        if let Some(w) = &mut self.world {
+            if let Err(e) = w.reset(&spec) {
+                return Reply::error(format!("episode not started: {e}"));
             }
         }
-        // After the simulator reset (the tool is off the tissue) and before the episode
+        // After the world's reset (the tool is off the tissue) and before the episode
         // starts: whoever drives the arms starts on our reply, after the tare.
         if let Err(e) = self.rig.bias_for_episode(Duration::from_secs(2)) {
-            return format!("error: episode not started: {e}");
+            return Reply::error(format!("episode not started: {e}"));
         }
         let file = rec::episode_file_name(&self.opts.session, episode);
         let path = self.opts.dir.join(&file);
@@ -547,7 +536,7 @@ impl Controller<'_> {
             .recorder
             .start_episode(episode, path, start, self.metadata(episode))
         {
-            return format!("error: episode {episode} not started: {e}");
+            return Reply::error(format!("episode {episode} not started: {e}"));
         }
         self.next_episode += 1;
         self.event(episode, EpisodeEventKind::Start);
@@ -556,48 +545,52 @@ impl Controller<'_> {
             start,
             label: Label::Unlabelled,
         };
-        if let Some(mut io) = self.expert_io.take() {
-            let seed = self.opts.seed + episode as u64;
-            io.reset_clock();
-            let thread = std::thread::Builder::new()
-                .name("expert".into())
-                .spawn(move || {
-                    let r = sim::expert::run_expert(&mut io, seed, &expert_config())
-                        .map_err(|e| e.to_string())
-                        .map(|r| serde_json::to_string(&r).unwrap_or_default());
-                    (io, r)
-                });
-            match thread {
-                Ok(thread) => self.expert = Some(Expert { thread }),
-                Err(e) => tracing::warn!("the scripted expert did not start: {e}"),
-            }
+        if let Some(w) = &mut self.world {
+            w.started(&spec);
         }
-        format!("ok started episode {episode} -> {file}")
+        Reply {
+            file: Some(file.clone()),
+            ..Reply::ok(format!("started episode {episode} -> {file}")).episode(episode)
+        }
     }
 
-    fn stop(&mut self, discard: bool) -> String {
+    /// The simulated world's spec of `episode`: the session's, seeded per episode.
+    fn world_spec(&self, episode: u32) -> EpisodeSpec {
+        EpisodeSpec {
+            seed: self.opts.world_spec.seed + u64::from(episode),
+            ..self.opts.world_spec.clone()
+        }
+    }
+
+    fn stop(&mut self, discard: bool) -> Reply {
         let State::Recording { episode, label, .. } = self.state else {
-            return "error: no episode is running".into();
+            return Reply::error("no episode is running");
         };
         let stop = mono_now_ns();
         let mut label = label;
-        let mut judged = String::new();
-        if let (Some(control), Label::Unlabelled) = (self.opts.sim_control, label) {
-            match judge(control) {
-                Ok((ok, text)) => {
-                    label = if ok { Label::Success } else { Label::Failure };
-                    judged = format!(" (judge: {text})");
-                    self.event(
-                        episode,
-                        if ok {
-                            EpisodeEventKind::LabelSuccess
-                        } else {
-                            EpisodeEventKind::LabelFailure
-                        },
-                    );
+        let mut outcome = None;
+        if let (Some(w), Label::Unlabelled) = (&mut self.world, label) {
+            match w.judge() {
+                Ok(o) => {
+                    label = if o.success {
+                        Label::Success
+                    } else {
+                        Label::Failure
+                    };
+                    outcome = Some(o);
                 }
                 Err(e) => tracing::warn!("the simulator's judge did not answer: {e}"),
             }
+        }
+        if let Some(o) = &outcome {
+            self.event(
+                episode,
+                if o.success {
+                    EpisodeEventKind::LabelSuccess
+                } else {
+                    EpisodeEventKind::LabelFailure
+                },
+            );
         }
         if discard {
             self.event(episode, EpisodeEventKind::Discard);
@@ -610,10 +603,18 @@ impl Controller<'_> {
             discard,
             label,
         };
-        format!(
-            "ok {} episode {episode}{judged}",
-            if discard { "discarded" } else { "stopped" }
-        )
+        let judged = outcome
+            .as_ref()
+            .map_or(String::new(), |o| format!(" (judge: {})", o.summary()));
+        Reply {
+            label: Some(if discard { Label::Discarded } else { label }),
+            outcome,
+            ..Reply::ok(format!(
+                "{} episode {episode}{judged}",
+                if discard { "discarded" } else { "stopped" }
+            ))
+            .episode(episode)
+        }
     }
 
     fn closed(&mut self, e: Event) -> anyhow::Result<()> {
@@ -684,18 +685,10 @@ impl Controller<'_> {
         Ok(())
     }
 
-    fn join_expert(&mut self) {
-        if let Some(e) = self.expert.take() {
-            match e.thread.join() {
-                Ok((io, r)) => {
-                    self.expert_io = Some(io);
-                    match r {
-                        Ok(r) => tracing::info!("expert: {r}"),
-                        Err(r) => tracing::warn!("expert: {r}"),
-                    }
-                }
-                Err(_) => tracing::warn!("the expert thread panicked"),
-            }
+    /// Waits for whatever drives the simulated world (the expert) to finish.
+    fn finish_world(&mut self) {
+        if let Some(w) = &mut self.world {
+            w.finish();
         }
     }
 }
@@ -703,50 +696,18 @@ impl Controller<'_> {
 /// How long an unattended episode may run past `--duration` while the expert works.
 pub const EXPERT_GRACE_S: f64 = 20.0;
 
-fn label_of(cmd: Cmd) -> Label {
+fn label_of(cmd: Command) -> Label {
     match cmd {
-        Cmd::Success => Label::Success,
-        Cmd::Failure => Label::Failure,
+        Command::Success => Label::Success,
+        Command::Failure => Label::Failure,
         _ => Label::Discarded,
     }
 }
 
-fn kind_of(cmd: Cmd) -> EpisodeEventKind {
+fn kind_of(cmd: Command) -> EpisodeEventKind {
     match cmd {
-        Cmd::Success => EpisodeEventKind::LabelSuccess,
-        Cmd::Failure => EpisodeEventKind::LabelFailure,
+        Command::Success => EpisodeEventKind::LabelSuccess,
+        Command::Failure => EpisodeEventKind::LabelFailure,
         _ => EpisodeEventKind::Discard,
     }
-}
-
-/// The scripted expert, a little brisker than `sim expert`'s default: a faster approach
-/// in free space and shorter pauses; descent, grasp, lift and hold as in `sim expert`.
-pub fn expert_config() -> sim::expert::ExpertConfig {
-    sim::expert::ExpertConfig {
-        approach_mm_s: [25.0, 35.0],
-        pause_s: [0.1, 0.3],
-        ..Default::default()
-    }
-}
-
-/// The simulator's verdict on the current episode: (success, summary).
-fn judge(control: SocketAddr) -> Result<(bool, String), String> {
-    let (st, body) = sim::http::request(control, "GET", "/outcome", b"", Duration::from_secs(2))
-        .map_err(|e| e.to_string())?;
-    if st != 200 {
-        return Err(format!("/outcome answered {st}"));
-    }
-    let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| e.to_string())?;
-    let ok = v["success"] == true;
-    Ok((
-        ok,
-        format!(
-            "success={} uncovered={} held={} not_damaged={} max_force={:.2} N",
-            ok,
-            v["grasped_and_uncovered"],
-            v["held_without_drop"],
-            v["not_damaged"],
-            v["max_force_n"].as_f64().unwrap_or(f64::NAN)
-        ),
-    ))
 }

@@ -125,6 +125,16 @@ impl RigIo for RingIo {
     }
 }
 
+/// The scripted expert, a little brisker than `sim expert`'s default: a faster approach
+/// in free space and shorter pauses; descent, grasp, lift and hold as in `sim expert`.
+pub fn config() -> sim::expert::ExpertConfig {
+    sim::expert::ExpertConfig {
+        approach_mm_s: [25.0, 35.0],
+        pause_s: [0.1, 0.3],
+        ..Default::default()
+    }
+}
+
 /// Builds the expert's rig from a running [`crate::rig::Rig`].
 pub fn ring_io(rig: &crate::rig::Rig, control: SocketAddr) -> Result<RingIo, String> {
     let wrench = rig

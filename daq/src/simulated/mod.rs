@@ -1,0 +1,98 @@
+//! The built-in simulated rig (`daq record --sim`), behind the `sim` cargo feature: the
+//! only part of daq that knows the simulator.
+//!
+//! [`start`] runs `sim::rig::Sim` in this process on ephemeral loopback ports, wires its
+//! streamers to the drivers' sockets and starts the real drivers against it through
+//! [`Rig::assemble`]; [`SimEpisodes`] gives the session its episode hooks (reset the
+//! world with the episode's seed, material and ranges; drive it with the scripted expert;
+//! judge it at the stop). Without the feature daq builds for a lab's rig alone.
+
+mod episodes;
+pub mod expert;
+
+pub use episodes::SimEpisodes;
+
+use crate::config::{AtiResolved, RigConfig};
+use crate::drivers::dvrk::PsmConfig;
+use crate::rig::{ArmPlan, Rig, RigError, SimulatedWorld};
+use schemas::Arm;
+use std::net::SocketAddr;
+use std::time::Duration;
+
+/// Options of the built-in simulated rig.
+#[derive(Clone, Debug)]
+pub struct SimOptions {
+    /// RDT rate of the simulated Net F/T, Hz.
+    pub ati_rate_hz: f64,
+    /// Serve and record the simulated stereo camera (MJPEG over HTTP).
+    pub camera: bool,
+}
+
+/// Starts the simulator in this process and the drivers against it.
+pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, RigError> {
+    let lo = |p: u16| SocketAddr::from(([127, 0, 0, 1], p));
+    let arms = [Arm::Psm1, Arm::Psm2]
+        .into_iter()
+        .map(|arm| {
+            let mut pc = PsmConfig::new(arm, lo(0), lo(0).ip());
+            pc.max_command_age = Some(Duration::from_millis(100));
+            ArmPlan {
+                cfg: pc,
+                forward: true,
+                expected_hz: 100.0,
+            }
+        })
+        .collect();
+    let opts = opts.clone();
+    Rig::assemble(cfg, session, arms, move |psm_locals| {
+        let sim = start_simulator(&opts, psm_locals)?;
+        let ports = sim.ports().clone();
+        let missing = || RigError::Sim("a device did not report its port".into());
+        // Tared before every episode, as the lab biases the sensor before each trial:
+        // force is then the tool's load, without the board's weight or drift.
+        let sec = crate::config::AtiSection {
+            sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
+            local: "127.0.0.1:0".into(),
+            rate_hz: opts.ati_rate_hz,
+            bias_at_start: true,
+            bias_each_episode: true,
+            ..Default::default()
+        };
+        let resolved = AtiResolved {
+            sensor: ports.ati_rdt.ok_or_else(missing)?,
+            local: lo(0),
+            http: Some(ports.ati_http.ok_or_else(missing)?),
+        };
+        let control = ports.control.ok_or_else(missing)?;
+        let camera = ports.camera.map(|c| crate::config::CameraSection {
+            left: format!("http://{c}/left"),
+            right: format!("http://{c}/right"),
+            ..Default::default()
+        });
+        let world = SimulatedWorld {
+            control,
+            alive: Box::new(sim),
+        };
+        Ok((Some((resolved, sec)), camera, Some(world)))
+    })
+}
+
+/// The simulator with one streamer per arm, sending to that arm's driver.
+fn start_simulator(opts: &SimOptions, psm_locals: &[SocketAddr]) -> Result<sim::Sim, RigError> {
+    let mut sc = sim::config::Scenario::ephemeral();
+    sc.ati.rate_hz = opts.ati_rate_hz;
+    sc.camera.enabled = opts.camera;
+    sc.dvrk.streamers.clear();
+    for (i, local) in psm_locals.iter().enumerate() {
+        let n = i + 1;
+        // The expert commands through daq's command path, so no teleop streamer.
+        sc.dvrk.streamers.push(sim::config::StreamerConfig {
+            name: format!("streamerPSM{n}"),
+            arm: format!("PSM{n}"),
+            fault_key: format!("psm{n}"),
+            dest: local.to_string(),
+            bind: "127.0.0.1:0".into(),
+        });
+    }
+    sim::Sim::start(sc).map_err(|e| RigError::Sim(e.to_string()))
+}

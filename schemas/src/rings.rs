@@ -1,0 +1,136 @@
+//! The rings a running rig publishes, as a contract between their producer (`daq`) and
+//! every other process that attaches (the policy runner, a second monitor, tests): the
+//! stream names and the path of each ring, `<ring dir>/forceact.<session>.<stream>`.
+//!
+//! A name is built and parsed in one place ([`Stream::name`], [`Stream::parse`]), so a
+//! reader cannot spell a stream differently from the rig that creates it.
+
+use crate::samples::{Arm, Eye};
+use std::path::{Path, PathBuf};
+
+/// What an arm publishes (one ring each).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ArmStream {
+    /// `measured_js`: joint positions, velocities and efforts (with the jaw).
+    Measured,
+    /// `setpoint_js`: where the arm's controller is going.
+    Setpoint,
+    /// Operating state (enabled, homed, busy, fault).
+    State,
+    /// The commands this driver forwarded to the arm (`servo_jp` as sent).
+    Sent,
+}
+
+impl ArmStream {
+    pub const ALL: [ArmStream; 4] = [
+        ArmStream::Measured,
+        ArmStream::Setpoint,
+        ArmStream::State,
+        ArmStream::Sent,
+    ];
+
+    fn suffix(self) -> &'static str {
+        match self {
+            ArmStream::Measured => "measured",
+            ArmStream::Setpoint => "setpoint",
+            ArmStream::State => "state",
+            ArmStream::Sent => "sent",
+        }
+    }
+}
+
+/// One ring of a rig.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Stream {
+    /// Episode start/stop/label events (produced by daq's session controller).
+    Episode,
+    /// The F/T sensor's wrenches.
+    Wrench,
+    /// One of an arm's streams.
+    Arm(Arm, ArmStream),
+    /// A camera eye's frame pool.
+    Camera(Eye),
+    /// The command ring a runner creates and daq relays to the arms.
+    Commands,
+}
+
+impl Stream {
+    /// The name in ring paths and `rings.json`: `wrench`, `psm1.measured`,
+    /// `camera.left`, ...
+    pub fn name(self) -> String {
+        match self {
+            Stream::Episode => "episode".into(),
+            Stream::Wrench => "wrench".into(),
+            Stream::Arm(arm, s) => format!("{}.{}", arm_prefix(arm), s.suffix()),
+            Stream::Camera(Eye::Left) => "camera.left".into(),
+            Stream::Camera(Eye::Right) => "camera.right".into(),
+            Stream::Commands => "commands".into(),
+        }
+    }
+
+    /// The stream a name stands for.
+    pub fn parse(name: &str) -> Option<Stream> {
+        Some(match name {
+            "episode" => Stream::Episode,
+            "wrench" => Stream::Wrench,
+            "camera.left" => Stream::Camera(Eye::Left),
+            "camera.right" => Stream::Camera(Eye::Right),
+            "commands" => Stream::Commands,
+            other => {
+                let (arm, s) = other.split_once('.')?;
+                let arm = [Arm::Psm1, Arm::Psm2]
+                    .into_iter()
+                    .find(|a| arm_prefix(*a) == arm)?;
+                let s = ArmStream::ALL.into_iter().find(|k| k.suffix() == s)?;
+                Stream::Arm(arm, s)
+            }
+        })
+    }
+
+    /// `<dir>/forceact.<session>.<stream>`.
+    pub fn path(self, dir: &Path, session: &str) -> PathBuf {
+        dir.join(format!("forceact.{session}.{}", self.name()))
+    }
+}
+
+fn arm_prefix(arm: Arm) -> &'static str {
+    match arm {
+        Arm::Psm1 => "psm1",
+        Arm::Psm2 => "psm2",
+    }
+}
+
+impl std::fmt::Display for Stream {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_match_the_ring_paths() {
+        let mut all = vec![
+            Stream::Episode,
+            Stream::Wrench,
+            Stream::Commands,
+            Stream::Camera(Eye::Left),
+            Stream::Camera(Eye::Right),
+        ];
+        for arm in [Arm::Psm1, Arm::Psm2] {
+            all.extend(ArmStream::ALL.map(|s| Stream::Arm(arm, s)));
+        }
+        for s in all {
+            assert_eq!(Stream::parse(&s.name()), Some(s), "{s}");
+        }
+        assert_eq!(
+            Stream::Arm(Arm::Psm2, ArmStream::Setpoint).path(Path::new("/dev/shm"), "s1"),
+            PathBuf::from("/dev/shm/forceact.s1.psm2.setpoint")
+        );
+        assert_eq!(Stream::parse("psm3.measured"), None);
+        assert_eq!(Stream::parse("psm1.other"), None);
+        assert_eq!(Stream::parse("psm1"), None);
+    }
+}
