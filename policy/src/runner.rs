@@ -368,62 +368,24 @@ fn inference_loop(
 ) -> Result<(u64, Vec<f64>, u64)> {
     let (wrench, psm1, psm2, left, right) = rings;
     let mut front = Frontend::new(cfg.preprocess);
-    let stats = policy.stats().clone();
-    let mut ensembler = match cfg.execution {
-        Execution::Ensemble { k } => Some(TemporalEnsembler::new(chunk, 2 * PSM_JOINTS, k)),
-        Execution::Chunks => None,
-    };
-    let mut open_chunk: Vec<f64> = Vec::new();
-    let mut step = 0u64;
+    let mut chunker = Chunker::new(chunk, cfg.execution);
     let mut latencies = Vec::new();
     let mut buf = Vec::new();
     let mut skipped = 0u64;
-    let dev = policy.device();
     while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Acquire) {
-        // Drain every ring.
-        while let Some(r) = wrench.try_next() {
-            let s = r.sample;
-            let w = [
-                s.force[0],
-                s.force[1],
-                s.force[2],
-                s.torque[0],
-                s.torque[1],
-                s.torque[2],
-            ];
-            front.push(Item::Wrench(WrenchIn {
-                t_ns: s.t_mono_ns,
-                wrench: w,
-            }));
-        }
-        for (reader, arm) in [(&mut *psm1, ArmSlot::Psm1), (&mut *psm2, ArmSlot::Psm2)] {
-            while let Some(r) = reader.try_next() {
-                let s = r.sample;
-                front.push(Item::Joints(
-                    arm,
-                    JointsIn {
-                        t_ns: s.t_mono_ns,
-                        position: s.position,
-                        velocity: s.velocity,
-                    },
-                ));
-            }
-        }
-        while let Some(f) = left.try_next(&mut buf) {
-            last_frame_ns.store(f.meta.t_mono_ns, Ordering::Relaxed);
-            front.push(Item::Left(FrameIn {
-                t_ns: f.meta.t_mono_ns,
-                image: Arc::from(buf.as_slice()),
-            }));
-        }
-        while let Some(f) = right.try_next(&mut buf) {
-            front.push(Item::Right(FrameIn {
-                t_ns: f.meta.t_mono_ns,
-                image: Arc::from(buf.as_slice()),
-            }));
-        }
+        drain_rings(
+            &mut front,
+            (
+                &mut *wrench,
+                &mut *psm1,
+                &mut *psm2,
+                &mut *left,
+                &mut *right,
+            ),
+            &mut buf,
+            last_frame_ns,
+        );
         front.advance(mono_now_ns().saturating_sub(MERGE_HOLDBACK_NS));
-        let mut any = false;
         // Answer only the newest observation: a backlog (inference slower than the
         // camera) is skipped, not queued, so the policy always sees the present. The
         // ensembler blends what it has; skipped frames are counted.
@@ -433,62 +395,7 @@ fn inference_loop(
                 skipped += 1;
             }
         }
-        if let Some(obs) = newest {
-            any = true;
-            let t0 = mono_now_ns();
-            let need_query = match &ensembler {
-                Some(_) => true,
-                None => step.is_multiple_of(chunk as u64),
-            };
-            let mut goal = [0f64; 2 * PSM_JOINTS];
-            if need_query {
-                let inp = obs_inputs(&obs, cfg.image_hw)?;
-                let images = Tensor::stack(&[image_tensor(&inp.left), image_tensor(&inp.right)], 0)
-                    .unsqueeze(0)
-                    .to_device(dev);
-                let mut q = inp.qpos;
-                stats.qpos.normalize(&mut q);
-                let mut f = inp.force;
-                stats.force.normalize(&mut f);
-                let qpos = Tensor::from_slice(&q).view([1, 14]).to_device(dev);
-                let force = Tensor::from_slice(&f).view([1, 6]).to_device(dev);
-                let out = policy
-                    .predict(&images, &qpos, &force)
-                    .context("running the policy")?
-                    .to_device(tch::Device::Cpu)
-                    .to_kind(Kind::Float);
-                let mut a: Vec<f32> = out.flatten(0, -1).try_into()?;
-                for row in a.chunks_exact_mut(14) {
-                    stats.action.denormalize(row);
-                }
-                open_chunk = a.iter().map(|v| *v as f64).collect();
-            }
-            match &mut ensembler {
-                // Steps are camera frames, so skipped frames leave gaps the ensembler
-                // skips (ACT's t is the control step; here that is the frame index).
-                Some(e) => e.step(obs.left_index as u64, &open_chunk[..chunk * 14], &mut goal),
-                None => {
-                    let k = (step % chunk as u64) as usize;
-                    goal.copy_from_slice(&open_chunk[k * 14..(k + 1) * 14]);
-                }
-            }
-            let made = mono_now_ns();
-            latencies.push((made - t0) as f64 / 1e6);
-            targets.push(&Target {
-                t_obs_ns: obs.t_ns,
-                t_made_ns: made,
-                inference_ns: made - t0,
-                goal,
-                non_finite: goal.iter().any(|v| !v.is_finite()) as u32,
-                _pad: 0,
-            });
-            targets.beat(made);
-            step += 1;
-            if cfg.max_steps > 0 && step >= cfg.max_steps {
-                return Ok((step, latencies, skipped));
-            }
-        }
-        if !any {
+        let Some(obs) = newest else {
             for (name, status) in [
                 ("F/T", wrench.producer_status(mono_now_ns(), 2_000_000_000)),
                 ("camera", left.producer_status(mono_now_ns(), 2_000_000_000)),
@@ -498,9 +405,160 @@ fn inference_loop(
                 }
             }
             std::thread::sleep(Duration::from_micros(500));
+            continue;
+        };
+        let t0 = mono_now_ns();
+        if chunker.needs_query() {
+            chunker.open = query(policy, &obs, cfg.image_hw)?;
+        }
+        let goal = chunker.goal(obs.left_index as u64);
+        let made = mono_now_ns();
+        latencies.push((made - t0) as f64 / 1e6);
+        targets.push(&Target {
+            t_obs_ns: obs.t_ns,
+            t_made_ns: made,
+            inference_ns: made - t0,
+            goal,
+            non_finite: goal.iter().any(|v| !v.is_finite()) as u32,
+            _pad: 0,
+        });
+        targets.beat(made);
+        chunker.step += 1;
+        if cfg.max_steps > 0 && chunker.step >= cfg.max_steps {
+            break;
         }
     }
-    Ok((step, latencies, skipped))
+    Ok((chunker.step, latencies, skipped))
+}
+
+/// Feeds everything new on the rings into the front end.
+fn drain_rings(
+    front: &mut Frontend,
+    rings: Rings<'_>,
+    buf: &mut Vec<u8>,
+    last_frame_ns: &AtomicU64,
+) {
+    let (wrench, psm1, psm2, left, right) = rings;
+    while let Some(r) = wrench.try_next() {
+        let s = r.sample;
+        let w = [
+            s.force[0],
+            s.force[1],
+            s.force[2],
+            s.torque[0],
+            s.torque[1],
+            s.torque[2],
+        ];
+        front.push(Item::Wrench(WrenchIn {
+            t_ns: s.t_mono_ns,
+            wrench: w,
+        }));
+    }
+    for (reader, arm) in [(psm1, ArmSlot::Psm1), (psm2, ArmSlot::Psm2)] {
+        while let Some(r) = reader.try_next() {
+            let s = r.sample;
+            front.push(Item::Joints(
+                arm,
+                JointsIn {
+                    t_ns: s.t_mono_ns,
+                    position: s.position,
+                    velocity: s.velocity,
+                },
+            ));
+        }
+    }
+    while let Some(f) = left.try_next(buf) {
+        last_frame_ns.store(f.meta.t_mono_ns, Ordering::Relaxed);
+        front.push(Item::Left(FrameIn {
+            t_ns: f.meta.t_mono_ns,
+            image: Arc::from(buf.as_slice()),
+        }));
+    }
+    while let Some(f) = right.try_next(buf) {
+        front.push(Item::Right(FrameIn {
+            t_ns: f.meta.t_mono_ns,
+            image: Arc::from(buf.as_slice()),
+        }));
+    }
+}
+
+/// One query of the policy: the observation normalised in, the chunk denormalised out
+/// (`chunk × 14` joint goals, row-major).
+fn query(
+    policy: &dyn ChunkPolicy,
+    obs: &Observation<Arc<[u8]>>,
+    hw: (u32, u32),
+) -> Result<Vec<f64>> {
+    let stats = policy.stats();
+    let dev = policy.device();
+    let inp = obs_inputs(obs, hw)?;
+    let images = Tensor::stack(&[image_tensor(&inp.left), image_tensor(&inp.right)], 0)
+        .unsqueeze(0)
+        .to_device(dev);
+    let mut q = inp.qpos;
+    stats.qpos.normalize(&mut q);
+    let mut f = inp.force;
+    stats.force.normalize(&mut f);
+    let qpos = Tensor::from_slice(&q).view([1, 14]).to_device(dev);
+    let force = Tensor::from_slice(&f).view([1, 6]).to_device(dev);
+    let out = policy
+        .predict(&images, &qpos, &force)
+        .context("running the policy")?
+        .to_device(tch::Device::Cpu)
+        .to_kind(Kind::Float);
+    let mut a: Vec<f32> = out.flatten(0, -1).try_into()?;
+    for row in a.chunks_exact_mut(14) {
+        stats.action.denormalize(row);
+    }
+    Ok(a.iter().map(|v| *v as f64).collect())
+}
+
+/// How chunks become one goal per observation: temporal ensembling, or the open chunk
+/// executed step by step.
+struct Chunker {
+    chunk: usize,
+    ensembler: Option<TemporalEnsembler>,
+    /// The newest chunk the policy answered.
+    open: Vec<f64>,
+    /// Observations answered.
+    step: u64,
+}
+
+impl Chunker {
+    fn new(chunk: usize, execution: Execution) -> Chunker {
+        Chunker {
+            chunk,
+            ensembler: match execution {
+                Execution::Ensemble { k } => Some(TemporalEnsembler::new(chunk, 2 * PSM_JOINTS, k)),
+                Execution::Chunks => None,
+            },
+            open: Vec::new(),
+            step: 0,
+        }
+    }
+
+    /// Whether this observation needs a new chunk.
+    fn needs_query(&self) -> bool {
+        match &self.ensembler {
+            Some(_) => true,
+            None => self.step.is_multiple_of(self.chunk as u64),
+        }
+    }
+
+    /// The goal for the observation of camera frame `frame`.
+    fn goal(&mut self, frame: u64) -> [f64; 2 * PSM_JOINTS] {
+        let mut goal = [0f64; 2 * PSM_JOINTS];
+        match &mut self.ensembler {
+            // Steps are camera frames, so skipped frames leave gaps the ensembler
+            // skips (ACT's t is the control step; here that is the frame index).
+            Some(e) => e.step(frame, &self.open[..self.chunk * 14], &mut goal),
+            None => {
+                let k = (self.step % self.chunk as u64) as usize;
+                goal.copy_from_slice(&self.open[k * 14..(k + 1) * 14]);
+            }
+        }
+        goal
+    }
 }
 
 fn command(
@@ -549,7 +607,6 @@ fn control_loop(
         }
     }
     let period_ns = (1e9 / cfg.command_hz) as u64;
-    let policy_period_ns = (1e9 / cfg.camera_hz) as u64;
     let mut gates = [
         SafetyGate::new(cfg.safety.clone(), Some(start[0])),
         SafetyGate::new(cfg.safety.clone(), Some(start[1])),
@@ -557,130 +614,189 @@ fn control_loop(
     for g in &mut gates {
         g.deadline_grace = cfg.deadline_grace;
     }
-    let mut flat = [0.0; 14];
-    flat[..7].copy_from_slice(&start[0]);
-    flat[7..].copy_from_slice(&start[1]);
-    let t_start = mono_now_ns();
-    let mut interp: Option<Interpolator<14>> = None;
-    let mut last_target_obs = 0u64;
-    let mut sum = RunSummary::default();
-    let mut seq = 0u64;
-    let mut misses_since = 0u32;
-    let mut last_inference = 0u64;
-    let mut target_made_ns = 0u64;
-    let age_ms = |t: u64, now: u64| {
-        if t == 0 {
-            f64::INFINITY
-        } else {
-            now.saturating_sub(t) as f64 / 1e6
-        }
+    let mut follow = TargetFollower::new(start, (1e9 / cfg.camera_hz) as u64);
+    let mut out = CommandOut {
+        commands: &mut commands,
+        seq: 0,
+        misses_since: 0,
     };
+    let t_start = mono_now_ns();
+    let mut sum = RunSummary::default();
     let mut tick = 0u64;
     while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Acquire) {
         tick += 1;
-        let deadline = t_start + tick * period_ns;
+        let late_ms = wait_tick(t_start + tick * period_ns, period_ns);
         let now = mono_now_ns();
-        if now < deadline {
-            std::thread::sleep(Duration::from_nanos(deadline - now));
-        }
-        let now = mono_now_ns();
-        // Late by more than a fifth of a period counts as a missed deadline.
-        let late_ms = if now > deadline + period_ns / 5 {
-            (now - deadline) as f64 / 1e6
-        } else {
-            0.0
-        };
         if late_ms > 0.0 {
             sum.deadline_misses += 1;
-            misses_since += 1;
+            out.misses_since += 1;
         }
         sum.ticks += 1;
-        commands.beat(now);
-        if let Some(t) = targets.latest() {
-            if t.t_obs_ns != last_target_obs {
-                last_target_obs = t.t_obs_ns;
-                last_inference = t.inference_ns;
-                if t.non_finite != 0 {
-                    flat = [f64::NAN; 14];
-                } else {
-                    flat = t.goal;
-                }
-                match &mut interp {
-                    Some(i) => i.retarget(flat, now),
-                    None => {
-                        let mut from = [0.0; 14];
-                        from[..7].copy_from_slice(&start[0]);
-                        from[7..].copy_from_slice(&start[1]);
-                        let mut i = Interpolator::new(from, now, policy_period_ns);
-                        i.retarget(flat, now);
-                        interp = Some(i);
-                    }
-                }
-            }
-            target_made_ns = t.t_made_ns;
-        }
-        let Some(i) = &interp else {
+        out.commands.beat(now);
+        follow.take(&targets, now);
+        let Some(goal) = follow.goal(now) else {
             continue; // no target yet: nothing to command, the arm holds its setpoint
         };
-        let goal = i.at(now);
-        let w = wrench.latest();
-        let force_n = w.map_or(f64::INFINITY, |w| {
-            (w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt()
-        });
-        let j_age = age_ms(
-            psm1.latest()
-                .map_or(0, |j| j.t_mono_ns)
-                .min(psm2.latest().map_or(0, |j| j.t_mono_ns)),
+        let inputs = gate_inputs(
+            (&wrench, &psm1, &psm2),
+            last_frame_ns,
+            follow.target_made_ns,
+            late_ms,
             now,
         );
-        let inputs = Inputs {
-            joints_age_ms: j_age,
-            camera_age_ms: age_ms(last_frame_ns.load(Ordering::Relaxed), now),
-            force_age_ms: age_ms(w.map_or(0, |w| w.t_mono_ns), now),
-            target_age_ms: age_ms(target_made_ns, now),
-            force_n,
-            late_ms,
-        };
         for (k, arm) in [Arm::Psm1, Arm::Psm2].into_iter().enumerate() {
             let mut g7 = [0.0; 7];
             g7.copy_from_slice(&goal[k * 7..(k + 1) * 7]);
             match gates[k].check(&g7, &inputs) {
                 Verdict::Move { goal, limited } => {
                     sum.clamped += limited as u64;
-                    commands.push(&command(
-                        arm,
-                        CommandKind::ServoJp,
-                        &goal,
-                        seq,
-                        last_inference,
-                        misses_since,
-                    ));
-                    seq += 1;
+                    out.send(arm, CommandKind::ServoJp, &goal, follow.last_inference);
                     sum.commands += 1;
                 }
                 Verdict::Hold { reason, first } => {
                     if first {
-                        commands.push(&command(
-                            arm,
-                            CommandKind::Hold,
-                            &[0.0; 7],
-                            seq,
-                            last_inference,
-                            misses_since,
-                        ));
-                        seq += 1;
+                        out.send(arm, CommandKind::Hold, &[0.0; 7], follow.last_inference);
                         sum.commands += 1;
                         sum.held.get_or_insert_with(|| describe(arm, reason));
                     }
                 }
             }
         }
-        misses_since = 0;
+        out.misses_since = 0;
         if sum.held.is_some() && gates.iter().all(|g| g.held().is_some()) {
             break;
         }
     }
     Ok(sum)
+}
+
+/// Sleeps until `deadline`; returns how late the tick woke, ms, when that is more than
+/// a fifth of a period (a missed deadline), else 0.
+fn wait_tick(deadline: u64, period_ns: u64) -> f64 {
+    let now = mono_now_ns();
+    if now < deadline {
+        std::thread::sleep(Duration::from_nanos(deadline - now));
+    }
+    let now = mono_now_ns();
+    if now > deadline + period_ns / 5 {
+        (now - deadline) as f64 / 1e6
+    } else {
+        0.0
+    }
+}
+
+/// The command ring and what every command carries.
+struct CommandOut<'a> {
+    commands: &'a mut Producer<CommandSample>,
+    seq: u64,
+    /// Deadlines missed since the last tick that commanded.
+    misses_since: u32,
+}
+
+impl CommandOut<'_> {
+    fn send(&mut self, arm: Arm, kind: CommandKind, goal: &[f64], inference_ns: u64) {
+        self.commands.push(&command(
+            arm,
+            kind,
+            goal,
+            self.seq,
+            inference_ns,
+            self.misses_since,
+        ));
+        self.seq += 1;
+    }
+}
+
+/// The newest policy target, and the interpolation from the previous one towards it
+/// over one policy period.
+struct TargetFollower {
+    start: [[f64; PSM_JOINTS]; 2],
+    policy_period_ns: u64,
+    interp: Option<Interpolator<14>>,
+    last_target_obs: u64,
+    last_inference: u64,
+    target_made_ns: u64,
+}
+
+impl TargetFollower {
+    fn new(start: [[f64; PSM_JOINTS]; 2], policy_period_ns: u64) -> TargetFollower {
+        TargetFollower {
+            start,
+            policy_period_ns,
+            interp: None,
+            last_target_obs: 0,
+            last_inference: 0,
+            target_made_ns: 0,
+        }
+    }
+
+    /// Retargets on a new target (a non-finite one becomes NaN goals: the gate holds).
+    fn take(&mut self, targets: &Reader<Target>, now: u64) {
+        let Some(t) = targets.latest() else { return };
+        if t.t_obs_ns != self.last_target_obs {
+            self.last_target_obs = t.t_obs_ns;
+            self.last_inference = t.inference_ns;
+            let flat = if t.non_finite != 0 {
+                [f64::NAN; 14]
+            } else {
+                t.goal
+            };
+            match &mut self.interp {
+                Some(i) => i.retarget(flat, now),
+                None => {
+                    let mut from = [0.0; 14];
+                    from[..7].copy_from_slice(&self.start[0]);
+                    from[7..].copy_from_slice(&self.start[1]);
+                    let mut i = Interpolator::new(from, now, self.policy_period_ns);
+                    i.retarget(flat, now);
+                    self.interp = Some(i);
+                }
+            }
+        }
+        self.target_made_ns = t.t_made_ns;
+    }
+
+    /// Both arms' goals now, once there has been a target.
+    fn goal(&self, now: u64) -> Option<[f64; 14]> {
+        self.interp.as_ref().map(|i| i.at(now))
+    }
+}
+
+/// What the safety gate judges a tick by: the age of every input and the force.
+fn gate_inputs(
+    (wrench, psm1, psm2): (
+        &Reader<WrenchSample>,
+        &Reader<JointSample>,
+        &Reader<JointSample>,
+    ),
+    last_frame_ns: &AtomicU64,
+    target_made_ns: u64,
+    late_ms: f64,
+    now: u64,
+) -> Inputs {
+    let age_ms = |t: u64| {
+        if t == 0 {
+            f64::INFINITY
+        } else {
+            now.saturating_sub(t) as f64 / 1e6
+        }
+    };
+    let w = wrench.latest();
+    let force_n = w.map_or(f64::INFINITY, |w| {
+        (w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt()
+    });
+    let joints_t = psm1
+        .latest()
+        .map_or(0, |j| j.t_mono_ns)
+        .min(psm2.latest().map_or(0, |j| j.t_mono_ns));
+    Inputs {
+        joints_age_ms: age_ms(joints_t),
+        camera_age_ms: age_ms(last_frame_ns.load(Ordering::Relaxed)),
+        force_age_ms: age_ms(w.map_or(0, |w| w.t_mono_ns)),
+        target_age_ms: age_ms(target_made_ns),
+        force_n,
+        late_ms,
+    }
 }
 
 fn describe(arm: Arm, r: HoldReason) -> String {
