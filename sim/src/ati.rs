@@ -29,7 +29,8 @@ use rand_chacha::ChaCha8Rng;
 use crate::config::AtiConfig;
 use crate::faults::Injector;
 use crate::http::{self, Request};
-use crate::rig::{sleep_until, Shared};
+use crate::pace::sleep_until;
+use crate::shared::Shared;
 use crate::SimError;
 
 /// RDT command header.

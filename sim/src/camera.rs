@@ -19,8 +19,9 @@ use jpeg_encoder::{ColorType, Encoder, SamplingFactor};
 
 use crate::faults::Injector;
 use crate::http::{self, Request};
+use crate::pace::sleep_until;
 use crate::render::{default_eye, Renderer};
-use crate::rig::{sleep_until, Shared};
+use crate::shared::Shared;
 use crate::SimError;
 
 /// MJPEG boundary string.

@@ -3,7 +3,7 @@
 //! | route | body | answer |
 //! |---|---|---|
 //! | `GET /` | | route list (text) |
-//! | `GET /ports` | | bound addresses of every device ([`crate::rig::Ports`]) |
+//! | `GET /ports` | | bound addresses of every device ([`crate::ports::Ports`]) |
 //! | `POST /episode/start` | `{"seed":u64,"material":"seen"\|"unseen","ranges":{"x_mm":[a,b],"y_mm":[a,b],"yaw_deg":[a,b],"height_mm":[a,b]}}` (all optional) | `{"episode_id":n,"spec":{..},"pose":{x,y,yaw,height}}` |
 //! | `POST /episode/stop` | | the final outcome (frozen) |
 //! | `GET /state` | | ground truth ([`crate::world::GroundTruth`]) |
@@ -20,7 +20,8 @@ use serde_json::{json, Value};
 
 use crate::faults::FaultConfig;
 use crate::http::{self, Request};
-use crate::rig::{Ports, Shared};
+use crate::ports::Ports;
+use crate::shared::Shared;
 use crate::world::{EpisodeSpec, Material, Ranges};
 
 pub(crate) fn spawn(shared: Arc<Shared>, listener: TcpListener, ports: Ports) -> JoinHandle<()> {

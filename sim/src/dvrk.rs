@@ -30,7 +30,9 @@ use serde_json::Value;
 
 use crate::config::StreamerConfig;
 use crate::faults::{Injector, DEVICES};
-use crate::rig::{sleep_until, Shared, StreamerPort};
+use crate::pace::sleep_until;
+use crate::ports::StreamerPort;
+use crate::shared::Shared;
 use crate::world::{ArmCommand, OpState, PSM_JOINT_NAMES};
 use crate::SimError;
 

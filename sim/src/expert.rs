@@ -596,7 +596,7 @@ impl RigIo for NetRig {
         self.t0.elapsed().as_secs_f64()
     }
     fn wait_until(&mut self, t: f64) -> Result<(), SimError> {
-        crate::rig::sleep_until(self.t0 + Duration::from_secs_f64(t.max(0.0)));
+        crate::pace::sleep_until(self.t0 + Duration::from_secs_f64(t.max(0.0)));
         Ok(())
     }
     fn force(&mut self) -> Option<[f64; 3]> {

@@ -7,6 +7,8 @@
 //! - [`expert`]: a scripted expert that drives the rig like teleoperation.
 //! - [`control`]: the loopback HTTP/JSON control and judge endpoint.
 //! - [`faults`]: seeded per-device fault injection.
+//! - [`shared`]: the state every thread shares; [`ports`]: the bound addresses;
+//!   [`pace`]: absolute-deadline sleeping.
 //!
 //! Start everything with [`rig::Sim::start`]; it returns the bound ports.
 
@@ -21,12 +23,16 @@ pub mod dvrk;
 pub mod expert;
 pub mod faults;
 pub mod http;
+pub mod pace;
+pub mod ports;
 pub mod render;
 pub mod rig;
+pub mod shared;
 pub mod world;
 
 pub use config::Scenario;
-pub use rig::{Ports, Sim};
+pub use ports::Ports;
+pub use rig::Sim;
 
 /// Errors of the simulator library.
 #[derive(Debug, thiserror::Error)]

@@ -1,146 +1,18 @@
-//! The running rig: shared state, the physics thread and the device threads.
+//! The running rig: starts the physics thread and the device threads over the shared state
+//! ([`crate::shared::Shared`]).
 
-use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use serde::Serialize;
-
 use crate::config::Scenario;
 use crate::faults::FaultBoard;
-use crate::world::{EpisodeSpec, Outcome, World};
+use crate::pace::sleep_until;
+use crate::ports::Ports;
+use crate::shared::{Shared, Slot, Stats};
+use crate::world::World;
 use crate::SimError;
-
-/// Counters of what the devices saw.
-#[derive(Debug, Default)]
-pub struct Stats {
-    /// RDT requests accepted.
-    pub ati_requests: AtomicU64,
-    /// RDT datagrams that were not a valid request.
-    pub ati_malformed: AtomicU64,
-    /// RDT records sent.
-    pub ati_records: AtomicU64,
-    /// dVRK commands dispatched.
-    pub dvrk_commands: AtomicU64,
-    /// dVRK datagrams that did not parse or had a bad payload.
-    pub dvrk_malformed: AtomicU64,
-    /// dVRK command names not configured (ignored like the real streamer).
-    pub dvrk_unknown: AtomicU64,
-    /// Camera frames rendered (per eye pair).
-    pub camera_frames: AtomicU64,
-    /// Malformed HTTP requests (all servers).
-    pub http_malformed: Arc<AtomicU64>,
-}
-
-impl Stats {
-    /// Snapshot as JSON-friendly numbers.
-    pub fn snapshot(&self) -> serde_json::Value {
-        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        serde_json::json!({
-            "ati_requests": g(&self.ati_requests),
-            "ati_malformed": g(&self.ati_malformed),
-            "ati_records": g(&self.ati_records),
-            "dvrk_commands": g(&self.dvrk_commands),
-            "dvrk_malformed": g(&self.dvrk_malformed),
-            "dvrk_unknown": g(&self.dvrk_unknown),
-            "camera_frames": g(&self.camera_frames),
-            "http_malformed": g(&self.http_malformed),
-        })
-    }
-}
-
-/// The episode slot: the world plus its wall-clock anchoring.
-#[derive(Debug)]
-pub struct Slot {
-    /// The world.
-    pub world: World,
-    /// Wall-clock instant of tick 0.
-    pub episode_start: Instant,
-    /// Episode counter (increments at every start).
-    pub episode_id: u64,
-    /// Outcome frozen when the episode was stopped.
-    pub final_outcome: Option<Outcome>,
-}
-
-/// State shared by all threads.
-#[derive(Debug)]
-pub struct Shared {
-    /// The scenario the rig was started with.
-    pub scenario: Scenario,
-    /// World and episode.
-    pub slot: Mutex<Slot>,
-    /// Latest noise-free sensor wrench (published by the physics thread).
-    pub wrench: Mutex<[f64; 6]>,
-    /// Emulator start: origin of dVRK `Timestamp`, ATI power-up.
-    pub start: Instant,
-    /// Set to stop every thread.
-    pub shutdown: Arc<AtomicBool>,
-    /// Live fault settings.
-    pub faults: FaultBoard,
-    /// Counters.
-    pub stats: Stats,
-}
-
-impl Shared {
-    /// Locks the slot (a poisoned lock is recovered: the world has no invariants a
-    /// panicking reader could break).
-    pub fn slot(&self) -> MutexGuard<'_, Slot> {
-        self.slot.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    /// Starts a new episode now.
-    pub fn start_episode(&self, spec: &EpisodeSpec) -> u64 {
-        let mut s = self.slot();
-        s.world = World::new(&self.scenario.world, spec, &self.scenario.judge);
-        s.episode_start = Instant::now();
-        s.episode_id += 1;
-        s.final_outcome = None;
-        *self.wrench.lock().unwrap_or_else(|e| e.into_inner()) = s.world.wrench();
-        s.episode_id
-    }
-
-    /// Latest wrench.
-    pub fn wrench(&self) -> [f64; 6] {
-        *self.wrench.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
-
-/// Addresses the rig is serving on.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct Ports {
-    /// ATI RDT (UDP).
-    pub ati_rdt: Option<SocketAddr>,
-    /// ATI HTTP (`/netftapi2.xml`).
-    pub ati_http: Option<SocketAddr>,
-    /// dVRK streamers.
-    pub streamers: Vec<StreamerPort>,
-    /// Camera HTTP (`/left`, `/right`).
-    pub camera: Option<SocketAddr>,
-    /// Control HTTP.
-    pub control: Option<SocketAddr>,
-}
-
-impl Ports {
-    /// The streamer with this name.
-    pub fn streamer(&self, name: &str) -> Option<&StreamerPort> {
-        self.streamers.iter().find(|s| s.name == name)
-    }
-}
-
-/// One streamer's addresses.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct StreamerPort {
-    /// Component name.
-    pub name: String,
-    /// Arm.
-    pub arm: String,
-    /// The streamer's own (source) address: send commands here.
-    pub local: SocketAddr,
-    /// Initial telemetry destination.
-    pub dest: SocketAddr,
-}
 
 /// A running simulator. Dropping it stops every thread.
 pub struct Sim {
@@ -244,14 +116,6 @@ impl Sim {
 impl Drop for Sim {
     fn drop(&mut self) {
         self.shutdown();
-    }
-}
-
-/// Sleeps until `deadline` (absolute), never accumulating drift.
-pub fn sleep_until(deadline: Instant) {
-    let now = Instant::now();
-    if deadline > now {
-        std::thread::sleep(deadline - now);
     }
 }
 

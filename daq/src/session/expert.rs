@@ -73,7 +73,7 @@ impl RigIo for RingIo {
 
     fn wait_until(&mut self, t: f64) -> Result<(), SimError> {
         self.commands.beat(mono_now_ns());
-        sim::rig::sleep_until(self.t0 + Duration::from_secs_f64(t.max(0.0)));
+        sim::pace::sleep_until(self.t0 + Duration::from_secs_f64(t.max(0.0)));
         Ok(())
     }
 
