@@ -37,10 +37,8 @@ impl Default for SafetyConfig {
     /// gentle expert's peaks, below tissue damage; stale after 3–4 periods.
     fn default() -> Self {
         SafetyConfig {
-            joint_min: [
-                -1.588, -0.925025, 0.0, -4.53786, -1.39626, -1.39626, -0.698132,
-            ],
-            joint_max: [1.588, 0.925025, 0.24, 4.53786, 1.39626, 1.39626, 1.39626],
+            joint_min: schemas::psm::PSM_JOINT_MIN,
+            joint_max: schemas::psm::PSM_JOINT_MAX,
             max_step: [0.0087, 0.0087, 0.0005, 0.0175, 0.0175, 0.0175, 0.0175],
             force_limit_n: 5.0,
             stale_joints_ms: 40.0,

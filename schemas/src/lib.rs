@@ -3,6 +3,7 @@
 //! schema texts, and the topic table.
 
 pub mod clock;
+pub mod psm;
 pub mod samples;
 
 pub mod cdr;

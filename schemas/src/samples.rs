@@ -20,20 +20,8 @@ pub trait Sample: Pod + Send + Sync + 'static {
     const NAME: &'static str;
 }
 
-/// Number of joints per PSM in every record: 6 arm joints plus the jaw.
-pub const PSM_JOINTS: usize = 7;
-
-/// Joint names of a PSM as dVRK ≥ 2.3 `measured_js` reports them with a tool engaged
-/// (2.2 prefixed them with `outer_`), plus the jaw from `jaw/measured_js`.
-pub const PSM_JOINT_NAMES: [&str; PSM_JOINTS] = [
-    "yaw",
-    "pitch",
-    "insertion",
-    "roll",
-    "wrist_pitch",
-    "wrist_yaw",
-    "jaw",
-];
+// Written beside the joint limits in `psm`; the records are sized by them.
+pub use crate::psm::{PSM_JOINTS, PSM_JOINT_NAMES};
 
 /// One 6-axis force/torque reading, in the sensor frame, in N and N·m.
 #[repr(C)]
