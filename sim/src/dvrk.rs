@@ -33,7 +33,9 @@ use crate::faults::{Injector, DEVICES};
 use crate::pace::sleep_until;
 use crate::ports::StreamerPort;
 use crate::shared::Shared;
-use crate::world::{ArmCommand, OpState, PSM_JOINT_NAMES};
+use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
+
+use crate::world::{ArmCommand, OpState};
 use crate::SimError;
 
 /// Receive buffer size of the real streamer.
@@ -282,7 +284,7 @@ fn write_telemetry(out: &mut String, which: usize, s: &Snap) {
             out,
             "jaw/measured_js",
             Some(&[0.0]),
-            &["jaw"],
+            &PSM_JOINT_NAMES[PSM_JAW..],
             &[s.jaw],
             s.t,
             Some(&[s.jaw_velocity]),
@@ -291,7 +293,7 @@ fn write_telemetry(out: &mut String, which: usize, s: &Snap) {
             out,
             "jaw/setpoint_js",
             Some(&[0.0]),
-            &["jaw"],
+            &PSM_JOINT_NAMES[PSM_JAW..],
             &[s.jaw_setpoint],
             s.t,
             None,
@@ -300,7 +302,7 @@ fn write_telemetry(out: &mut String, which: usize, s: &Snap) {
             out,
             "measured_js",
             Some(&s.effort),
-            &PSM_JOINT_NAMES,
+            &PSM_JOINT_NAMES[..PSM_JAW],
             &s.measured,
             s.t,
             Some(&s.velocity),
@@ -322,7 +324,7 @@ fn write_telemetry(out: &mut String, which: usize, s: &Snap) {
             out,
             "setpoint_js",
             None,
-            &PSM_JOINT_NAMES,
+            &PSM_JOINT_NAMES[..PSM_JAW],
             &s.setpoint,
             s.t,
             Some(&s.setpoint_velocity),

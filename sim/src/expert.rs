@@ -254,7 +254,7 @@ pub fn run_expert<R: RigIo>(
             scene.flap_tip[1],
             scene.flap_tip[2] + hover,
         ];
-        let dist = crate::world::norm(crate::world::sub(target, p0));
+        let dist = crate::vec3::norm(crate::vec3::sub(target, p0));
         d.go((dist / v_app).max(0.5), |s| {
             (
                 [
@@ -294,7 +294,7 @@ pub fn run_expert<R: RigIo>(
             }
             d.send()?;
             let Some(f) = d.io.force() else { continue };
-            let df = crate::world::norm([f[0] - base[0], f[1] - base[1], f[2] - base[2]]);
+            let df = crate::vec3::norm([f[0] - base[0], f[1] - base[1], f[2] - base[2]]);
             if df > cfg.contact_n {
                 hits += 1;
                 if hits >= 3 {
@@ -314,10 +314,10 @@ pub fn run_expert<R: RigIo>(
         // 5. Lift: turn the flap about its hinge.
         let h = scene.hinge_mid;
         let uvec = scene.flap_dir;
-        let axis = crate::world::cross(uvec, [0.0, 0.0, 1.0]);
-        let r = crate::world::sub(pc, h);
-        let ra = crate::world::dot(r, axis);
-        let ru = crate::world::dot(r, uvec);
+        let axis = crate::vec3::cross(uvec, [0.0, 0.0, 1.0]);
+        let r = crate::vec3::sub(pc, h);
+        let ra = crate::vec3::dot(r, axis);
+        let ru = crate::vec3::dot(r, uvec);
         let rz = r[2];
         let rho = (ru * ru + rz * rz).sqrt();
         let th0 = rz.atan2(ru);

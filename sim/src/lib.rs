@@ -28,6 +28,7 @@ pub mod ports;
 pub mod render;
 pub mod rig;
 pub mod shared;
+pub(crate) mod vec3;
 pub mod world;
 
 pub use config::Scenario;

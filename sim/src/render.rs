@@ -3,7 +3,8 @@
 //! patch under the flap) is rendered once per episode and eye and cached; each frame
 //! only copies it and draws the flap and the instruments.
 
-use crate::world::{cross, dot, geom, norm, shaft_direction, sub, RenderState, TissuePose};
+use crate::vec3::{cross, dot, norm, sub};
+use crate::world::{geom, shaft_direction, RenderState, TissuePose};
 
 type V3 = [f64; 3];
 
