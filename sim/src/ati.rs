@@ -27,11 +27,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::AtiConfig;
+use crate::error::SimError;
 use crate::faults::Injector;
 use crate::http::{self, Request};
 use crate::pace::sleep_until;
 use crate::shared::Shared;
-use crate::SimError;
 
 /// RDT command header.
 pub const RDT_HEADER: u16 = 0x1234;

@@ -17,12 +17,12 @@ use std::time::{Duration, Instant};
 
 use jpeg_encoder::{ColorType, Encoder, SamplingFactor};
 
+use crate::error::SimError;
 use crate::faults::Injector;
 use crate::http::{self, Request};
 use crate::pace::sleep_until;
 use crate::render::{default_eye, Renderer};
 use crate::shared::Shared;
-use crate::SimError;
 
 /// MJPEG boundary string.
 pub const BOUNDARY: &str = "frame";

@@ -6,9 +6,9 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::error::SimError;
 use crate::faults::FaultConfig;
 use crate::world::{EpisodeSpec, JudgeConfig, WorldConfig};
-use crate::SimError;
 
 /// Whole scenario.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

@@ -35,8 +35,8 @@ use crate::ports::StreamerPort;
 use crate::shared::Shared;
 use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
 
+use crate::error::SimError;
 use crate::world::{ArmCommand, OpState};
-use crate::SimError;
 
 /// Receive buffer size of the real streamer.
 pub const RECV_BUFFER: usize = 1024;

@@ -22,11 +22,11 @@ use serde_json::Value;
 
 use crate::ati::{self, Record, SensorModel, RECORD_LEN};
 use crate::config::AtiConfig;
+use crate::error::SimError;
 use crate::http;
 use crate::world::{
     forward_kinematics, inverse_kinematics, ArmCommand, GroundTruth, OpState, World,
 };
-use crate::SimError;
 
 /// What the expert needs to know about the scene (from its "eyes").
 #[derive(Clone, Debug, PartialEq)]

@@ -7,12 +7,12 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::config::Scenario;
+use crate::error::SimError;
 use crate::faults::FaultBoard;
 use crate::pace::sleep_until;
 use crate::ports::Ports;
 use crate::shared::{Shared, Slot, Stats};
 use crate::world::World;
-use crate::SimError;
 
 /// A running simulator. Dropping it stops every thread.
 pub struct Sim {
