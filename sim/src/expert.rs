@@ -24,6 +24,7 @@ use crate::ati::{self, Record, SensorModel, RECORD_LEN};
 use crate::config::AtiConfig;
 use crate::error::SimError;
 use crate::http;
+use crate::vec3::{cross, dot, norm, sub};
 use crate::world::{
     forward_kinematics, inverse_kinematics, ArmCommand, GroundTruth, OpState, World,
 };
@@ -198,31 +199,63 @@ impl<R: RigIo> Driver<'_, R> {
     }
 }
 
+/// The expert's pace for one episode, drawn from the config's ranges.
+struct Plan {
+    rate: f64,
+    v_app: f64,
+    hover: f64,
+    v_down: f64,
+    jaw_open: f64,
+    t_close: f64,
+    w_lift: f64,
+    lift: f64,
+    t_hold: f64,
+    pauses: [f64; 3],
+}
+
+impl Plan {
+    /// Draws the plan from `seed` (the draw order is part of the seed's meaning).
+    fn draw(cfg: &ExpertConfig, seed: u64) -> Plan {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_e8e7);
+        let mut u = |r: [f64; 2]| {
+            if r[1] > r[0] {
+                rng.random_range(r[0]..r[1])
+            } else {
+                r[0]
+            }
+        };
+        let rate = u(cfg.rate_hz).clamp(10.0, 1000.0);
+        let v_app = u(cfg.approach_mm_s) * 1e-3;
+        let hover = u(cfg.hover_mm) * 1e-3;
+        let v_down = u(cfg.descend_mm_s) * 1e-3;
+        let jaw_open = u(cfg.jaw_open);
+        let t_close = u(cfg.close_s);
+        let w_lift = u(cfg.lift_deg_s).to_radians();
+        let lift = u(cfg.lift_deg).to_radians();
+        let t_hold = u(cfg.hold_s);
+        let pauses = [u(cfg.pause_s), u(cfg.pause_s), u(cfg.pause_s)];
+        Plan {
+            rate,
+            v_app,
+            hover,
+            v_down,
+            jaw_open,
+            t_close,
+            w_lift,
+            lift,
+            t_hold,
+            pauses,
+        }
+    }
+}
+
 /// Runs one retraction. The episode must already be started.
 pub fn run_expert<R: RigIo>(
     io: &mut R,
     seed: u64,
     cfg: &ExpertConfig,
 ) -> Result<ExpertReport, SimError> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_e8e7);
-    let mut u = |r: [f64; 2]| {
-        if r[1] > r[0] {
-            rng.random_range(r[0]..r[1])
-        } else {
-            r[0]
-        }
-    };
-    let rate = u(cfg.rate_hz).clamp(10.0, 1000.0);
-    let v_app = u(cfg.approach_mm_s) * 1e-3;
-    let hover = u(cfg.hover_mm) * 1e-3;
-    let v_down = u(cfg.descend_mm_s) * 1e-3;
-    let jaw_open = u(cfg.jaw_open);
-    let t_close = u(cfg.close_s);
-    let w_lift = u(cfg.lift_deg_s).to_radians();
-    let lift = u(cfg.lift_deg).to_radians();
-    let t_hold = u(cfg.hold_s);
-    let pauses = [u(cfg.pause_s), u(cfg.pause_s), u(cfg.pause_s)];
-
+    let plan = Plan::draw(cfg, seed);
     let arm = cfg.arm.min(1);
     let scene = io.scene()?;
     let q0 = scene.setpoint[arm];
@@ -233,7 +266,7 @@ pub fn run_expert<R: RigIo>(
         arm,
         rcm,
         wrist: [q0[3], q0[4], q0[5]],
-        period: 1.0 / rate,
+        period: 1.0 / plan.rate,
         t: t_start,
         p: forward_kinematics(rcm, &q0),
         jaw: scene.jaw[arm],
@@ -245,17 +278,57 @@ pub fn run_expert<R: RigIo>(
         contact_force_n: None,
         duration_s: 0.0,
     };
-    let result = (|| -> Result<(), SimError> {
+    let result = d.retract(&scene, &plan, cfg.contact_n, t_start, &mut report);
+    report.duration_s = d.t - t_start;
+    match result {
+        Ok(()) => report.completed = true,
+        Err(e) => report.error = Some(e.to_string()),
+    }
+    Ok(report)
+}
+
+impl<R: RigIo> Driver<'_, R> {
+    /// The script, phase by phase; the contact felt goes into `report` as soon as it is.
+    fn retract(
+        &mut self,
+        scene: &Scene,
+        plan: &Plan,
+        contact_n: f64,
+        t_start: f64,
+        report: &mut ExpertReport,
+    ) -> Result<(), SimError> {
         // 1. Approach above the flap tip, opening the jaws.
-        let p0 = d.p;
-        let j0 = d.jaw;
         let target = [
             scene.flap_tip[0],
             scene.flap_tip[1],
-            scene.flap_tip[2] + hover,
+            scene.flap_tip[2] + plan.hover,
         ];
-        let dist = crate::vec3::norm(crate::vec3::sub(target, p0));
-        d.go((dist / v_app).max(0.5), |s| {
+        self.approach(target, plan.v_app, plan.jaw_open)?;
+        // 2. Pause and note the resting force.
+        let base = self.resting_force(plan.pauses[0] + 0.2)?;
+        // 3. Descend until the force says contact.
+        let floor = scene.flap_tip[2] - 0.004;
+        let df = self.descend_to_contact(floor, plan.v_down, base, contact_n)?;
+        report.contact_t = Some(self.t - t_start);
+        report.contact_force_n = Some(df);
+        // 4. Close the jaws in place.
+        let pc = self.p;
+        let jo = self.jaw;
+        self.go(plan.t_close, |s| (pc, lerp(jo, -0.1, s)))?;
+        self.stay(plan.pauses[1])?;
+        // 5. Lift: turn the flap about its hinge.
+        self.lift_flap(scene, pc, plan.lift, plan.w_lift)?;
+        // 6. Hold.
+        self.stay(plan.t_hold)?;
+        Ok(())
+    }
+
+    /// Straight to `target` at about `v_app`, the jaws opening to `jaw_open` on the way.
+    fn approach(&mut self, target: [f64; 3], v_app: f64, jaw_open: f64) -> Result<(), SimError> {
+        let p0 = self.p;
+        let j0 = self.jaw;
+        let dist = norm(sub(target, p0));
+        self.go((dist / v_app).max(0.5), |s| {
             (
                 [
                     lerp(p0[0], target[0], s),
@@ -264,14 +337,17 @@ pub fn run_expert<R: RigIo>(
                 ],
                 lerp(j0, jaw_open, s),
             )
-        })?;
-        // 2. Pause and note the resting force.
-        let n = ((pauses[0] + 0.2) / d.period).ceil() as usize;
+        })
+    }
+
+    /// Stays `dur` seconds and returns the mean force felt.
+    fn resting_force(&mut self, dur: f64) -> Result<[f64; 3], SimError> {
+        let n = (dur / self.period).ceil() as usize;
         let mut base = [0.0f64; 3];
         let mut m = 0.0;
         for _ in 0..n {
-            d.send()?;
-            if let Some(f) = d.io.force() {
+            self.send()?;
+            if let Some(f) = self.io.force() {
                 for k in 0..3 {
                     base[k] += f[k];
                 }
@@ -284,45 +360,58 @@ pub fn run_expert<R: RigIo>(
         for b in &mut base {
             *b /= m;
         }
-        // 3. Descend until the force says contact.
-        let floor = scene.flap_tip[2] - 0.004;
+        Ok(base)
+    }
+
+    /// Descends at `v_down` until the force departs from `base` by more than `contact_n`
+    /// three readings in a row (an error below `floor`); returns that departure.
+    fn descend_to_contact(
+        &mut self,
+        floor: f64,
+        v_down: f64,
+        base: [f64; 3],
+        contact_n: f64,
+    ) -> Result<f64, SimError> {
         let mut hits = 0;
         loop {
-            d.p[2] -= v_down * d.period;
-            if d.p[2] < floor {
+            self.p[2] -= v_down * self.period;
+            if self.p[2] < floor {
                 return Err(SimError::Protocol("no contact felt".into()));
             }
-            d.send()?;
-            let Some(f) = d.io.force() else { continue };
-            let df = crate::vec3::norm([f[0] - base[0], f[1] - base[1], f[2] - base[2]]);
-            if df > cfg.contact_n {
+            self.send()?;
+            let Some(f) = self.io.force() else { continue };
+            let df = norm([f[0] - base[0], f[1] - base[1], f[2] - base[2]]);
+            if df > contact_n {
                 hits += 1;
                 if hits >= 3 {
-                    report.contact_t = Some(d.t - t_start);
-                    report.contact_force_n = Some(df);
-                    break;
+                    return Ok(df);
                 }
             } else {
                 hits = 0;
             }
         }
-        // 4. Close the jaws in place.
-        let pc = d.p;
-        let jo = d.jaw;
-        d.go(t_close, |s| (pc, lerp(jo, -0.1, s)))?;
-        d.stay(pauses[1])?;
-        // 5. Lift: turn the flap about its hinge.
+    }
+
+    /// Turns the grasped flap about its hinge from the grasp point `pc` up to `lift`
+    /// (rad) at about `w_lift` (rad/s), the jaws kept as they are.
+    fn lift_flap(
+        &mut self,
+        scene: &Scene,
+        pc: [f64; 3],
+        lift: f64,
+        w_lift: f64,
+    ) -> Result<(), SimError> {
         let h = scene.hinge_mid;
         let uvec = scene.flap_dir;
-        let axis = crate::vec3::cross(uvec, [0.0, 0.0, 1.0]);
-        let r = crate::vec3::sub(pc, h);
-        let ra = crate::vec3::dot(r, axis);
-        let ru = crate::vec3::dot(r, uvec);
+        let axis = cross(uvec, [0.0, 0.0, 1.0]);
+        let r = sub(pc, h);
+        let ra = dot(r, axis);
+        let ru = dot(r, uvec);
         let rz = r[2];
         let rho = (ru * ru + rz * rz).sqrt();
         let th0 = rz.atan2(ru);
-        let jc = d.jaw;
-        d.go(((lift - th0) / w_lift).max(0.5), |s| {
+        let jc = self.jaw;
+        self.go(((lift - th0) / w_lift).max(0.5), |s| {
             let th = lerp(th0, lift, s);
             let (sn, cs) = th.sin_cos();
             (
@@ -333,17 +422,8 @@ pub fn run_expert<R: RigIo>(
                 ],
                 jc,
             )
-        })?;
-        // 6. Hold.
-        d.stay(t_hold)?;
-        Ok(())
-    })();
-    report.duration_s = d.t - t_start;
-    match result {
-        Ok(()) => report.completed = true,
-        Err(e) => report.error = Some(e.to_string()),
+        })
     }
-    Ok(report)
 }
 
 /// In-process rig: the world stepped as fast as the CPU allows, the F/T sampled at
@@ -428,6 +508,9 @@ pub enum Feel {
     Control,
 }
 
+/// The last 8 forces felt (N) and how many were written.
+type ForceRing = Arc<Mutex<([[f64; 3]; 8], usize)>>;
+
 /// Socket, streamer address and telemetry of one arm.
 type ArmLink = (UdpSocket, SocketAddr, Arc<Mutex<Tele>>);
 
@@ -443,7 +526,7 @@ pub struct NetRig {
     t0: Instant,
     feel: Feel,
     rdt: Option<(UdpSocket, SocketAddr)>,
-    ring: Arc<Mutex<([[f64; 3]; 8], usize)>>,
+    ring: ForceRing,
     arms: [Option<ArmLink>; 2],
     stop: Arc<AtomicBool>,
     threads: Vec<JoinHandle<()>>,
@@ -475,39 +558,8 @@ impl NetRig {
                 .ok_or_else(|| SimError::Protocol("no ATI in /ports".into()))?;
             let http_addr = addr(&ports["ati_http"])
                 .ok_or_else(|| SimError::Protocol("no ATI HTTP in /ports".into()))?;
-            let (_, xml) = http::request(http_addr, "GET", "/netftapi2.xml", b"", timeout)?;
-            let xml = String::from_utf8_lossy(&xml).to_string();
-            let cpf =
-                xml_field(&xml, "cfgcpf").ok_or_else(|| SimError::Protocol("no cfgcpf".into()))?;
-            let sock = UdpSocket::bind("127.0.0.1:0").map_err(|e| SimError::io("bind", e))?;
-            sock.set_read_timeout(Some(Duration::from_millis(100)))
-                .map_err(|e| SimError::io("timeout", e))?;
-            sock.send_to(&ati::encode_request(0x0002, 0), rdt_addr)
-                .map_err(|e| SimError::io("RDT start", e))?;
-            let rx = sock.try_clone().map_err(|e| SimError::io("clone", e))?;
-            let (ring2, stop2) = (ring.clone(), stop.clone());
-            threads.push(std::thread::spawn(move || {
-                let mut b = [0u8; RECORD_LEN * 40];
-                while !stop2.load(Ordering::Relaxed) {
-                    let Ok(n) = rx.recv(&mut b) else { continue };
-                    if n % RECORD_LEN != 0 {
-                        continue;
-                    }
-                    for c in b[..n].chunks_exact(RECORD_LEN) {
-                        if let Some(r) = Record::decode(c) {
-                            let f = [
-                                r.counts[0] as f64 / cpf,
-                                r.counts[1] as f64 / cpf,
-                                r.counts[2] as f64 / cpf,
-                            ];
-                            let mut g = ring2.lock().unwrap_or_else(|e| e.into_inner());
-                            let i = g.1 % 8;
-                            g.0[i] = f;
-                            g.1 += 1;
-                        }
-                    }
-                }
-            }));
+            let (sock, reader) = listen_rdt(rdt_addr, http_addr, timeout, &ring, &stop)?;
+            threads.push(reader);
             rdt = Some((sock, rdt_addr));
         }
         let mut arms: [Option<ArmLink>; 2] = [None, None];
@@ -518,30 +570,9 @@ impl NetRig {
             };
             let local = addr(&sp["local"])
                 .ok_or_else(|| SimError::Protocol("bad streamer address".into()))?;
-            let sock = UdpSocket::bind("127.0.0.1:0").map_err(|e| SimError::io("bind", e))?;
-            sock.set_read_timeout(Some(Duration::from_millis(100)))
-                .map_err(|e| SimError::io("timeout", e))?;
-            // Any datagram redirects the streamer's telemetry to us; `{}` commands nothing.
-            sock.send_to(b"{}", local)
-                .map_err(|e| SimError::io("streamer hello", e))?;
-            let tele = Arc::new(Mutex::new(Tele::default()));
-            let rx = sock.try_clone().map_err(|e| SimError::io("clone", e))?;
-            let (tele2, stop2) = (tele.clone(), stop.clone());
-            threads.push(std::thread::spawn(move || {
-                let mut b = [0u8; 2048];
-                while !stop2.load(Ordering::Relaxed) {
-                    let Ok(n) = rx.recv(&mut b) else { continue };
-                    let Ok(v) = serde_json::from_slice::<Value>(&b[..n]) else {
-                        continue;
-                    };
-                    if let Some(os) = v.get("operating_state") {
-                        let mut t = tele2.lock().unwrap_or_else(|e| e.into_inner());
-                        t.fault = os["State"] == "FAULT";
-                        t.have = true;
-                    }
-                }
-            }));
-            arms[i] = Some((sock, local, tele));
+            let (link, reader) = listen_streamer(local, &stop)?;
+            threads.push(reader);
+            arms[i] = Some(link);
         }
         Ok(NetRig {
             control,
@@ -569,6 +600,82 @@ impl NetRig {
         }
         false
     }
+}
+
+/// Reads the calibration from `http_addr`, starts the RDT stream at `rdt_addr` and a
+/// thread that puts each record's force (N) into `ring`. Returns the socket and the thread.
+fn listen_rdt(
+    rdt_addr: SocketAddr,
+    http_addr: SocketAddr,
+    timeout: Duration,
+    ring: &ForceRing,
+    stop: &Arc<AtomicBool>,
+) -> Result<(UdpSocket, JoinHandle<()>), SimError> {
+    let (_, xml) = http::request(http_addr, "GET", "/netftapi2.xml", b"", timeout)?;
+    let xml = String::from_utf8_lossy(&xml).to_string();
+    let cpf = xml_field(&xml, "cfgcpf").ok_or_else(|| SimError::Protocol("no cfgcpf".into()))?;
+    let sock = UdpSocket::bind("127.0.0.1:0").map_err(|e| SimError::io("bind", e))?;
+    sock.set_read_timeout(Some(Duration::from_millis(100)))
+        .map_err(|e| SimError::io("timeout", e))?;
+    sock.send_to(&ati::encode_request(0x0002, 0), rdt_addr)
+        .map_err(|e| SimError::io("RDT start", e))?;
+    let rx = sock.try_clone().map_err(|e| SimError::io("clone", e))?;
+    let (ring2, stop2) = (ring.clone(), stop.clone());
+    let reader = std::thread::spawn(move || {
+        let mut b = [0u8; RECORD_LEN * 40];
+        while !stop2.load(Ordering::Relaxed) {
+            let Ok(n) = rx.recv(&mut b) else { continue };
+            if n % RECORD_LEN != 0 {
+                continue;
+            }
+            for c in b[..n].chunks_exact(RECORD_LEN) {
+                if let Some(r) = Record::decode(c) {
+                    let f = [
+                        r.counts[0] as f64 / cpf,
+                        r.counts[1] as f64 / cpf,
+                        r.counts[2] as f64 / cpf,
+                    ];
+                    let mut g = ring2.lock().unwrap_or_else(|e| e.into_inner());
+                    let i = g.1 % 8;
+                    g.0[i] = f;
+                    g.1 += 1;
+                }
+            }
+        }
+    });
+    Ok((sock, reader))
+}
+
+/// Redirects the streamer at `local` to a fresh socket and starts a thread that tracks
+/// its operating state. Returns the arm's link and the thread.
+fn listen_streamer(
+    local: SocketAddr,
+    stop: &Arc<AtomicBool>,
+) -> Result<(ArmLink, JoinHandle<()>), SimError> {
+    let sock = UdpSocket::bind("127.0.0.1:0").map_err(|e| SimError::io("bind", e))?;
+    sock.set_read_timeout(Some(Duration::from_millis(100)))
+        .map_err(|e| SimError::io("timeout", e))?;
+    // Any datagram redirects the streamer's telemetry to us; `{}` commands nothing.
+    sock.send_to(b"{}", local)
+        .map_err(|e| SimError::io("streamer hello", e))?;
+    let tele = Arc::new(Mutex::new(Tele::default()));
+    let rx = sock.try_clone().map_err(|e| SimError::io("clone", e))?;
+    let (tele2, stop2) = (tele.clone(), stop.clone());
+    let reader = std::thread::spawn(move || {
+        let mut b = [0u8; 2048];
+        while !stop2.load(Ordering::Relaxed) {
+            let Ok(n) = rx.recv(&mut b) else { continue };
+            let Ok(v) = serde_json::from_slice::<Value>(&b[..n]) else {
+                continue;
+            };
+            if let Some(os) = v.get("operating_state") {
+                let mut t = tele2.lock().unwrap_or_else(|e| e.into_inner());
+                t.fault = os["State"] == "FAULT";
+                t.have = true;
+            }
+        }
+    });
+    Ok(((sock, local, tele), reader))
 }
 
 impl Drop for NetRig {
