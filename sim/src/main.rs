@@ -88,13 +88,7 @@ enum Cmd {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    init_tracing();
     let cli = Cli::parse();
     match cli.cmd.unwrap_or(Cmd::Run {
         scenario: None,
@@ -133,21 +127,7 @@ fn main() -> Result<()> {
             if no_camera {
                 sc.camera.enabled = false;
             }
-            let mut sim = Sim::start(sc).context("starting the simulator")?;
-            let p = sim.ports().clone();
-            println!("{}", serde_json::to_string_pretty(&p)?);
-            // Ctrl-C ends the process (the simulator keeps nothing worth saving).
-            let flag = sim.shared().shutdown.clone();
-            if duration > 0.0 {
-                let end = std::time::Instant::now() + Duration::from_secs_f64(duration);
-                while std::time::Instant::now() < end && !flag.load(Ordering::Relaxed) {
-                    std::thread::sleep(Duration::from_millis(50));
-                }
-            } else {
-                sim.wait();
-            }
-            sim.shutdown();
-            Ok(())
+            serve(sc, duration)
         }
         Cmd::Expert {
             control,
@@ -160,43 +140,16 @@ fn main() -> Result<()> {
             no_episode,
         } => {
             let cfg = ExpertConfig::default();
+            let streamers = [psm1_streamer.as_str(), psm2_streamer.as_str()];
             let mut ok = 0;
             for i in 0..episodes.max(1) {
                 let s = seed + i as u64;
                 if !no_episode {
-                    let body = serde_json::json!({"seed": s, "material": material});
-                    let (st, b) = sim::http::request(
-                        control,
-                        "POST",
-                        "/episode/start",
-                        body.to_string().as_bytes(),
-                        Duration::from_secs(2),
-                    )?;
-                    if st != 200 {
-                        bail!("episode start: {st} {}", String::from_utf8_lossy(&b));
-                    }
+                    start_episode(control, s, material)?;
                 }
-                let mut rig = NetRig::connect(control, feel, [&psm1_streamer, &psm2_streamer])?;
-                if !rig.wait_telemetry(cfg.arm, Duration::from_secs(2)) {
-                    bail!("no telemetry from {psm1_streamer}");
-                }
-                let report = run_expert(&mut rig, s, &cfg)?;
-                drop(rig);
-                let (_, b) = sim::http::request(
-                    control,
-                    "POST",
-                    "/episode/stop",
-                    b"",
-                    Duration::from_secs(2),
-                )?;
-                let outcome: serde_json::Value = serde_json::from_slice(&b)?;
-                if outcome["success"] == true {
+                if expert_episode(control, feel, streamers, s, material, &cfg)? {
                     ok += 1;
                 }
-                println!(
-                    "{}",
-                    serde_json::json!({"seed": s, "material": material, "expert": report, "outcome": outcome})
-                );
             }
             eprintln!("success {ok}/{}", episodes.max(1));
             Ok(())
@@ -206,4 +159,80 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn init_tracing() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+/// `sim run`: serves `sc` for `duration` seconds (0: until shutdown), printing the ports.
+fn serve(sc: Scenario, duration: f64) -> Result<()> {
+    let mut sim = Sim::start(sc).context("starting the simulator")?;
+    let p = sim.ports().clone();
+    println!("{}", serde_json::to_string_pretty(&p)?);
+    // Ctrl-C ends the process (the simulator keeps nothing worth saving).
+    let flag = sim.shared().shutdown.clone();
+    if duration > 0.0 {
+        let end = std::time::Instant::now() + Duration::from_secs_f64(duration);
+        while std::time::Instant::now() < end && !flag.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    } else {
+        sim.wait();
+    }
+    sim.shutdown();
+    Ok(())
+}
+
+/// Starts episode `seed` of `material` through the control endpoint.
+fn start_episode(control: SocketAddr, seed: u64, material: Material) -> Result<()> {
+    let body = serde_json::json!({"seed": seed, "material": material});
+    let (st, b) = sim::http::request(
+        control,
+        "POST",
+        "/episode/start",
+        body.to_string().as_bytes(),
+        Duration::from_secs(2),
+    )?;
+    if st != 200 {
+        bail!("episode start: {st} {}", String::from_utf8_lossy(&b));
+    }
+    Ok(())
+}
+
+/// Runs the expert through the streamers in the current episode, stops the episode and
+/// prints one JSON line; returns the judge's success.
+fn expert_episode(
+    control: SocketAddr,
+    feel: Feel,
+    streamers: [&str; 2],
+    seed: u64,
+    material: Material,
+    cfg: &ExpertConfig,
+) -> Result<bool> {
+    let mut rig = NetRig::connect(control, feel, streamers)?;
+    if !rig.wait_telemetry(cfg.arm, Duration::from_secs(2)) {
+        bail!("no telemetry from {}", streamers[0]);
+    }
+    let report = run_expert(&mut rig, seed, cfg)?;
+    drop(rig);
+    let (_, b) = sim::http::request(
+        control,
+        "POST",
+        "/episode/stop",
+        b"",
+        Duration::from_secs(2),
+    )?;
+    let outcome: serde_json::Value = serde_json::from_slice(&b)?;
+    println!(
+        "{}",
+        serde_json::json!({"seed": seed, "material": material, "expert": report, "outcome": outcome})
+    );
+    Ok(outcome["success"] == true)
 }
