@@ -62,45 +62,10 @@ fn handle(shared: &Shared, ports: &Ports, req: Request, s: &mut TcpStream) {
             let gt = shared.slot().world.ground_truth();
             http::respond_json(s, 200, &gt)
         }
-        ("GET", "/outcome") => {
-            let slot = shared.slot();
-            let (o, ended) = match &slot.final_outcome {
-                Some(o) => (o.clone(), true),
-                None => (slot.world.outcome(), false),
-            };
-            let mut v = serde_json::to_value(o).unwrap_or(Value::Null);
-            if let Some(m) = v.as_object_mut() {
-                m.insert("ended".into(), Value::Bool(ended));
-                m.insert("episode_id".into(), json!(slot.episode_id));
-            }
-            http::respond_json(s, 200, &v)
-        }
+        ("GET", "/outcome") => get_outcome(shared, s),
         ("GET", "/stats") => http::respond_json(s, 200, &shared.stats.snapshot()),
         ("GET", "/faults") => http::respond_json(s, 200, &shared.faults.all()),
-        ("POST", "/episode/start") => {
-            let body: StartBody = if req.body.iter().all(u8::is_ascii_whitespace) {
-                StartBody::default()
-            } else {
-                match serde_json::from_slice(&req.body) {
-                    Ok(b) => b,
-                    Err(e) => return bad(shared, s, format!("bad body: {e}")),
-                }
-            };
-            let base = &shared.scenario.episode;
-            let spec = EpisodeSpec {
-                seed: body.seed.unwrap_or(base.seed),
-                material: body.material.unwrap_or(base.material),
-                ranges: body.ranges.unwrap_or_else(|| base.ranges.clone()),
-            };
-            let id = shared.start_episode(&spec);
-            let pose = shared.slot().world.pose();
-            tracing::info!(id, seed = spec.seed, material = ?spec.material, "episode started");
-            http::respond_json(
-                s,
-                200,
-                &json!({"episode_id": id, "spec": spec, "pose": pose}),
-            )
-        }
+        ("POST", "/episode/start") => start_episode(shared, &req, s),
         ("POST", "/episode/stop") => {
             let mut slot = shared.slot();
             if slot.final_outcome.is_none() {
@@ -110,33 +75,77 @@ fn handle(shared: &Shared, ports: &Ports, req: Request, s: &mut TcpStream) {
             drop(slot);
             http::respond_json(s, 200, &o)
         }
-        ("POST", "/faults") => {
-            let mut v: Value = match serde_json::from_slice(&req.body) {
-                Ok(v) => v,
-                Err(e) => return bad(shared, s, format!("bad body: {e}")),
-            };
-            let Some(obj) = v.as_object_mut() else {
-                return bad(shared, s, "body must be an object".into());
-            };
-            let Some(dev) = obj
-                .remove("device")
-                .and_then(|d| d.as_str().map(str::to_owned))
-            else {
-                return bad(shared, s, "missing \"device\"".into());
-            };
-            let cfg: FaultConfig = match serde_json::from_value(Value::Object(obj.clone())) {
-                Ok(c) => c,
-                Err(e) => return bad(shared, s, format!("bad faults: {e}")),
-            };
-            if !shared.faults.set(&dev, cfg.clone()) {
-                return bad(shared, s, format!("unknown device {dev:?}"));
-            }
-            tracing::info!(device = %dev, faults = ?cfg, "faults set");
-            http::respond_json(s, 200, &json!({"device": dev, "faults": cfg}))
-        }
+        ("POST", "/faults") => set_faults(shared, &req, s),
         ("GET", _) | ("POST", _) => http::respond(s, 404, "text/plain", ROUTES.as_bytes()),
         _ => http::respond(s, 405, "text/plain", b"GET or POST\n"),
     }
+}
+
+/// `GET /outcome`: the frozen outcome once stopped, else the verdict so far.
+fn get_outcome(shared: &Shared, s: &mut TcpStream) {
+    let slot = shared.slot();
+    let (o, ended) = match &slot.final_outcome {
+        Some(o) => (o.clone(), true),
+        None => (slot.world.outcome(), false),
+    };
+    let mut v = serde_json::to_value(o).unwrap_or(Value::Null);
+    if let Some(m) = v.as_object_mut() {
+        m.insert("ended".into(), Value::Bool(ended));
+        m.insert("episode_id".into(), json!(slot.episode_id));
+    }
+    http::respond_json(s, 200, &v)
+}
+
+/// `POST /episode/start`: the body's fields over the scenario's episode.
+fn start_episode(shared: &Shared, req: &Request, s: &mut TcpStream) {
+    let body: StartBody = if req.body.iter().all(u8::is_ascii_whitespace) {
+        StartBody::default()
+    } else {
+        match serde_json::from_slice(&req.body) {
+            Ok(b) => b,
+            Err(e) => return bad(shared, s, format!("bad body: {e}")),
+        }
+    };
+    let base = &shared.scenario.episode;
+    let spec = EpisodeSpec {
+        seed: body.seed.unwrap_or(base.seed),
+        material: body.material.unwrap_or(base.material),
+        ranges: body.ranges.unwrap_or_else(|| base.ranges.clone()),
+    };
+    let id = shared.start_episode(&spec);
+    let pose = shared.slot().world.pose();
+    tracing::info!(id, seed = spec.seed, material = ?spec.material, "episode started");
+    http::respond_json(
+        s,
+        200,
+        &json!({"episode_id": id, "spec": spec, "pose": pose}),
+    )
+}
+
+/// `POST /faults`: `{"device": name, ...FaultConfig}`.
+fn set_faults(shared: &Shared, req: &Request, s: &mut TcpStream) {
+    let mut v: Value = match serde_json::from_slice(&req.body) {
+        Ok(v) => v,
+        Err(e) => return bad(shared, s, format!("bad body: {e}")),
+    };
+    let Some(obj) = v.as_object_mut() else {
+        return bad(shared, s, "body must be an object".into());
+    };
+    let Some(dev) = obj
+        .remove("device")
+        .and_then(|d| d.as_str().map(str::to_owned))
+    else {
+        return bad(shared, s, "missing \"device\"".into());
+    };
+    let cfg: FaultConfig = match serde_json::from_value(Value::Object(obj.clone())) {
+        Ok(c) => c,
+        Err(e) => return bad(shared, s, format!("bad faults: {e}")),
+    };
+    if !shared.faults.set(&dev, cfg.clone()) {
+        return bad(shared, s, format!("unknown device {dev:?}"));
+    }
+    tracing::info!(device = %dev, faults = ?cfg, "faults set");
+    http::respond_json(s, 200, &json!({"device": dev, "faults": cfg}))
 }
 
 const ROUTES: &str = "forceact sim control\n\

@@ -135,6 +135,28 @@ struct Snap {
     busy: bool,
 }
 
+impl Snap {
+    /// Arm `arm`'s state now, `t` on the emulator's clock.
+    fn take(shared: &Shared, arm: usize) -> Snap {
+        let s = shared.slot();
+        let a = s.world.arm(arm);
+        Snap {
+            t: (s.episode_start.saturating_duration_since(shared.start)).as_secs_f64()
+                + s.world.time(),
+            measured: a.measured,
+            velocity: a.velocity,
+            effort: a.effort,
+            setpoint: a.setpoint,
+            setpoint_velocity: a.setpoint_velocity,
+            jaw: a.jaw,
+            jaw_velocity: a.jaw_velocity,
+            jaw_setpoint: a.jaw_setpoint,
+            state: a.state,
+            busy: a.is_busy(),
+        }
+    }
+}
+
 fn streamer_loop(
     shared: Arc<Shared>,
     sock: UdpSocket,
@@ -153,56 +175,8 @@ fn streamer_loop(
         let now = Instant::now();
         inj.refresh(&shared.faults, now);
         if !inj.silent(now) {
-            // Commands: drain with zero timeout.
-            while let Ok((n, from)) = sock.recv_from(&mut rx) {
-                if from != dest {
-                    tracing::debug!(streamer = %name, %from, "telemetry destination changed");
-                }
-                dest = from;
-                match parse_commands(&rx[..n]) {
-                    Some((cmds, unknown, bad)) => {
-                        shared
-                            .stats
-                            .dvrk_unknown
-                            .fetch_add(unknown as u64, Ordering::Relaxed);
-                        shared
-                            .stats
-                            .dvrk_malformed
-                            .fetch_add(bad as u64, Ordering::Relaxed);
-                        if !cmds.is_empty() {
-                            shared
-                                .stats
-                                .dvrk_commands
-                                .fetch_add(cmds.len() as u64, Ordering::Relaxed);
-                            let mut s = shared.slot();
-                            for c in cmds {
-                                s.world.command(arm, c);
-                            }
-                        }
-                    }
-                    None => {
-                        shared.stats.dvrk_malformed.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
-            }
-            let snap = {
-                let s = shared.slot();
-                let a = s.world.arm(arm);
-                Snap {
-                    t: (s.episode_start.saturating_duration_since(shared.start)).as_secs_f64()
-                        + s.world.time(),
-                    measured: a.measured,
-                    velocity: a.velocity,
-                    effort: a.effort,
-                    setpoint: a.setpoint,
-                    setpoint_velocity: a.setpoint_velocity,
-                    jaw: a.jaw,
-                    jaw_velocity: a.jaw_velocity,
-                    jaw_setpoint: a.jaw_setpoint,
-                    state: a.state,
-                    busy: a.is_busy(),
-                }
-            };
+            drain_commands(&shared, &sock, &mut rx, arm, &mut dest, &name);
+            let snap = Snap::take(&shared, arm);
             for cmd in 0..5 {
                 out.clear();
                 write_telemetry(&mut out, cmd, &snap);
@@ -218,6 +192,49 @@ fn streamer_loop(
             next = now;
         }
         sleep_until(next);
+    }
+}
+
+/// Applies every command datagram waiting on `sock` (zero timeout) to arm `arm`; the last
+/// sender becomes the telemetry destination, like the real streamer.
+fn drain_commands(
+    shared: &Shared,
+    sock: &UdpSocket,
+    rx: &mut [u8],
+    arm: usize,
+    dest: &mut SocketAddr,
+    name: &str,
+) {
+    while let Ok((n, from)) = sock.recv_from(rx) {
+        if from != *dest {
+            tracing::debug!(streamer = %name, %from, "telemetry destination changed");
+        }
+        *dest = from;
+        match parse_commands(&rx[..n]) {
+            Some((cmds, unknown, bad)) => {
+                shared
+                    .stats
+                    .dvrk_unknown
+                    .fetch_add(unknown as u64, Ordering::Relaxed);
+                shared
+                    .stats
+                    .dvrk_malformed
+                    .fetch_add(bad as u64, Ordering::Relaxed);
+                if !cmds.is_empty() {
+                    shared
+                        .stats
+                        .dvrk_commands
+                        .fetch_add(cmds.len() as u64, Ordering::Relaxed);
+                    let mut s = shared.slot();
+                    for c in cmds {
+                        s.world.command(arm, c);
+                    }
+                }
+            }
+            None => {
+                shared.stats.dvrk_malformed.fetch_add(1, Ordering::Relaxed);
+            }
+        }
     }
 }
 

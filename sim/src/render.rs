@@ -199,7 +199,6 @@ impl Renderer {
         }
         self.z.fill(0.0);
         let pose = rs.pose;
-        let p = |x: f64, y: f64, z: f64| pose.to_world([x, y, z]);
         // Table plane (fixed in W, under the sensor stack).
         let tz = -0.035;
         self.quad(
@@ -226,7 +225,14 @@ impl Renderer {
             BOARD,
             BOARD_SIDE,
         );
-        // Pad: top face with a triangular notch (the flap, drawn per frame).
+        self.pad(rs);
+    }
+
+    /// The pad: top face with a triangular notch (the flap, drawn per frame), its sides
+    /// and the target patch at the bottom of the notch.
+    fn pad(&mut self, rs: &RenderState) {
+        let pose = rs.pose;
+        let p = |x: f64, y: f64, z: f64| pose.to_world([x, y, z]);
         let ph = geom::PAD_HALF;
         let (zt, zb) = (geom::PAD_TOP, geom::BOARD_TOP);
         let hy = geom::HINGE_Y;
@@ -303,8 +309,15 @@ impl Renderer {
             self.rgb.copy_from_slice(&self.bg_rgb);
             self.z.copy_from_slice(&self.bg_z);
         }
+        self.flap(rs);
+        for (rcm, tip, q, jaw) in rs.arms {
+            self.instrument(rcm, tip, q, jaw);
+        }
+    }
+
+    /// The flap: a triangular slab rotated about its hinge (at the pad top).
+    fn flap(&mut self, rs: &RenderState) {
         let pose = rs.pose;
-        // Flap: a triangular slab rotated about its hinge (at the pad top).
         let th = rs.flap_angle;
         let (s, c) = th.sin_cos();
         let hy = geom::HINGE_Y;
@@ -327,46 +340,47 @@ impl Renderer {
         self.tri(bot[0], bot[1], bot[2], FLAP_UNDER, 2e-4);
         self.quad(top[0], top[2], bot[2], bot[0], PAD_SIDE, 2e-4);
         self.quad(top[1], top[2], bot[2], bot[1], PAD_SIDE, 2e-4);
-        // Instruments.
-        for (rcm, tip, q, jaw) in rs.arms {
-            let d = shaft_direction(q[0], q[1]);
-            let jaw_len = 0.010;
-            let wrist = [
-                tip[0] - jaw_len * d[0],
-                tip[1] - jaw_len * d[1],
-                tip[2] - jaw_len * d[2],
+    }
+
+    /// One instrument: the shaft from the RCM to the wrist, and the two jaws.
+    fn instrument(&mut self, rcm: V3, tip: V3, q: [f64; 6], jaw: f64) {
+        let d = shaft_direction(q[0], q[1]);
+        let jaw_len = 0.010;
+        let wrist = [
+            tip[0] - jaw_len * d[0],
+            tip[1] - jaw_len * d[1],
+            tip[2] - jaw_len * d[2],
+        ];
+        let start = lerp3(rcm, wrist, 0.0);
+        self.stick(start, wrist, 0.0042, SHAFT);
+        // Jaws open in the plane spanned by d and a roll-dependent axis.
+        let (sr, cr) = q[3].sin_cos();
+        let a1 = normalize(cross(d, [0.0, 0.0, 1.0]));
+        let a1 = if norm(cross(d, [0.0, 0.0, 1.0])) < 1e-6 {
+            [1.0, 0.0, 0.0]
+        } else {
+            a1
+        };
+        let a2 = cross(d, a1);
+        let ax = [
+            cr * a1[0] + sr * a2[0],
+            cr * a1[1] + sr * a2[1],
+            cr * a1[2] + sr * a2[2],
+        ];
+        let half = (jaw.max(0.0) / 2.0).min(0.8);
+        for sgn in [-1.0, 1.0] {
+            let (sh, ch) = (half * sgn).sin_cos();
+            let dir = [
+                ch * d[0] + sh * ax[0],
+                ch * d[1] + sh * ax[1],
+                ch * d[2] + sh * ax[2],
             ];
-            let start = lerp3(rcm, wrist, 0.0);
-            self.stick(start, wrist, 0.0042, SHAFT);
-            // Jaws open in the plane spanned by d and a roll-dependent axis.
-            let (sr, cr) = q[3].sin_cos();
-            let a1 = normalize(cross(d, [0.0, 0.0, 1.0]));
-            let a1 = if norm(cross(d, [0.0, 0.0, 1.0])) < 1e-6 {
-                [1.0, 0.0, 0.0]
-            } else {
-                a1
-            };
-            let a2 = cross(d, a1);
-            let ax = [
-                cr * a1[0] + sr * a2[0],
-                cr * a1[1] + sr * a2[1],
-                cr * a1[2] + sr * a2[2],
+            let end = [
+                wrist[0] + jaw_len * dir[0],
+                wrist[1] + jaw_len * dir[1],
+                wrist[2] + jaw_len * dir[2],
             ];
-            let half = (jaw.max(0.0) / 2.0).min(0.8);
-            for sgn in [-1.0, 1.0] {
-                let (sh, ch) = (half * sgn).sin_cos();
-                let dir = [
-                    ch * d[0] + sh * ax[0],
-                    ch * d[1] + sh * ax[1],
-                    ch * d[2] + sh * ax[2],
-                ];
-                let end = [
-                    wrist[0] + jaw_len * dir[0],
-                    wrist[1] + jaw_len * dir[1],
-                    wrist[2] + jaw_len * dir[2],
-                ];
-                self.stick(wrist, end, 0.0012, JAW);
-            }
+            self.stick(wrist, end, 0.0012, JAW);
         }
     }
 
