@@ -17,11 +17,12 @@ use std::time::{Duration, Instant};
 
 use jpeg_encoder::{ColorType, Encoder, SamplingFactor};
 
+use crate::error::SimError;
 use crate::faults::Injector;
 use crate::http::{self, Request};
+use crate::pace::sleep_until;
 use crate::render::{default_eye, Renderer};
-use crate::rig::{sleep_until, Shared};
-use crate::SimError;
+use crate::shared::Shared;
 
 /// MJPEG boundary string.
 pub const BOUNDARY: &str = "frame";
