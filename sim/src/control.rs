@@ -22,7 +22,8 @@ use crate::faults::FaultConfig;
 use crate::http::{self, Request};
 use crate::ports::Ports;
 use crate::shared::Shared;
-use crate::world::{EpisodeSpec, Material, Ranges};
+use crate::world::EpisodeSpec;
+use schemas::sim_api::{EpisodeStart, OutcomeReply};
 
 pub(crate) fn spawn(shared: Arc<Shared>, listener: TcpListener, ports: Ports) -> JoinHandle<()> {
     let sh = shared.clone();
@@ -35,15 +36,6 @@ pub(crate) fn spawn(shared: Arc<Shared>, listener: TcpListener, ports: Ports) ->
         shared.stats.http_malformed.clone(),
         handler,
     )
-}
-
-/// Body of `POST /episode/start`.
-#[derive(Debug, Default, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-struct StartBody {
-    seed: Option<u64>,
-    material: Option<Material>,
-    ranges: Option<Ranges>,
 }
 
 fn bad(shared: &Shared, s: &mut TcpStream, msg: String) {
@@ -84,22 +76,22 @@ fn handle(shared: &Shared, ports: &Ports, req: Request, s: &mut TcpStream) {
 /// `GET /outcome`: the frozen outcome once stopped, else the verdict so far.
 fn get_outcome(shared: &Shared, s: &mut TcpStream) {
     let slot = shared.slot();
-    let (o, ended) = match &slot.final_outcome {
+    let (outcome, ended) = match &slot.final_outcome {
         Some(o) => (o.clone(), true),
         None => (slot.world.outcome(), false),
     };
-    let mut v = serde_json::to_value(o).unwrap_or(Value::Null);
-    if let Some(m) = v.as_object_mut() {
-        m.insert("ended".into(), Value::Bool(ended));
-        m.insert("episode_id".into(), json!(slot.episode_id));
-    }
-    http::respond_json(s, 200, &v)
+    let reply = OutcomeReply {
+        outcome,
+        ended,
+        episode_id: slot.episode_id,
+    };
+    http::respond_json(s, 200, &reply)
 }
 
 /// `POST /episode/start`: the body's fields over the scenario's episode.
 fn start_episode(shared: &Shared, req: &Request, s: &mut TcpStream) {
-    let body: StartBody = if req.body.iter().all(u8::is_ascii_whitespace) {
-        StartBody::default()
+    let body: EpisodeStart = if req.body.iter().all(u8::is_ascii_whitespace) {
+        EpisodeStart::default()
     } else {
         match serde_json::from_slice(&req.body) {
             Ok(b) => b,

@@ -3,74 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Tissue material. Both render identically; only the mechanics differ.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum Material {
-    /// The demonstration tissue: 100 % modulus 55 kPa (soft).
-    #[default]
-    Seen,
-    /// The generalisation tissue: 151 kPa (about 2.75× stiffer).
-    Unseen,
-}
-
-impl std::str::FromStr for Material {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.to_ascii_lowercase().as_str() {
-            "seen" | "soft" => Ok(Material::Seen),
-            "unseen" | "stiff" => Ok(Material::Unseen),
-            other => Err(format!("unknown material {other:?} (seen|unseen)")),
-        }
-    }
-}
-
-/// Randomisation ranges for an episode's tissue pose (each `[min, max]`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Ranges {
-    /// Board centre x offset, mm.
-    pub x_mm: [f64; 2],
-    /// Board centre y offset, mm.
-    pub y_mm: [f64; 2],
-    /// Board yaw, degrees.
-    pub yaw_deg: [f64; 2],
-    /// Board height offset, mm (paper: position, orientation and height randomised).
-    pub height_mm: [f64; 2],
-}
-
-impl Default for Ranges {
-    fn default() -> Self {
-        Ranges {
-            x_mm: [-15.0, 15.0],
-            y_mm: [-15.0, 15.0],
-            yaw_deg: [-30.0, 30.0],
-            height_mm: [-10.0, 10.0],
-        }
-    }
-}
-
-/// What defines an episode: seed, material and randomisation ranges.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct EpisodeSpec {
-    /// Seed of the tissue pose draw (and of every other per-episode random choice).
-    pub seed: u64,
-    /// Tissue material.
-    pub material: Material,
-    /// Randomisation ranges.
-    pub ranges: Ranges,
-}
-
-impl Default for EpisodeSpec {
-    fn default() -> Self {
-        EpisodeSpec {
-            seed: 0,
-            material: Material::Seen,
-            ranges: Ranges::default(),
-        }
-    }
-}
+// The episode's definition is the control API's contract, shared with daq.
+pub use schemas::sim_api::{EpisodeSpec, Material, Ranges};
 
 /// Physical and geometric parameters of the world.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -151,35 +151,5 @@ impl Default for JudgeConfig {
     }
 }
 
-/// The judge's answer under the paper's three conditions.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Outcome {
-    /// (a) grasped correctly and the area beneath uncovered.
-    pub grasped_and_uncovered: bool,
-    /// (b) stayed lifted long enough and never dropped until the end.
-    pub held_without_drop: bool,
-    /// (c) not damaged by excessive force.
-    pub not_damaged: bool,
-    /// a ∧ b ∧ c.
-    pub success: bool,
-    /// Episode time, s.
-    pub t: f64,
-    /// Mean |F| over the episode, N.
-    pub mean_force_n: f64,
-    /// Max |F|, N.
-    pub max_force_n: f64,
-    /// Longest lifted-and-held streak, s.
-    pub longest_hold_s: f64,
-    /// Largest flap angle while grasped, degrees.
-    pub max_angle_deg: f64,
-    /// Number of grasps.
-    pub grasps: u32,
-    /// Jaw closings on air.
-    pub air_grasps: u32,
-    /// Drops.
-    pub drops: u32,
-    /// Slips.
-    pub slips: u32,
-    /// Whether any arm is in FAULT.
-    pub arm_fault: bool,
-}
+// The verdict is the control API's contract, shared with daq.
+pub use schemas::sim_api::Outcome;
