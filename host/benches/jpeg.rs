@@ -1,12 +1,12 @@
 //! JPEG decode per frame, on the benchmark's textured 640×480 frame and on a smooth one
-//! (a real scene compresses more): `host::jpeg` (libjpeg-turbo, DCT scaling when the
+//! (a real scene compresses more): `schemas::frames` (libjpeg-turbo, DCT scaling when the
 //! output is smaller) against the `image` crate's decoder (zune-jpeg) with its triangle
 //! resize, which `host build` used before, in the same run.
 //!
 //! `cargo bench -p host --bench jpeg`
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use host::jpeg::JpegDecoder;
+use schemas::frames::JpegDecoder;
 use std::hint::black_box;
 use std::time::Duration;
 

@@ -1,12 +1,14 @@
 //! `host`: the data engineer's tool for forceact recordings — inspect, validate, recover,
 //! build training sets (ACT HDF5, LeRobot v2.1) and report rollouts (the paper's tables and
-//! figures). The preprocessing itself lives in `schemas::preprocess`, shared with `policy`.
+//! figures). The preprocessing itself lives in `schemas::preprocess`, shared with `policy`,
+//! and so do the recording reader (`schemas::read`) and the frame decoding
+//! (`schemas::frames`).
 
 pub mod build;
 pub mod check;
-pub mod jpeg;
-pub mod lerobot;
-pub mod read;
+/// The recording reader, `schemas::read` (policy reads recordings too); `host::read` is
+/// the path the tool's own code and tests use.
+pub use schemas::read;
 pub mod recover;
 pub mod report;
 pub mod synth;

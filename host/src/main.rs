@@ -339,11 +339,12 @@ fn run() -> Result<ExitCode> {
                             // The build's per-thread decoder, into a reused buffer.
                             frames.par_iter().for_each_init(Vec::new, |out, fr| {
                                 if let host::read::FrameData::Jpeg(b) = &*fr.image {
-                                    let _ = std::hint::black_box(host::jpeg::with_decoder(|d| {
-                                        let wh = size.map_or_else(|| d.dimensions(b), Ok)?;
-                                        out.resize(wh.0 as usize * wh.1 as usize * 3, 0);
-                                        d.decode_into(b, wh, true, out)
-                                    }));
+                                    let _ =
+                                        std::hint::black_box(schemas::frames::with_decoder(|d| {
+                                            let wh = size.map_or_else(|| d.dimensions(b), Ok)?;
+                                            out.resize(wh.0 as usize * wh.1 as usize * 3, 0);
+                                            d.decode_into(b, wh, true, out)
+                                        }));
                                 }
                             });
                         }

@@ -7,8 +7,12 @@ pub mod samples;
 
 pub mod cdr;
 pub mod convert;
+#[cfg(feature = "frames")]
+pub mod frames;
 pub mod msgs;
 pub mod preprocess;
+#[cfg(feature = "read")]
+pub mod read;
 pub mod recording;
 pub mod ros2msg;
 pub mod topics;

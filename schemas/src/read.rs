@@ -1,20 +1,60 @@
 //! Reading recordings: one linear pass over the records of an MCAP file (chunks opened
 //! one by one), tolerant of unfinished files, with per-channel statistics and the
 //! decoded streams the preprocessing needs.
+//!
+//! The reader of the [`crate::recording`] contract, shared by `host` (inspection,
+//! validation, builds, reports) and `policy` (train/serve parity on a recording). Behind
+//! the `read` feature (it links `mcap`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use crate::cdr::CdrError;
+use crate::msgs::forceact_msgs::EpisodeEvent;
+use crate::msgs::geometry_msgs::WrenchStamped;
+use crate::msgs::sensor_msgs::{CompressedImage, Image, JointState};
+use crate::preprocess::{EpisodeInput, FrameIn, JointsIn, WrenchIn};
+use crate::recording as rec;
+use crate::{Topic, PSM_JOINTS};
 use mcap::records::Record;
-use schemas::msgs::forceact_msgs::EpisodeEvent;
-use schemas::msgs::geometry_msgs::WrenchStamped;
-use schemas::msgs::sensor_msgs::{CompressedImage, Image, JointState};
-use schemas::preprocess::{EpisodeInput, FrameIn, JointsIn, WrenchIn};
-use schemas::recording as rec;
-use schemas::{Topic, PSM_JOINTS};
 use serde::Serialize;
+use thiserror::Error;
+
+/// Why a recording, or the inputs of a build, could not be read. Each names its file.
+#[derive(Debug, Error)]
+pub enum ReadError {
+    /// `what` is `cannot read` or `cannot list`.
+    #[error("{}: {what}", path.display())]
+    Io {
+        path: PathBuf,
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Reading stopped early (the scan's [`Scan::error`]).
+    #[error("{}: {reason}", path.display())]
+    Damaged { path: PathBuf, reason: String },
+    #[error("{}: unfinished recording (no summary/footer); run `host recover` on it first", path.display())]
+    Unfinished { path: PathBuf },
+    #[error("{}: no such file or folder", path.display())]
+    Missing { path: PathBuf },
+    #[error("{}: not a session index", path.display())]
+    SessionIndex {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+/// Why one message did not decode (counted in [`ChannelStats::decode_errors`]).
+#[derive(Debug, Error)]
+enum MessageError {
+    #[error(transparent)]
+    Cdr(#[from] CdrError),
+    #[error("{0} positions, expected {PSM_JOINTS}")]
+    Joints(usize),
+}
 
 /// One channel's statistics.
 #[derive(Clone, Debug, Default, Serialize)]
@@ -111,8 +151,12 @@ pub struct Streams {
 }
 
 /// Reads a whole file into memory.
-pub fn read_bytes(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))
+pub fn read_bytes(path: &Path) -> Result<Vec<u8>, ReadError> {
+    std::fs::read(path).map_err(|source| ReadError::Io {
+        path: path.to_owned(),
+        what: "cannot read",
+        source,
+    })
 }
 
 struct Decoder<'a> {
@@ -239,83 +283,38 @@ fn on_record(s: &mut Scan, schemas: &mut BTreeMap<u16, String>, dec: &mut Decode
 }
 
 /// Decodes one message; returns its header stamp.
-fn decode(topic: Topic, t: u64, data: &[u8], streams: Option<&mut Streams>) -> Result<Option<u64>> {
+fn decode(
+    topic: Topic,
+    t: u64,
+    data: &[u8],
+    streams: Option<&mut Streams>,
+) -> Result<Option<u64>, MessageError> {
     Ok(match topic {
-        Topic::AtiWrench => {
-            let m: WrenchStamped = schemas::cdr::decode(data)?;
-            if let Some(st) = streams {
-                let f = m.wrench.force;
-                let q = m.wrench.torque;
-                let w = WrenchIn {
-                    t_ns: t,
-                    wrench: [f.x, f.y, f.z, q.x, q.y, q.z],
-                };
-                st.input.wrench.push(w);
-            }
-            Some(m.header.stamp.to_ns())
-        }
+        Topic::AtiWrench => Some(decode_wrench(t, data, streams)?),
         Topic::Psm1MeasuredJs | Topic::Psm2MeasuredJs => {
-            let m: JointState = schemas::cdr::decode(data)?;
-            if m.position.len() != PSM_JOINTS {
-                bail!("{} positions, expected {PSM_JOINTS}", m.position.len());
-            }
-            if let Some(st) = streams {
-                let mut j = JointsIn {
-                    t_ns: t,
-                    position: [0.0; PSM_JOINTS],
-                    velocity: [0.0; PSM_JOINTS],
-                };
-                j.position.copy_from_slice(&m.position);
-                if m.velocity.len() == PSM_JOINTS {
-                    j.velocity.copy_from_slice(&m.velocity);
-                }
-                if topic == Topic::Psm1MeasuredJs {
-                    st.input.psm1.push(j);
-                } else {
-                    st.input.psm2.push(j);
-                }
-            }
-            Some(m.header.stamp.to_ns())
+            Some(decode_joints(topic, t, data, streams)?)
         }
         Topic::CameraLeftCompressed | Topic::CameraRightCompressed => {
-            let m: CompressedImage = schemas::cdr::decode(data)?;
-            if let Some(st) = streams.filter(|s| !s.skip_images) {
-                let f = FrameIn {
-                    t_ns: t,
-                    image: Arc::new(FrameData::Jpeg(m.data)),
-                };
-                if topic == Topic::CameraLeftCompressed {
-                    st.input.left.push(f);
-                } else {
-                    st.input.right.push(f);
-                }
-            }
+            let m: CompressedImage = crate::cdr::decode(data)?;
+            let left = topic == Topic::CameraLeftCompressed;
+            push_frame(streams, left, t, FrameData::Jpeg(m.data));
             Some(m.header.stamp.to_ns())
         }
         Topic::CameraLeftRaw | Topic::CameraRightRaw => {
-            let m: Image = schemas::cdr::decode(data)?;
+            let m: Image = crate::cdr::decode(data)?;
             let stamp = m.header.stamp.to_ns();
-            if let Some(st) = streams.filter(|s| !s.skip_images) {
-                let f = FrameIn {
-                    t_ns: t,
-                    image: Arc::new(FrameData::Raw {
-                        width: m.width,
-                        height: m.height,
-                        encoding: m.encoding,
-                        step: m.step,
-                        data: m.data,
-                    }),
-                };
-                if topic == Topic::CameraLeftRaw {
-                    st.input.left.push(f);
-                } else {
-                    st.input.right.push(f);
-                }
-            }
+            let frame = FrameData::Raw {
+                width: m.width,
+                height: m.height,
+                encoding: m.encoding,
+                step: m.step,
+                data: m.data,
+            };
+            push_frame(streams, topic == Topic::CameraLeftRaw, t, frame);
             Some(stamp)
         }
         Topic::Episode => {
-            let m: EpisodeEvent = schemas::cdr::decode(data)?;
+            let m: EpisodeEvent = crate::cdr::decode(data)?;
             if let Some(st) = streams {
                 st.events.push((t, m.event.clone()));
             }
@@ -323,6 +322,64 @@ fn decode(topic: Topic, t: u64, data: &[u8], streams: Option<&mut Streams>) -> R
         }
         _ => None,
     })
+}
+
+fn decode_wrench(t: u64, data: &[u8], streams: Option<&mut Streams>) -> Result<u64, MessageError> {
+    let m: WrenchStamped = crate::cdr::decode(data)?;
+    if let Some(st) = streams {
+        let f = m.wrench.force;
+        let q = m.wrench.torque;
+        let w = WrenchIn {
+            t_ns: t,
+            wrench: [f.x, f.y, f.z, q.x, q.y, q.z],
+        };
+        st.input.wrench.push(w);
+    }
+    Ok(m.header.stamp.to_ns())
+}
+
+fn decode_joints(
+    topic: Topic,
+    t: u64,
+    data: &[u8],
+    streams: Option<&mut Streams>,
+) -> Result<u64, MessageError> {
+    let m: JointState = crate::cdr::decode(data)?;
+    if m.position.len() != PSM_JOINTS {
+        return Err(MessageError::Joints(m.position.len()));
+    }
+    if let Some(st) = streams {
+        let mut j = JointsIn {
+            t_ns: t,
+            position: [0.0; PSM_JOINTS],
+            velocity: [0.0; PSM_JOINTS],
+        };
+        j.position.copy_from_slice(&m.position);
+        if m.velocity.len() == PSM_JOINTS {
+            j.velocity.copy_from_slice(&m.velocity);
+        }
+        if topic == Topic::Psm1MeasuredJs {
+            st.input.psm1.push(j);
+        } else {
+            st.input.psm2.push(j);
+        }
+    }
+    Ok(m.header.stamp.to_ns())
+}
+
+/// Keeps a camera frame, unless the caller skips images (reports need only the F/T).
+fn push_frame(streams: Option<&mut Streams>, left: bool, t: u64, frame: FrameData) {
+    if let Some(st) = streams.filter(|s| !s.skip_images) {
+        let f = FrameIn {
+            t_ns: t,
+            image: Arc::new(frame),
+        };
+        if left {
+            st.input.left.push(f);
+        } else {
+            st.input.right.push(f);
+        }
+    }
 }
 
 fn finish_stats(s: &mut Scan) {
@@ -345,7 +402,7 @@ fn finish_stats(s: &mut Scan) {
 
 /// Reads and decodes a recording completely; an unfinished or damaged file is an error
 /// (naming the file) unless `allow_unfinished`.
-pub fn load(path: &Path, allow_unfinished: bool) -> Result<(Scan, Streams)> {
+pub fn load(path: &Path, allow_unfinished: bool) -> Result<(Scan, Streams), ReadError> {
     load_with(path, allow_unfinished, false)
 }
 
@@ -354,7 +411,7 @@ pub fn load_with(
     path: &Path,
     allow_unfinished: bool,
     skip_images: bool,
-) -> Result<(Scan, Streams)> {
+) -> Result<(Scan, Streams), ReadError> {
     let buf = read_bytes(path)?;
     let mut st = Streams {
         skip_images,
@@ -363,14 +420,16 @@ pub fn load_with(
     let scan = scan(path, &buf, Some(&mut st));
     if let Some(e) = &scan.error {
         if !allow_unfinished || scan.channels.is_empty() {
-            bail!("{}: {e}", path.display());
+            return Err(ReadError::Damaged {
+                path: path.to_owned(),
+                reason: e.clone(),
+            });
         }
     }
     if !scan.finished && !allow_unfinished {
-        bail!(
-            "{}: unfinished recording (no summary/footer); run `host recover` on it first",
-            path.display()
-        );
+        return Err(ReadError::Unfinished {
+            path: path.to_owned(),
+        });
     }
     st.wrench_raw = st.input.wrench.clone();
     Ok((scan, st))
@@ -407,7 +466,7 @@ pub struct Found {
 
 /// Expands files and folders (session folders with `session.json`, or any folder of
 /// `.mcap` files, searched recursively) into a sorted list of recordings.
-pub fn discover(inputs: &[PathBuf]) -> Result<Vec<Found>> {
+pub fn discover(inputs: &[PathBuf]) -> Result<Vec<Found>, ReadError> {
     let mut out = Vec::new();
     for p in inputs {
         if p.is_dir() {
@@ -423,7 +482,7 @@ pub fn discover(inputs: &[PathBuf]) -> Result<Vec<Found>> {
                 index_label: None,
             });
         } else {
-            bail!("{}: no such file or folder", p.display());
+            return Err(ReadError::Missing { path: p.clone() });
         }
     }
     out.sort_by(|a, b| a.path.cmp(&b.path));
@@ -431,22 +490,26 @@ pub fn discover(inputs: &[PathBuf]) -> Result<Vec<Found>> {
     Ok(out)
 }
 
-fn walk(dir: &Path, out: &mut Vec<Found>) -> Result<()> {
-    let index: Option<rec::SessionIndex> = {
-        let p = dir.join(rec::SESSION_INDEX);
-        if p.exists() {
-            let text =
-                std::fs::read(&p).with_context(|| format!("{}: cannot read", p.display()))?;
-            Some(
-                serde_json::from_slice(&text)
-                    .with_context(|| format!("{}: not a session index", p.display()))?,
-            )
-        } else {
-            None
-        }
-    };
+/// The folder's `session.json`, if it has one.
+fn session_index(dir: &Path) -> Result<Option<rec::SessionIndex>, ReadError> {
+    let p = dir.join(rec::SESSION_INDEX);
+    if !p.exists() {
+        return Ok(None);
+    }
+    let text = read_bytes(&p)?;
+    serde_json::from_slice(&text)
+        .map(Some)
+        .map_err(|source| ReadError::SessionIndex { path: p, source })
+}
+
+fn walk(dir: &Path, out: &mut Vec<Found>) -> Result<(), ReadError> {
+    let index = session_index(dir)?;
     let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("{}: cannot list", dir.display()))?
+        .map_err(|source| ReadError::Io {
+            path: dir.to_owned(),
+            what: "cannot list",
+            source,
+        })?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .collect();
     entries.sort();

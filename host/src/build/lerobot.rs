@@ -9,12 +9,16 @@
 //! v2.1 through its official converter (`convert_dataset_v21_to_v30`). Cameras are
 //! `image` features (PNG bytes embedded in the parquet as the HF `Image` struct), which
 //! v2.1 allows without video.
+//!
+//! The LeRobot pass of a build ([`write`]) runs after the conversion pass, once every
+//! episode's index is known: it decodes the frames again and streams them into the
+//! episodes' files, then writes the metadata.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use arrow_array::builder::{BinaryBuilder, StringBuilder};
 use arrow_array::{
     ArrayRef, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StructArray,
@@ -23,12 +27,140 @@ use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
+use rayon::prelude::*;
+use schemas::preprocess::{ACTION_CONVENTION, OBSERVATION_CONVENTION, QPOS_DIM, WRENCH_DIM};
+use schemas::read::Found;
 use serde_json::json;
 
-use crate::build::{feat_from, features, new_feat, BuildOpts, EpisodeView, Feat};
-use schemas::preprocess::{ACTION_CONVENTION, OBSERVATION_CONVENTION, QPOS_DIM, WRENCH_DIM};
+use super::episode::{prepare, Episode, EpisodeView};
+use super::opts::BuildOpts;
+use super::stats::Feat;
 
 const CHUNKS_SIZE: usize = 1000;
+
+/// Features whose statistics are kept (name, dimension, is image).
+const FEATURES: [(&str, usize, bool); 11] = [
+    ("observation.images.left", 3, true),
+    ("observation.images.right", 3, true),
+    ("observation.state", QPOS_DIM, false),
+    ("observation.velocity", QPOS_DIM, false),
+    ("observation.force", WRENCH_DIM, false),
+    ("action", QPOS_DIM, false),
+    ("timestamp", 1, false),
+    ("frame_index", 1, false),
+    ("episode_index", 1, false),
+    ("index", 1, false),
+    ("task_index", 1, false),
+];
+
+/// Writes the LeRobot dataset of the converted episodes `eps` (in episode order) under
+/// `dir`: every episode's parquet file, then `meta/`.
+pub(super) fn write(dir: &Path, eps: &[(usize, &Found, &Episode)], opts: &BuildOpts) -> Result<()> {
+    let (w, h) = eps.first().map_or((0, 0), |e| (e.2.width, e.2.height));
+    for (_, f, e) in eps {
+        if (e.width, e.height) != (w, h) {
+            bail!(
+                "{}: frames are {}x{}, other episodes {}x{}: LeRobot needs one size (use --resize)",
+                f.path.display(),
+                e.width,
+                e.height,
+                w,
+                h
+            );
+        }
+    }
+    let per_ep = write_episodes(dir, eps, (w, h), opts);
+    write_meta(dir, eps, per_ep, (w, h), opts)
+}
+
+/// Writes every episode's parquet file; returns each one's feature statistics.
+fn write_episodes(
+    dir: &Path,
+    eps: &[(usize, &Found, &Episode)],
+    (w, h): (u32, u32),
+    opts: &BuildOpts,
+) -> Vec<Result<BTreeMap<String, Feat>>> {
+    let starts: Vec<usize> = eps
+        .iter()
+        .scan(0usize, |acc, e| {
+            let s = *acc;
+            *acc += e.2.frames;
+            Some(s)
+        })
+        .collect();
+    // Indices are final (every episode here decoded in the first pass), so the episodes
+    // are read and decoded again, in parallel, and streamed into their parquet files.
+    eps.par_iter()
+        .enumerate()
+        .map(|(i, (_, f, e))| {
+            let view = EpisodeView::from(*e);
+            let p = prepare(&f.path, opts)?;
+            anyhow::ensure!(
+                p.aligned.observations.len() == e.frames,
+                "{}: changed since the first pass",
+                f.path.display()
+            );
+            let mut out = EpisodeWriter::create(dir, i, starts[i], (w, h), opts)?;
+            match p.for_each_block(&f.path, opts.resize.is_some(), |row, l, r| {
+                out.push(row, l, r, &view)
+            }) {
+                Ok(()) => out.finish(&view),
+                Err(e) => {
+                    discard(out);
+                    Err(e)
+                }
+            }
+        })
+        .collect()
+}
+
+/// `meta/`: episodes, their statistics and the totals, tasks, `info.json`. The first
+/// episode whose file failed fails the build.
+fn write_meta(
+    dir: &Path,
+    eps: &[(usize, &Found, &Episode)],
+    per_ep: Vec<Result<BTreeMap<String, Feat>>>,
+    (w, h): (u32, u32),
+    opts: &BuildOpts,
+) -> Result<()> {
+    let mut total = BTreeMap::<String, Feat>::new();
+    let mut ep_lines = String::new();
+    let mut stat_lines = String::new();
+    for (i, r) in per_ep.into_iter().enumerate() {
+        let st = r?;
+        ep_lines += &serde_json::to_string(&json!({
+            "episode_index": i, "tasks": [opts.task], "length": eps[i].2.frames,
+        }))?;
+        ep_lines.push('\n');
+        let mut m = serde_json::Map::new();
+        for (name, _, image) in FEATURES {
+            m.insert(name.into(), st[name].lerobot_json(image));
+        }
+        stat_lines += &serde_json::to_string(&json!({"episode_index": i, "stats": m}))?;
+        stat_lines.push('\n');
+        for (k, v) in st {
+            total.entry(k).or_default().merge(&v);
+        }
+    }
+    let n_frames: usize = eps.iter().map(|e| e.2.frames).sum();
+    let meta = dir.join("meta");
+    std::fs::write(meta.join("episodes.jsonl"), ep_lines)?;
+    std::fs::write(meta.join("episodes_stats.jsonl"), stat_lines)?;
+    std::fs::write(
+        meta.join("tasks.jsonl"),
+        serde_json::to_string(&json!({"task_index": 0, "task": opts.task}))? + "\n",
+    )?;
+    let mut stats = serde_json::Map::new();
+    for (name, _, image) in FEATURES {
+        if let Some(f) = total.get(name) {
+            stats.insert(name.into(), f.lerobot_json(image));
+        }
+    }
+    std::fs::write(meta.join("stats.json"), serde_json::to_vec_pretty(&stats)?)?;
+    let info = info_json(eps.len(), n_frames, w, h, opts);
+    std::fs::write(meta.join("info.json"), serde_json::to_vec_pretty(&info)?)?;
+    Ok(())
+}
 
 fn list_field(name: &str, d: usize) -> Field {
     Field::new(
@@ -168,34 +300,6 @@ fn png(w: u32, h: u32, rgb: &[u8]) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-/// Per-channel statistics of one frame's pixels in [0, 1], from exact integer sums.
-fn frame_stats(rgb: &[u8]) -> Feat {
-    let mut sum = [0u64; 3];
-    let mut sq = [0u64; 3];
-    let mut lo = [255u8; 3];
-    let mut hi = [0u8; 3];
-    for p in rgb.chunks_exact(3) {
-        for c in 0..3 {
-            let v = p[c];
-            sum[c] += v as u64;
-            sq[c] += v as u64 * v as u64;
-            lo[c] = lo[c].min(v);
-            hi[c] = hi[c].max(v);
-        }
-    }
-    let n = (rgb.len() / 3) as u64;
-    let mut f = new_feat(3);
-    f.n = n;
-    for c in 0..3 {
-        let (s, q, nf) = (sum[c] as f64, sq[c] as f64, n.max(1) as f64);
-        f.mean[c] = s / nf / 255.0;
-        f.m2[c] = (q - s * s / nf).max(0.0) / (255.0 * 255.0);
-        f.min[c] = lo[c] as f64 / 255.0;
-        f.max[c] = hi[c] as f64 / 255.0;
-    }
-    f
-}
-
 /// Parquet buffered before a row group is flushed: bounds memory on long episodes.
 const ROW_GROUP_BYTES: usize = 64 << 20;
 
@@ -246,35 +350,19 @@ impl EpisodeWriter {
             width,
             height,
             fps: opts.fps,
-            images: [new_feat(3), new_feat(3)],
+            images: [Feat::new(3), Feat::new(3)],
             rows: 0,
         })
     }
 
     /// Appends rows `row..row + m` of `e`, with their images (m packed RGB8 frames each).
     pub fn push(&mut self, row: usize, left: &[u8], right: &[u8], e: &EpisodeView) -> Result<()> {
-        use rayon::prelude::*;
         anyhow::ensure!(row == self.rows, "LeRobot rows out of order");
         let px = self.width as usize * self.height as usize * 3;
         let m = left.len() / px;
         let mut cols: Vec<ArrayRef> = Vec::new();
         for (k, data) in [left, right].into_iter().enumerate() {
-            let frames: Vec<(Vec<u8>, Feat)> = data
-                .par_chunks(px)
-                .map(|f| Ok((png(self.width, self.height, f)?, frame_stats(f))))
-                .collect::<Result<_>>()?;
-            let mut bytes = BinaryBuilder::new();
-            let mut paths = StringBuilder::new();
-            for (b, st) in &frames {
-                bytes.append_value(b);
-                paths.append_null();
-                self.images[k].merge(st);
-            }
-            cols.push(Arc::new(StructArray::try_new(
-                image_fields(),
-                vec![Arc::new(bytes.finish()), Arc::new(paths.finish())],
-                None,
-            )?));
+            cols.push(self.image_column(k, data)?);
         }
         let rows = row..row + m;
         for (v, d) in [
@@ -297,7 +385,7 @@ impl EpisodeWriter {
             rows.clone().map(|k| (self.start + k) as i64),
         )));
         cols.push(Arc::new(Int64Array::from(vec![0i64; m])));
-        debug_assert_eq!(cols.len(), features().len());
+        debug_assert_eq!(cols.len(), FEATURES.len());
         self.writer
             .write(&RecordBatch::try_new(self.schema.clone(), cols)?)?;
         if self.writer.in_progress_size() > ROW_GROUP_BYTES {
@@ -305,6 +393,28 @@ impl EpisodeWriter {
         }
         self.rows += m;
         Ok(())
+    }
+
+    /// Camera `k`'s column of a block (`data`: its frames, packed RGB8) as PNG, merging
+    /// the frames' pixel statistics into the camera's.
+    fn image_column(&mut self, k: usize, data: &[u8]) -> Result<ArrayRef> {
+        let px = self.width as usize * self.height as usize * 3;
+        let frames: Vec<(Vec<u8>, Feat)> = data
+            .par_chunks(px)
+            .map(|f| Ok((png(self.width, self.height, f)?, Feat::of_pixels(f))))
+            .collect::<Result<_>>()?;
+        let mut bytes = BinaryBuilder::new();
+        let mut paths = StringBuilder::new();
+        for (b, st) in &frames {
+            bytes.append_value(b);
+            paths.append_null();
+            self.images[k].merge(st);
+        }
+        Ok(Arc::new(StructArray::try_new(
+            image_fields(),
+            vec![Arc::new(bytes.finish()), Arc::new(paths.finish())],
+            None,
+        )?))
     }
 
     /// Closes the file and returns the episode's statistics.
@@ -328,10 +438,10 @@ impl EpisodeWriter {
             ("observation.force", e.force, WRENCH_DIM),
             ("action", e.action, QPOS_DIM),
         ] {
-            st.insert(name.to_string(), feat_from(v, d));
+            st.insert(name.to_string(), Feat::of_rows(v, d));
         }
         let ts: Vec<f32> = (0..n).map(|k| k as f32 / self.fps as f32).collect();
-        st.insert("timestamp".into(), feat_from(&ts, 1));
+        st.insert("timestamp".into(), Feat::of_rows(&ts, 1));
         // x = base + step * frame for the index columns.
         for (name, base, step) in [
             ("frame_index", 0, 1),
@@ -339,7 +449,7 @@ impl EpisodeWriter {
             ("index", self.start, 1),
             ("task_index", 0, 0),
         ] {
-            let mut f = new_feat(1);
+            let mut f = Feat::new(1);
             for k in 0..n {
                 f.push(&[(base + step * k) as f64]);
             }

@@ -1,5 +1,7 @@
-//! JPEG frames to packed RGB8, one way for datasets (`host build`) and live frames
-//! (`policy run`), so a policy sees the pixels its dataset holds.
+//! JPEG frames to packed RGB8 at the training size, one way for datasets (`host build`)
+//! and live frames (`policy run`), so a policy sees the pixels its dataset holds: both
+//! call [`decode_frame`] or [`with_decoder`] here, and nothing else decodes a frame.
+//! Behind the `frames` feature (it links libjpeg-turbo).
 //!
 //! libjpeg-turbo (built from source at a pinned version, so every machine decodes the
 //! same pixels). When the output is smaller than the frame, the decoder scales in the DCT
@@ -45,6 +47,16 @@ pub fn with_decoder<R>(
         }
         f(d.as_mut().expect("made above"))
     })
+}
+
+/// Decodes one recorded JPEG frame and resizes it exactly as `host build` does.
+/// `policy run` calls this on live frames, so the policy sees the pixels the dataset
+/// holds.
+pub fn decode_frame(
+    bytes: &[u8],
+    resize: Option<(u32, u32)>,
+) -> Result<image::RgbImage, JpegError> {
+    with_decoder(|d| d.decode(bytes, resize))
 }
 
 /// A reusable decoder (one per thread: libjpeg-turbo handles are not shared).

@@ -1,0 +1,133 @@
+//! One episode through the build: read and aligned ([`Prepared`], frames still
+//! compressed), its rows without images in memory ([`Episode`]), and the borrowed view of
+//! those rows the LeRobot writer takes ([`EpisodeView`]). Both writers (ACT HDF5 and
+//! LeRobot) start from these, and decode the frames with [`Prepared::for_each_block`].
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{bail, Result};
+use schemas::preprocess::{align_episode, AlignStats, AlignedEpisode, QPOS_DIM, WRENCH_DIM};
+use schemas::read::{self, FrameData};
+
+use super::decode;
+use super::opts::BuildOpts;
+
+/// A converted episode's rows in memory (images are streamed, never held whole).
+pub(super) struct Episode {
+    pub(super) frames: usize,
+    pub(super) width: u32,
+    pub(super) height: u32,
+    pub(super) qpos: Vec<f32>,
+    pub(super) qvel: Vec<f32>,
+    pub(super) force: Vec<f32>,
+    pub(super) action: Vec<f32>,
+    pub(super) t_ns: Vec<u64>,
+    pub(super) align: AlignStats,
+}
+
+/// The borrowed rows of an episode the LeRobot writer takes (images are streamed).
+pub struct EpisodeView<'a> {
+    pub frames: usize,
+    pub qpos: &'a [f32],
+    pub qvel: &'a [f32],
+    pub force: &'a [f32],
+    pub action: &'a [f32],
+}
+
+impl<'a> From<&'a Episode> for EpisodeView<'a> {
+    fn from(e: &'a Episode) -> Self {
+        EpisodeView {
+            frames: e.frames,
+            qpos: &e.qpos,
+            qvel: &e.qvel,
+            force: &e.force,
+            action: &e.action,
+        }
+    }
+}
+
+/// An episode read and aligned, its frames still compressed.
+pub(super) struct Prepared {
+    pub(super) aligned: AlignedEpisode<Arc<FrameData>>,
+    pub(super) width: u32,
+    pub(super) height: u32,
+}
+
+/// Reads and aligns the recording at `path`; its image size is `opts.resize` or the
+/// first left frame's.
+pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
+    let (_scan, streams) = read::load(path, false)?;
+    for (what, n) in [
+        ("F/T (/ati/wrench)", streams.input.wrench.len()),
+        ("PSM1 joints", streams.input.psm1.len()),
+        ("PSM2 joints", streams.input.psm2.len()),
+        ("left camera", streams.input.left.len()),
+        ("right camera", streams.input.right.len()),
+    ] {
+        if n == 0 {
+            bail!("{}: no {what} messages", path.display());
+        }
+    }
+    let aligned = align_episode(streams.input, &opts.preprocess);
+    if aligned.observations.is_empty() {
+        bail!(
+            "{}: no frames left after alignment ({:?})",
+            path.display(),
+            aligned.stats
+        );
+    }
+    // The episode's image size: the first left frame's, or the configured one.
+    let first = &aligned.observations[0];
+    let (width, height) = match opts.resize {
+        Some(wh) => wh,
+        None => decode::frame_size(
+            path,
+            &format!("left frame {}", first.left_index),
+            &first.left,
+        )?,
+    };
+    Ok(Prepared {
+        aligned,
+        width,
+        height,
+    })
+}
+
+impl Prepared {
+    /// The episode's rows without images.
+    pub(super) fn low_dim(&self) -> Episode {
+        let n = self.aligned.observations.len();
+        let mut ep = Episode {
+            frames: n,
+            width: self.width,
+            height: self.height,
+            qpos: Vec::with_capacity(n * QPOS_DIM),
+            qvel: Vec::with_capacity(n * QPOS_DIM),
+            force: Vec::with_capacity(n * WRENCH_DIM),
+            action: Vec::with_capacity(n * QPOS_DIM),
+            t_ns: Vec::with_capacity(n),
+            align: self.aligned.stats,
+        };
+        for (o, a) in self.aligned.observations.iter().zip(&self.aligned.actions) {
+            ep.qpos.extend(o.qpos.iter().map(|v| *v as f32));
+            ep.qvel.extend(o.qvel.iter().map(|v| *v as f32));
+            ep.force.extend(o.wrench.iter().map(|v| *v as f32));
+            ep.action.extend(a.iter().map(|v| *v as f32));
+            ep.t_ns.push(o.t_ns);
+        }
+        ep
+    }
+
+    /// Decodes the episode's frames (read from `path`) a block at a time and hands each
+    /// block to `sink` in order: (first row, left pixels, right pixels).
+    pub(super) fn for_each_block(
+        &self,
+        path: &Path,
+        resize: bool,
+        sink: impl FnMut(usize, &[u8], &[u8]) -> Result<()>,
+    ) -> Result<()> {
+        let size = (self.width, self.height);
+        decode::for_each_block(path, &self.aligned.observations, size, resize, sink)
+    }
+}
