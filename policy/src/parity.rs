@@ -5,14 +5,14 @@
 
 use crate::runner::{obs_inputs, Frontend, Item, ObsInputs, MERGE_HOLDBACK_NS};
 use anyhow::{bail, Context, Result};
-use host::read::FrameData;
 use schemas::preprocess::{ArmSlot, FrameIn, PreprocessConfig};
+use schemas::read::FrameData;
 use std::path::Path;
 use std::sync::Arc;
 
 /// The observations the runner would have built from `recording`, live.
 pub fn replay(recording: &Path, pre: PreprocessConfig, hw: (u32, u32)) -> Result<Vec<ObsInputs>> {
-    let (_, streams) = host::read::load(recording, false)?;
+    let (_, streams) = schemas::read::load(recording, false)?;
     let input = streams.input;
     // Live frames are JPEG as the cameras send them.
     let jpeg = |f: &FrameIn<Arc<FrameData>>| -> Result<FrameIn<Arc<[u8]>>> {

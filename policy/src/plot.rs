@@ -1,56 +1,255 @@
-//! The loss curve of a training run, as SVG.
+//! The loss curve of a training run, as SVG written by hand: a log loss axis against the
+//! step, a few ticks with labels, one polyline per series and a legend. SVG text is laid
+//! out by the viewer, so no font file and no plotting library are needed (`policy`
+//! links neither).
 
 use crate::checkpoint::LossPoint;
-use anyhow::Result;
-use plotters::prelude::*;
+use anyhow::{Context, Result};
+use std::fmt::Write as _;
 use std::path::Path;
 
+/// One line of a chart: its legend label, an SVG colour and its (x, y) points.
+struct Series {
+    label: String,
+    colour: &'static str,
+    points: Vec<(f64, f64)>,
+}
+
+/// Writes the training (and validation) loss of `history` to `path`; nothing when the
+/// history is empty.
 pub fn loss_curve(path: &Path, history: &[LossPoint]) -> Result<()> {
     if history.is_empty() {
         return Ok(());
     }
-    host::report::font_once()?;
-    let root = SVGBackend::new(path, (800, 480)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let max_step = history.last().map(|p| p.step).unwrap_or(1).max(1);
-    let ys = history
-        .iter()
-        .flat_map(|p| std::iter::once(p.train_loss).chain(p.val_loss))
-        .filter(|v| v.is_finite() && *v > 0.0);
-    let (lo, hi) = ys.fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+    let series = [
+        Series {
+            label: "train".into(),
+            colour: "blue",
+            points: history
+                .iter()
+                .map(|p| (p.step as f64, p.train_loss))
+                .collect(),
+        },
+        Series {
+            label: "validation".into(),
+            colour: "red",
+            points: history
+                .iter()
+                .filter_map(|p| p.val_loss.map(|v| (p.step as f64, v)))
+                .collect(),
+        },
+    ];
+    let svg = log_chart("ACT training loss (L1 + KL·w)", "step", "loss", &series);
+    std::fs::write(path, svg).with_context(|| format!("{}: cannot write", path.display()))
+}
+
+const WIDTH: f64 = 800.0;
+const HEIGHT: f64 = 480.0;
+/// The plot area's margins: left (tick labels and the axis name), right, top (title),
+/// bottom (tick labels and the axis name).
+const MARGIN: (f64, f64, f64, f64) = (80.0, 20.0, 44.0, 56.0);
+
+/// A chart of `series` with a linear x axis from 0 and a log y axis (points with y <= 0
+/// or not finite are left out). Series without points get no legend entry.
+fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> String {
+    let shown = |p: &&(f64, f64)| p.0.is_finite() && p.1.is_finite() && p.1 > 0.0;
+    let pts = || series.iter().flat_map(|s| s.points.iter().filter(shown));
+    let x_max = pts().map(|p| p.0).fold(1.0f64, f64::max);
+    let (lo, hi) = pts().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
     let (lo, hi) = if lo <= hi {
         (lo * 0.9, hi * 1.1)
     } else {
         (1e-3, 1.0)
     };
-    let mut chart = ChartBuilder::on(&root)
-        .caption("ACT training loss (L1 + KL·w)", ("sans-serif", 20))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0u64..max_step, (lo..hi).log_scale())?;
-    chart
-        .configure_mesh()
-        .x_desc("step")
-        .y_desc("loss")
-        .draw()?;
-    chart
-        .draw_series(LineSeries::new(
-            history.iter().map(|p| (p.step, p.train_loss)),
-            &BLUE,
-        ))?
-        .label("train")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    chart
-        .draw_series(LineSeries::new(
-            history
-                .iter()
-                .filter_map(|p| p.val_loss.map(|v| (p.step, v))),
-            &RED,
-        ))?
-        .label("validation")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-    chart.configure_series_labels().border_style(BLACK).draw()?;
-    root.present()?;
-    Ok(())
+    let (l, r, t, b) = MARGIN;
+    let (pw, ph) = (WIDTH - l - r, HEIGHT - t - b);
+    let sx = |x: f64| l + x / x_max * pw;
+    let sy = |y: f64| t + ph - (y.ln() - lo.ln()) / (hi.ln() - lo.ln()) * ph;
+
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        r#"<?xml version="1.0" encoding="UTF-8"?>
+<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="13">
+<rect width="100%" height="100%" fill="white"/>
+<text x="{}" y="26" font-size="20" text-anchor="middle">{}</text>
+"#,
+        WIDTH / 2.0,
+        xml(title)
+    );
+    // Grid and tick labels.
+    for x in linear_ticks(x_max) {
+        let px = sx(x);
+        let _ = writeln!(
+            s,
+            r##"<line x1="{px:.1}" y1="{t}" x2="{px:.1}" y2="{:.1}" stroke="#e0e0e0"/><text x="{px:.1}" y="{:.1}" text-anchor="middle">{}</text>"##,
+            t + ph,
+            t + ph + 18.0,
+            tick_label(x)
+        );
+    }
+    for y in log_ticks(lo, hi) {
+        let py = sy(y);
+        let _ = writeln!(
+            s,
+            r##"<line x1="{l}" y1="{py:.1}" x2="{:.1}" y2="{py:.1}" stroke="#e0e0e0"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##,
+            l + pw,
+            l - 6.0,
+            py + 4.0,
+            tick_label(y)
+        );
+    }
+    // Axes and their names.
+    let _ = writeln!(
+        s,
+        r#"<rect x="{l}" y="{t}" width="{pw}" height="{ph}" fill="none" stroke="black"/>
+<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>
+<text x="18" y="{:.1}" text-anchor="middle" transform="rotate(-90 18 {:.1})">{}</text>"#,
+        l + pw / 2.0,
+        HEIGHT - 14.0,
+        xml(x_desc),
+        t + ph / 2.0,
+        t + ph / 2.0,
+        xml(y_desc)
+    );
+    // The series, then their legend (top right, inside the plot).
+    for se in series {
+        let line: Vec<String> = se
+            .points
+            .iter()
+            .filter(shown)
+            .map(|&(x, y)| format!("{:.1},{:.1}", sx(x), sy(y)))
+            .collect();
+        let _ = writeln!(
+            s,
+            r#"<polyline fill="none" stroke="{}" stroke-width="1.5" points="{}"/>"#,
+            se.colour,
+            line.join(" ")
+        );
+    }
+    let legend: Vec<&Series> = series
+        .iter()
+        .filter(|se| se.points.iter().any(|p| shown(&p)))
+        .collect();
+    let (lw, lx) = (150.0, l + pw - 160.0);
+    let _ = writeln!(
+        s,
+        r#"<rect x="{lx}" y="{}" width="{lw}" height="{}" fill="white" stroke="black"/>"#,
+        t + 10.0,
+        8.0 + 20.0 * legend.len() as f64
+    );
+    for (i, se) in legend.iter().enumerate() {
+        let y = t + 28.0 + 20.0 * i as f64;
+        let _ = writeln!(
+            s,
+            r#"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="1.5"/><text x="{:.1}" y="{:.1}">{}</text>"#,
+            lx + 8.0,
+            y - 4.0,
+            lx + 32.0,
+            y - 4.0,
+            se.colour,
+            lx + 40.0,
+            y,
+            xml(&se.label)
+        );
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+/// Ticks at 0 and multiples of 1, 2 or 5 × 10^k, about five over `0..=max`.
+fn linear_ticks(max: f64) -> Vec<f64> {
+    let raw = max / 5.0;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .map(|m| m * mag)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * mag);
+    (0..)
+        .map(|k| k as f64 * step)
+        .take_while(|x| *x <= max * (1.0 + 1e-9))
+        .collect()
+}
+
+/// Ticks at the powers of ten in `lo..=hi`, with 2× and 5× between them when the range
+/// spans less than two decades (1 to 9× when less than one).
+fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    let decades = hi.log10() - lo.log10();
+    let mults: &[f64] = if decades >= 2.0 {
+        &[1.0]
+    } else if decades >= 0.7 {
+        &[1.0, 2.0, 5.0]
+    } else {
+        &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]
+    };
+    let (k0, k1) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+    (k0..=k1)
+        .flat_map(|k| mults.iter().map(move |m| m * 10f64.powi(k)))
+        .filter(|v| *v >= lo && *v <= hi)
+        .collect()
+}
+
+/// A tick value, short: `0.02`, `5`, `2000`, `1e-5`.
+fn tick_label(v: f64) -> String {
+    if v == 0.0 {
+        "0".into()
+    } else if (1e-3..1e5).contains(&v.abs()) {
+        // 4 significant digits, so that 3 × 0.1 does not print as 0.30000000000000004.
+        let digits = (3 - v.abs().log10().floor() as i32).max(0) as usize;
+        let t = format!("{v:.digits$}");
+        if t.contains('.') {
+            t.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            t
+        }
+    } else {
+        format!("{v:e}")
+    }
+}
+
+/// `text` with XML's special characters escaped.
+fn xml(text: &str) -> String {
+    text.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_are_round_and_cover_the_range() {
+        assert_eq!(
+            linear_ticks(1000.0),
+            [0.0, 200.0, 400.0, 600.0, 800.0, 1000.0]
+        );
+        assert_eq!(linear_ticks(4.0), [0.0, 1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(log_ticks(0.009, 11.0), [0.01, 0.1, 1.0, 10.0]);
+        assert_eq!(log_ticks(0.15, 1.1), [0.2, 0.5, 1.0]);
+        assert_eq!(tick_label(0.0), "0");
+        assert_eq!(tick_label(0.02), "0.02");
+        assert_eq!(tick_label(2000.0), "2000");
+        assert_eq!(tick_label(1e-5), "1e-5");
+    }
+
+    #[test]
+    fn one_polyline_and_legend_entry_per_series() {
+        let s = |label: &str, colour, points| Series {
+            label: label.into(),
+            colour,
+            points,
+        };
+        let series = [
+            s("train", "blue", vec![(0.0, 1.0), (10.0, 0.5)]),
+            s("val <z=0>", "red", vec![(10.0, 0.7)]),
+            s("empty", "green", vec![]),
+        ];
+        let svg = log_chart("t", "step", "loss", &series);
+        assert_eq!(svg.matches("<polyline").count(), 3);
+        assert!(svg.contains("val &lt;z=0&gt;"));
+        assert!(!svg.contains(">empty<"));
+        assert!(svg.trim_end().ends_with("</svg>"));
+    }
 }

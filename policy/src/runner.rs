@@ -337,8 +337,9 @@ pub fn obs_inputs(obs: &Observation<Arc<[u8]>>, hw: (u32, u32)) -> Result<ObsInp
     Ok(ObsInputs {
         qpos: std::array::from_fn(|i| obs.qpos[i] as f32),
         force: std::array::from_fn(|i| obs.wrench[i] as f32),
-        left: host::build::decode_frame(&obs.left, Some(hw)).context("left frame is not a JPEG")?,
-        right: host::build::decode_frame(&obs.right, Some(hw))
+        left: schemas::frames::decode_frame(&obs.left, Some(hw))
+            .context("left frame is not a JPEG")?,
+        right: schemas::frames::decode_frame(&obs.right, Some(hw))
             .context("right frame is not a JPEG")?,
     })
 }
