@@ -135,7 +135,8 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
     let buf = match read::read_bytes(path) {
         Ok(b) => b,
         Err(e) => {
-            f.errors.push(format!("{e:#}"));
+            // Through anyhow, so that the cause (the OS error) is printed too.
+            f.errors.push(format!("{:#}", anyhow::Error::from(e)));
             return f;
         }
     };
@@ -158,6 +159,16 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
             schemas::topics::PROFILE
         ));
     }
+    check_streams(&mut f, &s, ex);
+    check_channels(&mut f, &s);
+    check_metadata(&mut f, &s);
+    check_label(&mut f, &s, &st, ex, index_label);
+    check_pairing(&mut f, &st, ex);
+    f
+}
+
+/// Every stream a dataset needs is there, at its rate, without long gaps.
+fn check_streams(f: &mut Findings, s: &Scan, ex: &Expect) {
     let need: [(&str, &[Topic], (f64, f64)); 5] = [
         ("F/T", &[Topic::AtiWrench], ex.ft_hz),
         (
@@ -222,6 +233,11 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
             ));
         }
     }
+}
+
+/// No channel goes back in time, stamps its messages off their log time, or holds
+/// messages that do not decode.
+fn check_channels(f: &mut Findings, s: &Scan) {
     for c in s.channels.values() {
         if c.non_monotonic > 0 {
             f.errors.push(format!(
@@ -242,6 +258,10 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
             ));
         }
     }
+}
+
+/// The episode events and the metadata records, and the recorder's drops.
+fn check_metadata(f: &mut Findings, s: &Scan) {
     if s.channel(Topic::Episode).is_none() {
         f.warnings.push("no /episode events".into());
     }
@@ -259,8 +279,17 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
             }
         }
     }
-    // Labels.
-    let label = read::label_of(&s, Some(&st));
+}
+
+/// The episode's label: present, a label, the same as in session.json.
+fn check_label(
+    f: &mut Findings,
+    s: &Scan,
+    st: &read::Streams,
+    ex: &Expect,
+    index_label: Option<rec::Label>,
+) {
+    let label = read::label_of(s, Some(st));
     match s.meta(rec::META_EPISODE, rec::KEY_LABEL) {
         Some(l) if rec::Label::parse(l).is_none() => {
             f.errors.push(format!("label {l:?} is not a label"))
@@ -288,7 +317,10 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
             f.warnings.push(m);
         }
     }
-    // Stereo pairing.
+}
+
+/// Enough left frames have a right frame within the tolerance.
+fn check_pairing(f: &mut Findings, st: &read::Streams, ex: &Expect) {
     if !st.input.left.is_empty() && !st.input.right.is_empty() {
         let cfg = PreprocessConfig {
             stereo_tolerance_ns: ex.stereo_tolerance_ns,
@@ -313,7 +345,6 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
             }
         }
     }
-    f
 }
 
 fn band(nominal: f64, tol: f64) -> (f64, f64) {

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use host::build::{BuildOpts, Format};
 use host::check::Expect;
 use schemas::preprocess::{FtWindow, PreprocessConfig};
@@ -40,32 +40,7 @@ enum Cmd {
     /// present at their rates; log_time never goes backwards; header stamps equal
     /// log_time; stereo frames pair; the episode is labelled (and agrees with
     /// session.json); session.json lists exactly the files present.
-    Validate {
-        /// MCAP files or session folders.
-        #[arg(required = true)]
-        paths: Vec<PathBuf>,
-        /// Nominal PSM joint rate, Hz.
-        #[arg(long, default_value_t = 100.0)]
-        joint_hz: f64,
-        /// Nominal camera rate, Hz.
-        #[arg(long, default_value_t = 30.0)]
-        camera_hz: f64,
-        /// Accepted F/T rate range, Hz, as MIN:MAX.
-        #[arg(long, default_value = "100:7500")]
-        ft_hz: String,
-        /// Allowed relative deviation of joint and camera rates.
-        #[arg(long, default_value_t = 0.2)]
-        rate_tolerance: f64,
-        /// Stereo pairing tolerance, milliseconds.
-        #[arg(long, default_value_t = 10.0)]
-        stereo_tolerance_ms: f64,
-        /// Treat unlabelled episodes as errors.
-        #[arg(long)]
-        require_label: bool,
-        /// Print findings as JSON.
-        #[arg(long)]
-        json: bool,
-    },
+    Validate(ValidateArgs),
     /// Turn an unfinished or damaged MCAP into a valid one with every complete chunk.
     ///
     /// Exit status 0 when nothing was lost, 3 when something was (the report says what).
@@ -78,61 +53,7 @@ enum Cmd {
         json: bool,
     },
     /// Build training sets (ACT HDF5 and/or LeRobot v2.1) from recordings.
-    Build {
-        /// MCAP files or folders (searched recursively; session.json labels are used).
-        #[arg(required = true)]
-        inputs: Vec<PathBuf>,
-        /// Output folder (act/, lerobot/, build_report.json).
-        #[arg(short, long)]
-        out: PathBuf,
-        #[arg(long, value_enum, default_value_t = Format::Both)]
-        format: Format,
-        /// F/T moving-average window: `50ms`, `0.05s` (seconds) or `40` (samples).
-        #[arg(long, default_value = "50ms")]
-        ft_window: String,
-        /// Stereo pairing tolerance, milliseconds.
-        #[arg(long, default_value_t = 10.0)]
-        stereo_tolerance_ms: f64,
-        /// Resize images to WIDTHxHEIGHT (default: keep the camera's size).
-        #[arg(long)]
-        resize: Option<String>,
-        /// Only episodes labelled success.
-        #[arg(long)]
-        success_only: bool,
-        /// Only these sessions (repeatable).
-        #[arg(long = "session")]
-        sessions: Vec<String>,
-        /// Only these labels (repeatable): success, failure, unlabelled, discarded.
-        #[arg(long = "label")]
-        labels: Vec<String>,
-        /// Build part I of N (0-based), e.g. `--shard $SLURM_ARRAY_TASK_ID/$N`.
-        #[arg(long)]
-        shard: Option<String>,
-        /// Dataset frame rate written to LeRobot metadata.
-        #[arg(long, default_value_t = 30)]
-        fps: u32,
-        /// Task string (LeRobot tasks).
-        #[arg(long, default_value = "tissue retraction")]
-        task: String,
-        /// Value of the ACT `sim` attribute. Default true: our action is already the next
-        /// frame's joints, which is what ACT's loader assumes when sim is true.
-        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-        act_sim: bool,
-        /// Worker threads (default: all cores).
-        #[arg(short, long)]
-        jobs: Option<usize>,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
-        /// Only read and decode the inputs (MCAP and CDR, no images, no output): the
-        /// baseline of the benchmark.
-        #[arg(long)]
-        read_only: bool,
-        /// With --read-only: also decode (and --resize) every camera frame, as build
-        /// does, and drop it: the cost of reading and decoding the whole input.
-        #[arg(long, requires = "read_only")]
-        decode_images: bool,
-    },
+    Build(BuildArgs),
     /// Rollouts to the paper's Tables I/II and Figures 3/4 (PNG, SVG, Markdown, CSV).
     Report(host::report::ReportArgs),
     /// Write a synthetic session (values are known functions of time), for tests and
@@ -157,6 +78,91 @@ enum Cmd {
     },
 }
 
+#[derive(Args, Debug)]
+struct ValidateArgs {
+    /// MCAP files or session folders.
+    #[arg(required = true)]
+    paths: Vec<PathBuf>,
+    /// Nominal PSM joint rate, Hz.
+    #[arg(long, default_value_t = 100.0)]
+    joint_hz: f64,
+    /// Nominal camera rate, Hz.
+    #[arg(long, default_value_t = 30.0)]
+    camera_hz: f64,
+    /// Accepted F/T rate range, Hz, as MIN:MAX.
+    #[arg(long, default_value = "100:7500")]
+    ft_hz: String,
+    /// Allowed relative deviation of joint and camera rates.
+    #[arg(long, default_value_t = 0.2)]
+    rate_tolerance: f64,
+    /// Stereo pairing tolerance, milliseconds.
+    #[arg(long, default_value_t = 10.0)]
+    stereo_tolerance_ms: f64,
+    /// Treat unlabelled episodes as errors.
+    #[arg(long)]
+    require_label: bool,
+    /// Print findings as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct BuildArgs {
+    /// MCAP files or folders (searched recursively; session.json labels are used).
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Output folder (act/, lerobot/, build_report.json).
+    #[arg(short, long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Format::Both)]
+    format: Format,
+    /// F/T moving-average window: `50ms`, `0.05s` (seconds) or `40` (samples).
+    #[arg(long, default_value = "50ms")]
+    ft_window: String,
+    /// Stereo pairing tolerance, milliseconds.
+    #[arg(long, default_value_t = 10.0)]
+    stereo_tolerance_ms: f64,
+    /// Resize images to WIDTHxHEIGHT (default: keep the camera's size).
+    #[arg(long)]
+    resize: Option<String>,
+    /// Only episodes labelled success.
+    #[arg(long)]
+    success_only: bool,
+    /// Only these sessions (repeatable).
+    #[arg(long = "session")]
+    sessions: Vec<String>,
+    /// Only these labels (repeatable): success, failure, unlabelled, discarded.
+    #[arg(long = "label")]
+    labels: Vec<String>,
+    /// Build part I of N (0-based), e.g. `--shard $SLURM_ARRAY_TASK_ID/$N`.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Dataset frame rate written to LeRobot metadata.
+    #[arg(long, default_value_t = 30)]
+    fps: u32,
+    /// Task string (LeRobot tasks).
+    #[arg(long, default_value = "tissue retraction")]
+    task: String,
+    /// Value of the ACT `sim` attribute. Default true: our action is already the next
+    /// frame's joints, which is what ACT's loader assumes when sim is true.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    act_sim: bool,
+    /// Worker threads (default: all cores).
+    #[arg(short, long)]
+    jobs: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+    /// Only read and decode the inputs (MCAP and CDR, no images, no output): the
+    /// baseline of the benchmark.
+    #[arg(long)]
+    read_only: bool,
+    /// With --read-only: also decode (and --resize) every camera frame, as build
+    /// does, and drop it: the cost of reading and decoding the whole input.
+    #[arg(long, requires = "read_only")]
+    decode_images: bool,
+}
+
 fn main() -> ExitCode {
     match run() {
         Ok(code) => code,
@@ -179,210 +185,14 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
 fn run() -> Result<ExitCode> {
     let cli = Cli::parse();
     match cli.cmd {
-        Cmd::Inspect { files, json } => {
-            let mut bad = false;
-            for f in files {
-                let buf = host::read::read_bytes(&f)?;
-                let s = host::read::scan(&f, &buf, None);
-                bad |= s.error.is_some() && s.channels.is_empty();
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&s)?);
-                } else {
-                    println!("{}", host::check::inspect_text(&s));
-                }
-            }
-            Ok(if bad {
-                ExitCode::from(1)
-            } else {
-                ExitCode::SUCCESS
-            })
-        }
-        Cmd::Validate {
-            paths,
-            joint_hz,
-            camera_hz,
-            ft_hz,
-            rate_tolerance,
-            stereo_tolerance_ms,
-            require_label,
-            json,
-        } => {
-            let (lo, hi) = ft_hz.split_once(':').context("--ft-hz takes MIN:MAX")?;
-            let ex = Expect {
-                ft_hz: (lo.parse()?, hi.parse()?),
-                joint_hz,
-                camera_hz,
-                rate_tolerance,
-                stereo_tolerance_ns: (stereo_tolerance_ms * 1e6) as u64,
-                require_label,
-                ..Expect::default()
-            };
-            let findings = host::check::validate_paths(&paths, &ex)?;
-            let failed = findings.iter().filter(|f| !f.errors.is_empty()).count();
-            if json {
-                println!("{}", serde_json::to_string_pretty(&findings)?);
-            } else {
-                for f in &findings {
-                    let state = if f.errors.is_empty() { "ok" } else { "FAILED" };
-                    println!("{}: {state}", f.path.display());
-                    for e in &f.errors {
-                        println!("  error: {e}");
-                    }
-                    for w in &f.warnings {
-                        println!("  warning: {w}");
-                    }
-                }
-                println!("{} checked, {} failed", findings.len(), failed);
-            }
-            Ok(if failed > 0 {
-                ExitCode::from(1)
-            } else {
-                ExitCode::SUCCESS
-            })
-        }
+        Cmd::Inspect { files, json } => inspect(&files, json),
+        Cmd::Validate(args) => validate(&args),
         Cmd::Recover {
             input,
             output,
             json,
-        } => {
-            let output = output.unwrap_or_else(|| input.with_extension("recovered.mcap"));
-            if output == input {
-                bail!("output would overwrite the input");
-            }
-            let rep = host::recover::recover_file(&input, &output)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&rep)?);
-            } else {
-                print!("{}: ", output.display());
-                print!("{}", rep.text());
-            }
-            Ok(if rep.lossless() {
-                ExitCode::SUCCESS
-            } else {
-                ExitCode::from(3)
-            })
-        }
-        Cmd::Build {
-            inputs,
-            out,
-            format,
-            ft_window,
-            stereo_tolerance_ms,
-            resize,
-            success_only,
-            sessions,
-            labels,
-            shard,
-            fps,
-            task,
-            act_sim,
-            jobs,
-            quiet,
-            read_only,
-            decode_images,
-        } => {
-            let ft_window = FtWindow::parse(&ft_window)
-                .with_context(|| format!("--ft-window {ft_window:?}: use 50ms, 0.05s or 40"))?;
-            let resize = match resize {
-                None => None,
-                Some(s) => {
-                    let (w, h) = s.split_once('x').context("--resize takes WIDTHxHEIGHT")?;
-                    Some((w.parse()?, h.parse()?))
-                }
-            };
-            let labels = labels
-                .iter()
-                .map(|l| Label::parse(l).with_context(|| format!("--label {l:?} is not a label")))
-                .collect::<Result<Vec<_>>>()?;
-            if let Some(j) = jobs {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(j)
-                    .build_global()?;
-            }
-            let opts = BuildOpts {
-                inputs,
-                out,
-                format,
-                preprocess: PreprocessConfig {
-                    ft_window,
-                    stereo_tolerance_ns: (stereo_tolerance_ms * 1e6) as u64,
-                },
-                resize,
-                success_only,
-                sessions,
-                labels,
-                shard: shard.as_deref().map(parse_shard).transpose()?,
-                fps,
-                task,
-                act_sim,
-                progress: !quiet,
-            };
-            let t0 = std::time::Instant::now();
-            let found = host::read::discover(&opts.inputs)?;
-            let mb: f64 = found
-                .iter()
-                .filter_map(|f| std::fs::metadata(&f.path).ok())
-                .map(|m| m.len() as f64 / 1e6)
-                .sum();
-            if read_only {
-                use rayon::prelude::*;
-                let size = opts.resize;
-                let msgs: usize = found
-                    .par_iter()
-                    .map(|f| {
-                        let Ok((_, st)) = host::read::load(&f.path, true) else {
-                            return 0;
-                        };
-                        if decode_images {
-                            let frames: Vec<_> =
-                                st.input.left.iter().chain(&st.input.right).collect();
-                            // The build's per-thread decoder, into a reused buffer.
-                            frames.par_iter().for_each_init(Vec::new, |out, fr| {
-                                if let host::read::FrameData::Jpeg(b) = &*fr.image {
-                                    let _ =
-                                        std::hint::black_box(schemas::frames::with_decoder(|d| {
-                                            let wh = size.map_or_else(|| d.dimensions(b), Ok)?;
-                                            out.resize(wh.0 as usize * wh.1 as usize * 3, 0);
-                                            d.decode_into(b, wh, true, out)
-                                        }));
-                                }
-                            });
-                        }
-                        st.input.wrench.len() + st.input.left.len()
-                    })
-                    .sum();
-                let dt = t0.elapsed().as_secs_f64();
-                println!(
-                    "read {} files, {mb:.1} MB in {dt:.3} s: {:.1} MB/s ({msgs} F/T+frame messages)",
-                    found.len(),
-                    mb / dt
-                );
-                return Ok(ExitCode::SUCCESS);
-            }
-            let s = host::build::build(&opts)?;
-            let dt = t0.elapsed().as_secs_f64();
-            for o in &s.outcomes {
-                if let Some(e) = &o.error {
-                    eprintln!("host: failed: {e}");
-                }
-            }
-            println!(
-                "{} episodes converted ({} frames), {} failed, {} skipped by filters -> {} \
-                 ({mb:.1} MB in {dt:.3} s: {:.1} MB/s, {:.0} frames/s)",
-                s.converted,
-                s.frames,
-                s.failed,
-                s.skipped_by_filter,
-                opts.out.display(),
-                mb / dt,
-                s.frames as f64 / dt
-            );
-            Ok(if s.failed > 0 {
-                ExitCode::from(1)
-            } else {
-                ExitCode::SUCCESS
-            })
-        }
+        } => recover(input, output, json),
+        Cmd::Build(args) => build(args),
         Cmd::Synth {
             out,
             session,
@@ -390,31 +200,232 @@ fn run() -> Result<ExitCode> {
             duration,
             size,
             textured,
-        } => {
-            let (w, h) = size.split_once('x').context("--size takes WIDTHxHEIGHT")?;
-            let specs: Vec<host::synth::SynthSpec> = (0..episodes)
-                .map(|i| host::synth::SynthSpec {
-                    episode: i,
-                    t0_ns: 1_700_000_000_000_000_000 + i as u64 * 1_000_000_000_000,
-                    duration_s: duration,
-                    width: w.parse().unwrap_or(32),
-                    height: h.parse().unwrap_or(24),
-                    textured,
-                    label: if i % 2 == 0 {
-                        Label::Success
-                    } else {
-                        Label::Failure
-                    },
-                    ..Default::default()
-                })
-                .collect();
-            let dir = host::synth::write_session(&out, &session, &specs)?;
-            println!("{}", dir.display());
-            Ok(ExitCode::SUCCESS)
-        }
+        } => synth(&out, &session, episodes, duration, &size, textured),
         Cmd::Report(args) => {
             host::report::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+fn inspect(files: &[PathBuf], json: bool) -> Result<ExitCode> {
+    let mut bad = false;
+    for f in files {
+        let buf = host::read::read_bytes(f)?;
+        let s = host::read::scan(f, &buf, None);
+        bad |= s.error.is_some() && s.channels.is_empty();
+        if json {
+            println!("{}", serde_json::to_string_pretty(&s)?);
+        } else {
+            println!("{}", host::check::inspect_text(&s));
+        }
+    }
+    Ok(if bad {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+fn validate(a: &ValidateArgs) -> Result<ExitCode> {
+    let (lo, hi) = a.ft_hz.split_once(':').context("--ft-hz takes MIN:MAX")?;
+    let ex = Expect {
+        ft_hz: (lo.parse()?, hi.parse()?),
+        joint_hz: a.joint_hz,
+        camera_hz: a.camera_hz,
+        rate_tolerance: a.rate_tolerance,
+        stereo_tolerance_ns: (a.stereo_tolerance_ms * 1e6) as u64,
+        require_label: a.require_label,
+        ..Expect::default()
+    };
+    let findings = host::check::validate_paths(&a.paths, &ex)?;
+    let failed = findings.iter().filter(|f| !f.errors.is_empty()).count();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&findings)?);
+    } else {
+        for f in &findings {
+            let state = if f.errors.is_empty() { "ok" } else { "FAILED" };
+            println!("{}: {state}", f.path.display());
+            for e in &f.errors {
+                println!("  error: {e}");
+            }
+            for w in &f.warnings {
+                println!("  warning: {w}");
+            }
+        }
+        println!("{} checked, {} failed", findings.len(), failed);
+    }
+    Ok(if failed > 0 {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+fn recover(input: PathBuf, output: Option<PathBuf>, json: bool) -> Result<ExitCode> {
+    let output = output.unwrap_or_else(|| input.with_extension("recovered.mcap"));
+    if output == input {
+        bail!("output would overwrite the input");
+    }
+    let rep = host::recover::recover_file(&input, &output)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        print!("{}: ", output.display());
+        print!("{}", rep.text());
+    }
+    Ok(if rep.lossless() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(3)
+    })
+}
+
+/// The build's options from its arguments.
+fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
+    let ft_window = FtWindow::parse(&a.ft_window)
+        .with_context(|| format!("--ft-window {:?}: use 50ms, 0.05s or 40", a.ft_window))?;
+    let resize = match a.resize {
+        None => None,
+        Some(s) => {
+            let (w, h) = s.split_once('x').context("--resize takes WIDTHxHEIGHT")?;
+            Some((w.parse()?, h.parse()?))
+        }
+    };
+    let labels = a
+        .labels
+        .iter()
+        .map(|l| Label::parse(l).with_context(|| format!("--label {l:?} is not a label")))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(BuildOpts {
+        inputs: a.inputs,
+        out: a.out,
+        format: a.format,
+        preprocess: PreprocessConfig {
+            ft_window,
+            stereo_tolerance_ns: (a.stereo_tolerance_ms * 1e6) as u64,
+        },
+        resize,
+        success_only: a.success_only,
+        sessions: a.sessions,
+        labels,
+        shard: a.shard.as_deref().map(parse_shard).transpose()?,
+        fps: a.fps,
+        task: a.task,
+        act_sim: a.act_sim,
+        progress: !a.quiet,
+    })
+}
+
+fn build(a: BuildArgs) -> Result<ExitCode> {
+    let (jobs, read_only, decode_images) = (a.jobs, a.read_only, a.decode_images);
+    let opts = build_opts(a)?;
+    if let Some(j) = jobs {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(j)
+            .build_global()?;
+    }
+    let t0 = std::time::Instant::now();
+    let found = host::read::discover(&opts.inputs)?;
+    let mb: f64 = found
+        .iter()
+        .filter_map(|f| std::fs::metadata(&f.path).ok())
+        .map(|m| m.len() as f64 / 1e6)
+        .sum();
+    if read_only {
+        let msgs = read_inputs(&found, opts.resize, decode_images);
+        let dt = t0.elapsed().as_secs_f64();
+        println!(
+            "read {} files, {mb:.1} MB in {dt:.3} s: {:.1} MB/s ({msgs} F/T+frame messages)",
+            found.len(),
+            mb / dt
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    let s = host::build::build(&opts)?;
+    let dt = t0.elapsed().as_secs_f64();
+    for o in &s.outcomes {
+        if let Some(e) = &o.error {
+            eprintln!("host: failed: {e}");
+        }
+    }
+    println!(
+        "{} episodes converted ({} frames), {} failed, {} skipped by filters -> {} \
+         ({mb:.1} MB in {dt:.3} s: {:.1} MB/s, {:.0} frames/s)",
+        s.converted,
+        s.frames,
+        s.failed,
+        s.skipped_by_filter,
+        opts.out.display(),
+        mb / dt,
+        s.frames as f64 / dt
+    );
+    Ok(if s.failed > 0 {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+/// `build --read-only`, the benchmark's baseline: reads (and with `decode_images`
+/// decodes, at `size` if given) every input and drops it; returns the F/T and left
+/// frame messages read.
+fn read_inputs(
+    found: &[host::read::Found],
+    size: Option<(u32, u32)>,
+    decode_images: bool,
+) -> usize {
+    use rayon::prelude::*;
+    found
+        .par_iter()
+        .map(|f| {
+            let Ok((_, st)) = host::read::load(&f.path, true) else {
+                return 0;
+            };
+            if decode_images {
+                let frames: Vec<_> = st.input.left.iter().chain(&st.input.right).collect();
+                // The build's per-thread decoder, into a reused buffer.
+                frames.par_iter().for_each_init(Vec::new, |out, fr| {
+                    if let host::read::FrameData::Jpeg(b) = &*fr.image {
+                        let _ = std::hint::black_box(schemas::frames::with_decoder(|d| {
+                            let wh = size.map_or_else(|| d.dimensions(b), Ok)?;
+                            out.resize(wh.0 as usize * wh.1 as usize * 3, 0);
+                            d.decode_into(b, wh, true, out)
+                        }));
+                    }
+                });
+            }
+            st.input.wrench.len() + st.input.left.len()
+        })
+        .sum()
+}
+
+fn synth(
+    out: &std::path::Path,
+    session: &str,
+    episodes: u32,
+    duration: f64,
+    size: &str,
+    textured: bool,
+) -> Result<ExitCode> {
+    let (w, h) = size.split_once('x').context("--size takes WIDTHxHEIGHT")?;
+    let specs: Vec<host::synth::SynthSpec> = (0..episodes)
+        .map(|i| host::synth::SynthSpec {
+            episode: i,
+            t0_ns: 1_700_000_000_000_000_000 + i as u64 * 1_000_000_000_000,
+            duration_s: duration,
+            width: w.parse().unwrap_or(32),
+            height: h.parse().unwrap_or(24),
+            textured,
+            label: if i % 2 == 0 {
+                Label::Success
+            } else {
+                Label::Failure
+            },
+            ..Default::default()
+        })
+        .collect();
+    let dir = host::synth::write_session(out, session, &specs)?;
+    println!("{}", dir.display());
+    Ok(ExitCode::SUCCESS)
 }

@@ -404,7 +404,7 @@ pub fn histogram(x: &[f64], width: f64, bins: usize) -> Vec<f64> {
 }
 
 /// Registers a TrueType font for plotters' text once per process (DejaVu or Liberation
-/// from the usual places, or `FORCEACT_FONT`). Every crate drawing figures calls it:
+/// from the usual places, or `FORCEACT_FONT`). Every figure of `host report` needs it:
 /// with plotters' `ab_glyph` feature, text fails without a registered font.
 pub fn font_once() -> Result<()> {
     use std::sync::OnceLock;
@@ -683,68 +683,7 @@ pub fn write_outputs(
         if fonts.is_err() {
             continue;
         }
-        // Histograms over all rollouts of the tissue.
-        let sel = |rs: &[Rollout]| -> Vec<f64> {
-            rs.iter()
-                .filter(|r| !split_tissue || r.tissue == t.tissue)
-                .flat_map(|r| r.forces.iter().copied())
-                .collect()
-        };
-        let all: Vec<(String, Vec<f64>)> = policies
-            .iter()
-            .map(|(n, rs)| (n.clone(), sel(rs)))
-            .collect();
-        let fmax = all
-            .iter()
-            .flat_map(|a| a.1.iter().copied())
-            .fold(0.0, f64::max);
-        let bins = ((fmax / bin_width).floor() as usize + 1).clamp(1, 400);
-        let hists: Vec<(String, Vec<f64>)> = all
-            .iter()
-            .map(|(n, x)| (n.clone(), histogram(x, bin_width, bins)))
-            .collect();
-        let fig = 3 + i;
-        figure(
-            out,
-            &format!("figure{fig}a_{tissue}_bar"),
-            |a| {
-                draw_bar(
-                    a,
-                    t,
-                    &format!("Fig. {fig}(a): mean force ± std, {tissue} tissue"),
-                )
-            },
-            |a| {
-                draw_bar(
-                    a,
-                    t,
-                    &format!("Fig. {fig}(a): mean force ± std, {tissue} tissue"),
-                )
-            },
-        )?;
-        let ht = format!("Fig. {fig}(b): normalised force histogram, {tissue} tissue");
-        figure(
-            out,
-            &format!("figure{fig}b_{tissue}_histogram"),
-            |a| draw_hist(a, &hists, bin_width, &ht),
-            |a| draw_hist(a, &hists, bin_width, &ht),
-        )?;
-        if hists.len() >= 2 {
-            let diff: Vec<f64> = hists[0]
-                .1
-                .iter()
-                .zip(&hists[1].1)
-                .map(|(a, b)| a - b)
-                .collect();
-            let dt = format!("Fig. {fig}(c): histogram difference, {tissue} tissue");
-            let yd = format!("{} − {}", hists[0].0, hists[1].0);
-            figure(
-                out,
-                &format!("figure{fig}c_{tissue}_difference"),
-                |a| draw_diff(a, &diff, bin_width, &dt, &yd),
-                |a| draw_diff(a, &diff, bin_width, &dt, &yd),
-            )?;
-        }
+        table_figures(out, policies, t, 3 + i, &tissue, bin_width, split_tissue)?;
     }
     std::fs::write(out.join("tables.md"), md)?;
     let mut by_policy = BTreeMap::new();
@@ -760,5 +699,80 @@ pub fn write_outputs(
             &serde_json::json!({"tables": tables, "rollouts": by_policy, "reference": reference}),
         )?,
     )?;
+    Ok(())
+}
+
+/// Figure `fig` (a: bars, b: histograms, c: the first two policies' difference) of
+/// table `t`: the forces of every rollout of its tissue (of all when not `split_tissue`).
+fn table_figures(
+    out: &Path,
+    policies: &[(String, Vec<Rollout>)],
+    t: &Table,
+    fig: usize,
+    tissue: &str,
+    bin_width: f64,
+    split_tissue: bool,
+) -> Result<()> {
+    // Histograms over all rollouts of the tissue.
+    let sel = |rs: &[Rollout]| -> Vec<f64> {
+        rs.iter()
+            .filter(|r| !split_tissue || r.tissue == t.tissue)
+            .flat_map(|r| r.forces.iter().copied())
+            .collect()
+    };
+    let all: Vec<(String, Vec<f64>)> = policies
+        .iter()
+        .map(|(n, rs)| (n.clone(), sel(rs)))
+        .collect();
+    let fmax = all
+        .iter()
+        .flat_map(|a| a.1.iter().copied())
+        .fold(0.0, f64::max);
+    let bins = ((fmax / bin_width).floor() as usize + 1).clamp(1, 400);
+    let hists: Vec<(String, Vec<f64>)> = all
+        .iter()
+        .map(|(n, x)| (n.clone(), histogram(x, bin_width, bins)))
+        .collect();
+    figure(
+        out,
+        &format!("figure{fig}a_{tissue}_bar"),
+        |a| {
+            draw_bar(
+                a,
+                t,
+                &format!("Fig. {fig}(a): mean force ± std, {tissue} tissue"),
+            )
+        },
+        |a| {
+            draw_bar(
+                a,
+                t,
+                &format!("Fig. {fig}(a): mean force ± std, {tissue} tissue"),
+            )
+        },
+    )?;
+    let ht = format!("Fig. {fig}(b): normalised force histogram, {tissue} tissue");
+    figure(
+        out,
+        &format!("figure{fig}b_{tissue}_histogram"),
+        |a| draw_hist(a, &hists, bin_width, &ht),
+        |a| draw_hist(a, &hists, bin_width, &ht),
+    )?;
+    if hists.len() >= 2 {
+        let diff: Vec<f64> = hists[0]
+            .1
+            .iter()
+            .zip(&hists[1].1)
+            .map(|(a, b)| a - b)
+            .collect();
+        let dt = format!("Fig. {fig}(c): histogram difference, {tissue} tissue");
+        let yd = format!("{} − {}", hists[0].0, hists[1].0);
+        figure(
+            out,
+            &format!("figure{fig}c_{tissue}_difference"),
+            |a| draw_diff(a, &diff, bin_width, &dt, &yd),
+            |a| draw_diff(a, &diff, bin_width, &dt, &yd),
+        )?;
+    }
     Ok(())
 }

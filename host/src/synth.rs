@@ -264,167 +264,16 @@ pub fn write_episode(path: &Path, spec: &SynthSpec) -> Result<EpisodeEntry> {
 
 /// Writes one episode to any seekable writer.
 pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<EpisodeEntry> {
-    let opts = mcap::WriteOptions::new()
-        .profile(schemas::topics::PROFILE)
-        .compression(Some(mcap::Compression::Zstd))
-        .compression_threads(0)
-        .chunk_size(Some(spec.chunk_size));
-    let mut out = opts.create(w)?;
-    let mut chans = BTreeMap::new();
-    for t in [
-        Topic::AtiWrench,
-        Topic::Psm1MeasuredJs,
-        Topic::Psm2MeasuredJs,
-        Topic::CameraLeftCompressed,
-        Topic::CameraRightCompressed,
-        Topic::CameraLeftRaw,
-        Topic::CameraRightRaw,
-        Topic::Episode,
-    ] {
-        let sid = out.add_schema(
-            t.schema_name(),
-            t.schema_encoding(),
-            t.schema_text().as_bytes(),
-        )?;
-        let cid = out.add_channel(sid, t.name(), t.message_encoding(), &t.channel_metadata())?;
-        chans.insert(t, cid);
-    }
-    let offset = 1_000_000_000i64;
-    out.write_metadata(&mcap::records::Metadata {
-        name: rec::META_SESSION.into(),
-        metadata: BTreeMap::from([
-            (rec::KEY_SESSION.into(), spec.session.clone()),
-            (rec::KEY_EPISODE.into(), spec.episode.to_string()),
-            (rec::KEY_OPERATOR.into(), "synth".into()),
-            (rec::KEY_TISSUE.into(), spec.tissue.clone()),
-            (rec::KEY_SOFTWARE_VERSION.into(), "host-synth".into()),
-            (rec::KEY_CLOCK_OFFSET_NS.into(), offset.to_string()),
-            (rec::KEY_CLOCK_UNCERTAINTY_NS.into(), "100".into()),
-            (
-                rec::KEY_CLOCK_SOURCE.into(),
-                "CLOCK_MONOTONIC+offset".into(),
-            ),
-        ]),
-    })?;
-
+    let mut out = Out::create(w, spec)?;
     let times = spec.times();
-    // Merge all streams by time (ties: F/T, PSM1, PSM2, right, left, events).
-    let mut evs: Vec<(u64, u8, usize)> = Vec::new();
-    evs.extend(times.ft.iter().enumerate().map(|(i, t)| (*t, 0, i)));
-    evs.extend(times.psm1.iter().enumerate().map(|(i, t)| (*t, 1, i)));
-    evs.extend(times.psm2.iter().enumerate().map(|(i, t)| (*t, 2, i)));
-    evs.extend(times.right.iter().enumerate().map(|(i, t)| (*t, 3, i)));
-    evs.extend(times.left.iter().enumerate().map(|(i, t)| (*t, 4, i)));
-    evs.push((spec.t0_ns, 5, 0));
-    evs.push((times.stop_ns, 5, 1));
-    evs.sort();
-    let mut seq = BTreeMap::<u16, u32>::new();
-    let mut counts = BTreeMap::<String, u64>::new();
     let mut buf = Vec::new();
-    for (t, kind, i) in evs {
-        let tau = spec.tau(t);
+    for (t, kind, i) in merged(spec, &times) {
         buf.clear();
-        let topic = match kind {
-            0 => {
-                let (f, tq) = match &spec.forces {
-                    Some(v) => (v[i], [0.0; 3]),
-                    None => {
-                        let w = wrench_at(tau);
-                        ([w[0], w[1], w[2]], [w[3], w[4], w[5]])
-                    }
-                };
-                let v3 = |a: [f64; 3]| Vector3 {
-                    x: a[0],
-                    y: a[1],
-                    z: a[2],
-                };
-                let m = WrenchStamped {
-                    header: header(t, "ft_sensor"),
-                    wrench: Wrench {
-                        force: v3(f),
-                        torque: v3(tq),
-                    },
-                };
-                schemas::cdr::encode(&m, &mut buf)?;
-                Topic::AtiWrench
-            }
-            1 | 2 => {
-                let arm = (kind - 1) as usize;
-                let m = JointState {
-                    header: header(t, ""),
-                    name: PSM_JOINT_NAMES.iter().map(|s| s.to_string()).collect(),
-                    position: (0..7).map(|j| joint_at(arm, j, tau)).collect(),
-                    velocity: (0..7).map(|j| joint_vel_at(arm, j, tau)).collect(),
-                    effort: vec![0.0; 7],
-                };
-                schemas::cdr::encode(&m, &mut buf)?;
-                if arm == 0 {
-                    Topic::Psm1MeasuredJs
-                } else {
-                    Topic::Psm2MeasuredJs
-                }
-            }
-            3 | 4 => {
-                let eye = (4 - kind) as usize;
-                let frame_id = if eye == 0 { "left" } else { "right" };
-                if let Some(enc) = &spec.raw_encoding {
-                    let m = raw_image(
-                        header(t, frame_id),
-                        spec.width,
-                        spec.height,
-                        enc,
-                        frame_colour(eye, i),
-                    );
-                    schemas::cdr::encode(&m, &mut buf)?;
-                    if eye == 0 {
-                        Topic::CameraLeftRaw
-                    } else {
-                        Topic::CameraRightRaw
-                    }
-                } else {
-                    let m = CompressedImage {
-                        header: header(t, frame_id),
-                        format: "jpeg".into(),
-                        data: if spec.textured {
-                            textured_jpeg(spec.width, spec.height, frame_colour(eye, i), i)
-                        } else {
-                            jpeg(spec.width, spec.height, frame_colour(eye, i))
-                        },
-                    };
-                    schemas::cdr::encode(&m, &mut buf)?;
-                    if eye == 0 {
-                        Topic::CameraLeftCompressed
-                    } else {
-                        Topic::CameraRightCompressed
-                    }
-                }
-            }
-            _ => {
-                let m = EpisodeEvent {
-                    header: header(t, ""),
-                    episode: spec.episode,
-                    event: if i == 0 { "start" } else { "stop" }.into(),
-                };
-                schemas::cdr::encode(&m, &mut buf)?;
-                Topic::Episode
-            }
-        };
+        let topic = encode_sample(spec, t, kind, i, &mut buf)?;
         if spec.omit.contains(&topic) {
             continue;
         }
-        let cid = chans[&topic];
-        let s = seq.entry(cid).or_insert(0);
-        *s += 1;
-        out.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: cid,
-                sequence: *s,
-                log_time: t,
-                publish_time: t,
-            },
-            &buf,
-        )?;
-        *counts.entry(topic.name().to_owned()).or_default() += 1;
+        out.write(topic, t, &buf)?;
     }
     // Label event after stop, as the operator presses a key.
     if matches!(spec.label, Label::Success | Label::Failure) {
@@ -435,21 +284,9 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
             event: spec.label.as_str().into(),
         };
         schemas::cdr::encode(&m, &mut buf)?;
-        let cid = chans[&Topic::Episode];
-        let s = seq.entry(cid).or_insert(0);
-        *s += 1;
-        out.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: cid,
-                sequence: *s,
-                log_time: times.stop_ns + 1,
-                publish_time: times.stop_ns + 1,
-            },
-            &buf,
-        )?;
-        *counts.entry(Topic::Episode.name().to_owned()).or_default() += 1;
+        out.write(Topic::Episode, times.stop_ns + 1, &buf)?;
     }
-    out.write_metadata(&mcap::records::Metadata {
+    out.mcap.write_metadata(&mcap::records::Metadata {
         name: rec::META_EPISODE.into(),
         metadata: BTreeMap::from([
             (rec::KEY_LABEL.into(), spec.label.as_str().into()),
@@ -457,7 +294,7 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
             (rec::KEY_STOP_NS.into(), times.stop_ns.to_string()),
         ]),
     })?;
-    out.finish()?;
+    out.mcap.finish()?;
     Ok(EpisodeEntry {
         episode: spec.episode,
         file: String::new(),
@@ -465,8 +302,204 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
         start_ns: spec.t0_ns,
         stop_ns: times.stop_ns,
         duration_s: (times.stop_ns - spec.t0_ns) as f64 * 1e-9,
-        messages: counts,
+        messages: out.counts,
         dropped: BTreeMap::new(),
+    })
+}
+
+/// An episode's MCAP being written: its channels, their sequence numbers and message
+/// counts.
+struct Out<W: Write + Seek> {
+    mcap: mcap::Writer<W>,
+    chans: BTreeMap<Topic, u16>,
+    seq: BTreeMap<u16, u32>,
+    counts: BTreeMap<String, u64>,
+}
+
+impl<W: Write + Seek> Out<W> {
+    /// Starts the file: every topic's schema and channel, and the session metadata.
+    fn create(w: W, spec: &SynthSpec) -> Result<Self> {
+        let opts = mcap::WriteOptions::new()
+            .profile(schemas::topics::PROFILE)
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .chunk_size(Some(spec.chunk_size));
+        let mut out = opts.create(w)?;
+        let mut chans = BTreeMap::new();
+        for t in [
+            Topic::AtiWrench,
+            Topic::Psm1MeasuredJs,
+            Topic::Psm2MeasuredJs,
+            Topic::CameraLeftCompressed,
+            Topic::CameraRightCompressed,
+            Topic::CameraLeftRaw,
+            Topic::CameraRightRaw,
+            Topic::Episode,
+        ] {
+            let sid = out.add_schema(
+                t.schema_name(),
+                t.schema_encoding(),
+                t.schema_text().as_bytes(),
+            )?;
+            let cid =
+                out.add_channel(sid, t.name(), t.message_encoding(), &t.channel_metadata())?;
+            chans.insert(t, cid);
+        }
+        let offset = 1_000_000_000i64;
+        out.write_metadata(&mcap::records::Metadata {
+            name: rec::META_SESSION.into(),
+            metadata: BTreeMap::from([
+                (rec::KEY_SESSION.into(), spec.session.clone()),
+                (rec::KEY_EPISODE.into(), spec.episode.to_string()),
+                (rec::KEY_OPERATOR.into(), "synth".into()),
+                (rec::KEY_TISSUE.into(), spec.tissue.clone()),
+                (rec::KEY_SOFTWARE_VERSION.into(), "host-synth".into()),
+                (rec::KEY_CLOCK_OFFSET_NS.into(), offset.to_string()),
+                (rec::KEY_CLOCK_UNCERTAINTY_NS.into(), "100".into()),
+                (
+                    rec::KEY_CLOCK_SOURCE.into(),
+                    "CLOCK_MONOTONIC+offset".into(),
+                ),
+            ]),
+        })?;
+        Ok(Out {
+            mcap: out,
+            chans,
+            seq: BTreeMap::new(),
+            counts: BTreeMap::new(),
+        })
+    }
+
+    /// Writes one encoded message on `topic`'s channel at `t`.
+    fn write(&mut self, topic: Topic, t: u64, data: &[u8]) -> Result<()> {
+        let cid = self.chans[&topic];
+        let s = self.seq.entry(cid).or_insert(0);
+        *s += 1;
+        self.mcap.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: cid,
+                sequence: *s,
+                log_time: t,
+                publish_time: t,
+            },
+            data,
+        )?;
+        *self.counts.entry(topic.name().to_owned()).or_default() += 1;
+        Ok(())
+    }
+}
+
+/// Every sample of the episode as (time, kind, index in its stream), merged by time
+/// (ties: F/T 0, PSM1 1, PSM2 2, right 3, left 4, events 5: start, stop).
+fn merged(spec: &SynthSpec, times: &SynthTimes) -> Vec<(u64, u8, usize)> {
+    let mut evs: Vec<(u64, u8, usize)> = Vec::new();
+    evs.extend(times.ft.iter().enumerate().map(|(i, t)| (*t, 0, i)));
+    evs.extend(times.psm1.iter().enumerate().map(|(i, t)| (*t, 1, i)));
+    evs.extend(times.psm2.iter().enumerate().map(|(i, t)| (*t, 2, i)));
+    evs.extend(times.right.iter().enumerate().map(|(i, t)| (*t, 3, i)));
+    evs.extend(times.left.iter().enumerate().map(|(i, t)| (*t, 4, i)));
+    evs.push((spec.t0_ns, 5, 0));
+    evs.push((times.stop_ns, 5, 1));
+    evs.sort();
+    evs
+}
+
+/// Encodes sample `i` of stream `kind` (see [`merged`]) at `t` into `buf`; returns its
+/// topic.
+fn encode_sample(spec: &SynthSpec, t: u64, kind: u8, i: usize, buf: &mut Vec<u8>) -> Result<Topic> {
+    let tau = spec.tau(t);
+    Ok(match kind {
+        0 => {
+            let (f, tq) = match &spec.forces {
+                Some(v) => (v[i], [0.0; 3]),
+                None => {
+                    let w = wrench_at(tau);
+                    ([w[0], w[1], w[2]], [w[3], w[4], w[5]])
+                }
+            };
+            let v3 = |a: [f64; 3]| Vector3 {
+                x: a[0],
+                y: a[1],
+                z: a[2],
+            };
+            let m = WrenchStamped {
+                header: header(t, "ft_sensor"),
+                wrench: Wrench {
+                    force: v3(f),
+                    torque: v3(tq),
+                },
+            };
+            schemas::cdr::encode(&m, buf)?;
+            Topic::AtiWrench
+        }
+        1 | 2 => {
+            let arm = (kind - 1) as usize;
+            let m = JointState {
+                header: header(t, ""),
+                name: PSM_JOINT_NAMES.iter().map(|s| s.to_string()).collect(),
+                position: (0..7).map(|j| joint_at(arm, j, tau)).collect(),
+                velocity: (0..7).map(|j| joint_vel_at(arm, j, tau)).collect(),
+                effort: vec![0.0; 7],
+            };
+            schemas::cdr::encode(&m, buf)?;
+            if arm == 0 {
+                Topic::Psm1MeasuredJs
+            } else {
+                Topic::Psm2MeasuredJs
+            }
+        }
+        3 | 4 => encode_frame(spec, t, (4 - kind) as usize, i, buf)?,
+        _ => {
+            let m = EpisodeEvent {
+                header: header(t, ""),
+                episode: spec.episode,
+                event: if i == 0 { "start" } else { "stop" }.into(),
+            };
+            schemas::cdr::encode(&m, buf)?;
+            Topic::Episode
+        }
+    })
+}
+
+/// Encodes frame `i` of camera `eye` (0 left, 1 right), raw or JPEG as `spec` says.
+fn encode_frame(
+    spec: &SynthSpec,
+    t: u64,
+    eye: usize,
+    i: usize,
+    buf: &mut Vec<u8>,
+) -> Result<Topic> {
+    let frame_id = if eye == 0 { "left" } else { "right" };
+    Ok(if let Some(enc) = &spec.raw_encoding {
+        let m = raw_image(
+            header(t, frame_id),
+            spec.width,
+            spec.height,
+            enc,
+            frame_colour(eye, i),
+        );
+        schemas::cdr::encode(&m, buf)?;
+        if eye == 0 {
+            Topic::CameraLeftRaw
+        } else {
+            Topic::CameraRightRaw
+        }
+    } else {
+        let m = CompressedImage {
+            header: header(t, frame_id),
+            format: "jpeg".into(),
+            data: if spec.textured {
+                textured_jpeg(spec.width, spec.height, frame_colour(eye, i), i)
+            } else {
+                jpeg(spec.width, spec.height, frame_colour(eye, i))
+            },
+        };
+        schemas::cdr::encode(&m, buf)?;
+        if eye == 0 {
+            Topic::CameraLeftCompressed
+        } else {
+            Topic::CameraRightCompressed
+        }
     })
 }
 
