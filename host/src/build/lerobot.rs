@@ -10,7 +10,7 @@
 //! `image` features (PNG bytes embedded in the parquet as the HF `Image` struct), which
 //! v2.1 allows without video.
 //!
-//! The LeRobot pass of a build ([`write`]) runs after the conversion pass, once every
+//! The LeRobot pass of a build (`write`) runs after the conversion pass, once every
 //! episode's index is known: it decodes the frames again and streams them into the
 //! episodes' files, then writes the metadata.
 

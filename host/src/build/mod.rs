@@ -171,7 +171,6 @@ fn convert_all(
 }
 
 /// Each input's outcome, and the episodes that converted.
-#[allow(clippy::type_complexity)]
 fn outcomes(
     converted: &[(usize, Found, Result<Episode>)],
 ) -> (Vec<Outcome>, Vec<(usize, &Found, &Episode)>) {
