@@ -49,23 +49,60 @@ const HEIGHT: f64 = 480.0;
 /// bottom (tick labels and the axis name).
 const MARGIN: (f64, f64, f64, f64) = (80.0, 20.0, 44.0, 56.0);
 
+/// A point a log chart can draw.
+fn shown(p: &&(f64, f64)) -> bool {
+    p.0.is_finite() && p.1.is_finite() && p.1 > 0.0
+}
+
+/// The plot area and its ranges: x from 0 to `x_max`, y (log) from `lo` to `hi`.
+struct Area {
+    x_max: f64,
+    lo: f64,
+    hi: f64,
+    /// Left and top edges, width and height, in SVG units.
+    l: f64,
+    t: f64,
+    pw: f64,
+    ph: f64,
+}
+
+impl Area {
+    /// Ranges that hold every shown point of `series` (y with 10% to spare).
+    fn of(series: &[Series]) -> Self {
+        let pts = || series.iter().flat_map(|s| s.points.iter().filter(shown));
+        let x_max = pts().map(|p| p.0).fold(1.0f64, f64::max);
+        let (lo, hi) = pts().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let (lo, hi) = if lo <= hi {
+            (lo * 0.9, hi * 1.1)
+        } else {
+            (1e-3, 1.0)
+        };
+        let (l, r, t, b) = MARGIN;
+        Area {
+            x_max,
+            lo,
+            hi,
+            l,
+            t,
+            pw: WIDTH - l - r,
+            ph: HEIGHT - t - b,
+        }
+    }
+
+    fn sx(&self, x: f64) -> f64 {
+        self.l + x / self.x_max * self.pw
+    }
+
+    fn sy(&self, y: f64) -> f64 {
+        let (lo, hi) = (self.lo.ln(), self.hi.ln());
+        self.t + self.ph - (y.ln() - lo) / (hi - lo) * self.ph
+    }
+}
+
 /// A chart of `series` with a linear x axis from 0 and a log y axis (points with y <= 0
 /// or not finite are left out). Series without points get no legend entry.
 fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> String {
-    let shown = |p: &&(f64, f64)| p.0.is_finite() && p.1.is_finite() && p.1 > 0.0;
-    let pts = || series.iter().flat_map(|s| s.points.iter().filter(shown));
-    let x_max = pts().map(|p| p.0).fold(1.0f64, f64::max);
-    let (lo, hi) = pts().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-    let (lo, hi) = if lo <= hi {
-        (lo * 0.9, hi * 1.1)
-    } else {
-        (1e-3, 1.0)
-    };
-    let (l, r, t, b) = MARGIN;
-    let (pw, ph) = (WIDTH - l - r, HEIGHT - t - b);
-    let sx = |x: f64| l + x / x_max * pw;
-    let sy = |y: f64| t + ph - (y.ln() - lo.ln()) / (hi.ln() - lo.ln()) * ph;
-
+    let area = Area::of(series);
     let mut s = String::new();
     let _ = write!(
         s,
@@ -77,9 +114,31 @@ fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> Stri
         WIDTH / 2.0,
         xml(title)
     );
-    // Grid and tick labels.
-    for x in linear_ticks(x_max) {
-        let px = sx(x);
+    axes(&mut s, &area, x_desc, y_desc);
+    for se in series {
+        let line: Vec<String> = se
+            .points
+            .iter()
+            .filter(shown)
+            .map(|&(x, y)| format!("{:.1},{:.1}", area.sx(x), area.sy(y)))
+            .collect();
+        let _ = writeln!(
+            s,
+            r#"<polyline fill="none" stroke="{}" stroke-width="1.5" points="{}"/>"#,
+            se.colour,
+            line.join(" ")
+        );
+    }
+    legend(&mut s, &area, series);
+    s.push_str("</svg>\n");
+    s
+}
+
+/// The grid with its tick labels, the frame and the axes' names.
+fn axes(s: &mut String, a: &Area, x_desc: &str, y_desc: &str) {
+    let (l, t, pw, ph) = (a.l, a.t, a.pw, a.ph);
+    for x in linear_ticks(a.x_max) {
+        let px = a.sx(x);
         let _ = writeln!(
             s,
             r##"<line x1="{px:.1}" y1="{t}" x2="{px:.1}" y2="{:.1}" stroke="#e0e0e0"/><text x="{px:.1}" y="{:.1}" text-anchor="middle">{}</text>"##,
@@ -88,8 +147,8 @@ fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> Stri
             tick_label(x)
         );
     }
-    for y in log_ticks(lo, hi) {
-        let py = sy(y);
+    for y in log_ticks(a.lo, a.hi) {
+        let py = a.sy(y);
         let _ = writeln!(
             s,
             r##"<line x1="{l}" y1="{py:.1}" x2="{:.1}" y2="{py:.1}" stroke="#e0e0e0"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##,
@@ -99,7 +158,6 @@ fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> Stri
             tick_label(y)
         );
     }
-    // Axes and their names.
     let _ = writeln!(
         s,
         r#"<rect x="{l}" y="{t}" width="{pw}" height="{ph}" fill="none" stroke="black"/>
@@ -112,34 +170,23 @@ fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> Stri
         t + ph / 2.0,
         xml(y_desc)
     );
-    // The series, then their legend (top right, inside the plot).
-    for se in series {
-        let line: Vec<String> = se
-            .points
-            .iter()
-            .filter(shown)
-            .map(|&(x, y)| format!("{:.1},{:.1}", sx(x), sy(y)))
-            .collect();
-        let _ = writeln!(
-            s,
-            r#"<polyline fill="none" stroke="{}" stroke-width="1.5" points="{}"/>"#,
-            se.colour,
-            line.join(" ")
-        );
-    }
-    let legend: Vec<&Series> = series
+}
+
+/// The legend, top right inside the plot: one entry per series with points.
+fn legend(s: &mut String, a: &Area, series: &[Series]) {
+    let entries: Vec<&Series> = series
         .iter()
         .filter(|se| se.points.iter().any(|p| shown(&p)))
         .collect();
-    let (lw, lx) = (150.0, l + pw - 160.0);
+    let (lw, lx) = (150.0, a.l + a.pw - 160.0);
     let _ = writeln!(
         s,
         r#"<rect x="{lx}" y="{}" width="{lw}" height="{}" fill="white" stroke="black"/>"#,
-        t + 10.0,
-        8.0 + 20.0 * legend.len() as f64
+        a.t + 10.0,
+        8.0 + 20.0 * entries.len() as f64
     );
-    for (i, se) in legend.iter().enumerate() {
-        let y = t + 28.0 + 20.0 * i as f64;
+    for (i, se) in entries.iter().enumerate() {
+        let y = a.t + 28.0 + 20.0 * i as f64;
         let _ = writeln!(
             s,
             r#"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="1.5"/><text x="{:.1}" y="{:.1}">{}</text>"#,
@@ -153,8 +200,6 @@ fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> Stri
             xml(&se.label)
         );
     }
-    s.push_str("</svg>\n");
-    s
 }
 
 /// Ticks at 0 and multiples of 1, 2 or 5 × 10^k, about five over `0..=max`.
