@@ -9,8 +9,12 @@ pub mod samples;
 pub mod cdr;
 pub mod control;
 pub mod convert;
+#[cfg(feature = "frames")]
+pub mod frames;
 pub mod msgs;
 pub mod preprocess;
+#[cfg(feature = "read")]
+pub mod read;
 pub mod recording;
 pub mod rings;
 pub mod ros2msg;
