@@ -215,6 +215,8 @@ pub struct Rollout {
     pub success: bool,
     pub tissue: String,
     pub forces: Vec<f64>,
+    /// The simulated rig's judge, when the recording carries it.
+    pub outcome: Option<schemas::sim_api::Outcome>,
 }
 
 /// Loads a rollout recording (unfinished files are read as far as they go).
@@ -236,6 +238,9 @@ pub fn load_rollout(path: &Path) -> Result<Rollout> {
             .iter()
             .map(|w| (w.wrench[0].powi(2) + w.wrench[1].powi(2) + w.wrench[2].powi(2)).sqrt())
             .collect(),
+        outcome: scan
+            .meta(rec::META_EPISODE, rec::KEY_OUTCOME)
+            .and_then(|j| serde_json::from_str(j).ok()),
     })
 }
 
@@ -685,6 +690,25 @@ pub fn write_outputs(
         }
         table_figures(out, policies, t, 3 + i, &tissue, bin_width, split_tissue)?;
     }
+    let judged: Vec<(String, Vec<crate::phases::Judged>)> = policies
+        .iter()
+        .map(|(n, rs)| {
+            let j = rs
+                .iter()
+                .map(|r| crate::phases::Judged {
+                    tissue: &r.tissue,
+                    success: r.success,
+                    outcome: r.outcome.as_ref(),
+                })
+                .collect();
+            (n.clone(), j)
+        })
+        .collect();
+    let phases = crate::phases::rows(&judged, split_tissue);
+    let phases_md = crate::phases::markdown(&phases);
+    std::fs::write(out.join("phases.md"), &phases_md)?;
+    std::fs::write(out.join("phases.csv"), crate::phases::csv(&phases))?;
+    md += &phases_md;
     std::fs::write(out.join("tables.md"), md)?;
     let mut by_policy = BTreeMap::new();
     for (n, rs) in policies {
@@ -696,7 +720,7 @@ pub fn write_outputs(
     std::fs::write(
         out.join("report.json"),
         serde_json::to_vec_pretty(
-            &serde_json::json!({"tables": tables, "rollouts": by_policy, "reference": reference}),
+            &serde_json::json!({"tables": tables, "phases": phases, "rollouts": by_policy, "reference": reference}),
         )?,
     )?;
     Ok(())

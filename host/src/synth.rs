@@ -304,6 +304,7 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
         duration_s: (times.stop_ns - spec.t0_ns) as f64 * 1e-9,
         messages: out.counts,
         dropped: BTreeMap::new(),
+        outcome: None,
     })
 }
 

@@ -51,6 +51,8 @@ pub const KEY_CALIBRATION_SOURCE: &str = "source";
 pub const KEY_LABEL: &str = "label";
 pub const KEY_START_NS: &str = "start_ns";
 pub const KEY_STOP_NS: &str = "stop_ns";
+/// In [`META_EPISODE`] on a simulated rig: the judge's [`crate::sim_api::Outcome`] as JSON.
+pub const KEY_OUTCOME: &str = "outcome";
 
 /// How an episode was labelled by the operator.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -102,6 +104,9 @@ pub struct EpisodeEntry {
     /// Samples the recorder lost per topic name (it fell behind a ring).
     #[serde(default)]
     pub dropped: BTreeMap<String, u64>,
+    /// The simulated rig's judge at the stop: how far the attempt got.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outcome: Option<crate::sim_api::Outcome>,
 }
 
 /// `session.json`: what a session holds, rewritten (atomically) after every episode.

@@ -137,9 +137,90 @@ pub struct Outcome {
     pub slips: u32,
     /// Whether any arm is in FAULT.
     pub arm_fault: bool,
+    /// Time of the first contact of a tool with the tissue or the board, s.
+    #[serde(default)]
+    pub first_contact_s: Option<f64>,
+    /// Closest any tool tip came to the grasp point (the resting flap's tip), mm.
+    #[serde(default)]
+    pub closest_tip_mm: Option<f64>,
+    /// Farthest any tool tip got from where it started, mm.
+    #[serde(default)]
+    pub max_travel_mm: f64,
+    /// Where each tool tip (PSM1, PSM2) ended, in the board's frame, mm.
+    #[serde(default)]
+    pub final_tip_mm: [[f64; 3]; 2],
+}
+
+/// How far an attempt got, in the order the task is done: each phase implies the ones
+/// before it were reached (except that a tool may touch the board before approaching).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    /// No tool tip travelled [`Phase::MOVED_MM`].
+    NeverMoved,
+    /// A tool moved, but never came within [`Phase::APPROACH_MM`] of the grasp point.
+    Moved,
+    /// A tool tip came within [`Phase::APPROACH_MM`] of the grasp point, without contact.
+    Approached,
+    /// A tool touched the tissue or the board, without grasping the flap.
+    Touched,
+    /// The flap was grasped, but never lifted to the uncover angle.
+    Grasped,
+    /// Grasped and lifted past the uncover angle, but not held (dropped, slipped, too short).
+    Uncovered,
+    /// Uncovered and held to the end (the paper's conditions a and b).
+    Held,
+}
+
+impl Phase {
+    /// Travel that counts as having moved, mm (well above servo noise).
+    pub const MOVED_MM: f64 = 5.0;
+    /// Distance to the grasp point that counts as an approach, mm (2.5× the grasp radius).
+    pub const APPROACH_MM: f64 = 10.0;
+
+    pub const ALL: [Phase; 7] = [
+        Phase::NeverMoved,
+        Phase::Moved,
+        Phase::Approached,
+        Phase::Touched,
+        Phase::Grasped,
+        Phase::Uncovered,
+        Phase::Held,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Phase::NeverMoved => "never moved",
+            Phase::Moved => "moved",
+            Phase::Approached => "approached",
+            Phase::Touched => "touched",
+            Phase::Grasped => "grasped",
+            Phase::Uncovered => "uncovered",
+            Phase::Held => "held",
+        }
+    }
 }
 
 impl Outcome {
+    /// The furthest phase reached.
+    pub fn phase(&self) -> Phase {
+        if self.held_without_drop {
+            Phase::Held
+        } else if self.grasped_and_uncovered {
+            Phase::Uncovered
+        } else if self.grasps > 0 {
+            Phase::Grasped
+        } else if self.first_contact_s.is_some() {
+            Phase::Touched
+        } else if self.closest_tip_mm.is_some_and(|d| d <= Phase::APPROACH_MM) {
+            Phase::Approached
+        } else if self.max_travel_mm >= Phase::MOVED_MM {
+            Phase::Moved
+        } else {
+            Phase::NeverMoved
+        }
+    }
+
     /// The one-line summary an operator reads.
     pub fn summary(&self) -> String {
         format!(
@@ -186,6 +267,31 @@ mod tests {
         assert_eq!(v["episode_id"], 3);
         let back: OutcomeReply = serde_json::from_value(v).unwrap();
         assert_eq!(back, r);
+    }
+
+    #[test]
+    fn phase_is_the_furthest_reached() {
+        let mut o = Outcome::default();
+        assert_eq!(o.phase(), Phase::NeverMoved);
+        o.max_travel_mm = 30.0;
+        o.closest_tip_mm = Some(25.0);
+        assert_eq!(o.phase(), Phase::Moved);
+        o.closest_tip_mm = Some(6.0);
+        assert_eq!(o.phase(), Phase::Approached);
+        o.first_contact_s = Some(3.2);
+        assert_eq!(o.phase(), Phase::Touched);
+        o.grasps = 1;
+        assert_eq!(o.phase(), Phase::Grasped);
+        o.grasped_and_uncovered = true;
+        assert_eq!(o.phase(), Phase::Uncovered);
+        o.held_without_drop = true;
+        assert_eq!(o.phase(), Phase::Held);
+        // Records written before the tool tracking parse, as "never moved".
+        let old = r#"{"grasped_and_uncovered":false,"held_without_drop":false,"not_damaged":true,
+            "success":false,"t":16.0,"mean_force_n":0.0,"max_force_n":0.0,"longest_hold_s":0.0,
+            "max_angle_deg":0.0,"grasps":0,"air_grasps":0,"drops":0,"slips":0,"arm_fault":false}"#;
+        let o: Outcome = serde_json::from_str(old).unwrap();
+        assert_eq!(o.phase(), Phase::NeverMoved);
     }
 
     #[test]

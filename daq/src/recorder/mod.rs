@@ -61,6 +61,8 @@ pub enum Command {
     Stop {
         stop_mono_ns: u64,
         label: rec::Label,
+        /// More keys for the episode's end record ([`rec::META_EPISODE`]).
+        extra: BTreeMap<String, String>,
     },
     Shutdown,
 }
@@ -221,10 +223,16 @@ impl Recorder {
     }
 
     /// Ends the episode at `stop_mono_ns`; an [`Event::Closed`] follows.
-    pub fn stop_episode(&self, stop_mono_ns: u64, label: rec::Label) {
+    pub fn stop_episode(
+        &self,
+        stop_mono_ns: u64,
+        label: rec::Label,
+        extra: BTreeMap<String, String>,
+    ) {
         let _ = self.tx.send(Command::Stop {
             stop_mono_ns,
             label,
+            extra,
         });
     }
 
@@ -296,6 +304,8 @@ struct Open {
     w: FileEpisode,
     start: u64,
     stop: Option<(u64, rec::Label)>,
+    /// More keys for the end record, given at the stop.
+    extra: BTreeMap<String, String>,
     forced: bool,
 }
 
@@ -345,9 +355,11 @@ impl Worker {
                     Ok(Command::Stop {
                         stop_mono_ns,
                         label,
+                        extra,
                     }) => {
                         if let Some(o) = &mut self.ep {
                             o.stop.get_or_insert((stop_mono_ns, label));
+                            o.extra = extra;
                         }
                     }
                     Ok(Command::Shutdown) | Err(std::sync::mpsc::TryRecvError::Disconnected) => {
@@ -453,13 +465,14 @@ impl Worker {
             w,
             start,
             stop: None,
+            extra: BTreeMap::new(),
             forced: false,
         });
         Ok(())
     }
 
     fn close(&mut self) {
-        let Some(o) = self.ep.take() else { return };
+        let Some(mut o) = self.ep.take() else { return };
         let (stop, label) = o.stop.unwrap_or((mono_now_ns(), rec::Label::Unlabelled));
         let mut dropped = BTreeMap::new();
         let mut jitter = BTreeMap::new();
@@ -505,6 +518,7 @@ impl Worker {
             device_lost.insert(w.c.name.clone(), lost);
             meta.insert("device_lost:/ati/wrench".into(), lost.to_string());
         }
+        meta.extend(std::mem::take(&mut o.extra));
         let messages = o.w.message_counts();
         let file =
             o.w.path()

@@ -29,7 +29,7 @@ use mcap::records::Metadata;
 use schemas::clock::{mono_now_ns, wall_now_ns, WallOffset};
 use schemas::control::{Command, Reply, SessionState, Status, StreamStatus};
 use schemas::recording::{self as rec, EpisodeEntry, Label, SessionIndex};
-use schemas::sim_api::EpisodeSpec;
+use schemas::sim_api::{EpisodeSpec, Outcome};
 use schemas::{EpisodeEvent, EpisodeEventKind};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -75,6 +75,8 @@ enum State {
         episode: u32,
         discard: bool,
         label: Label,
+        /// The simulated world's verdict at the stop.
+        outcome: Option<Box<Outcome>>,
     },
 }
 
@@ -355,6 +357,7 @@ impl Controller<'_> {
                     label,
                     discard,
                     episode,
+                    ..
                 } = &mut self.state
                 {
                     if l == Label::Discarded {
@@ -596,12 +599,20 @@ impl Controller<'_> {
             self.event(episode, EpisodeEventKind::Discard);
         }
         self.event(episode, EpisodeEventKind::Stop);
+        let mut extra = BTreeMap::new();
+        if let Some(o) = &outcome {
+            extra.insert(
+                rec::KEY_OUTCOME.to_owned(),
+                serde_json::to_string(o).unwrap_or_default(),
+            );
+        }
         self.recorder
-            .stop_episode(stop, if discard { Label::Discarded } else { label });
+            .stop_episode(stop, if discard { Label::Discarded } else { label }, extra);
         self.state = State::Closing {
             episode,
             discard,
             label,
+            outcome: outcome.clone().map(Box::new),
         };
         let judged = outcome
             .as_ref()
@@ -630,12 +641,16 @@ impl Controller<'_> {
             error,
             forced,
         } = e;
-        let (label, discard) = match self.state {
-            State::Closing { label, discard, .. } => (label, discard),
-            State::Recording { label, .. } => (label, false),
-            State::Idle => (Label::Unlabelled, false),
+        let (label, discard, outcome) = match std::mem::replace(&mut self.state, State::Idle) {
+            State::Closing {
+                label,
+                discard,
+                outcome,
+                ..
+            } => (label, discard, outcome.map(|o| *o)),
+            State::Recording { label, .. } => (label, false, None),
+            State::Idle => (Label::Unlabelled, false, None),
         };
-        self.state = State::Idle;
         let entry = EpisodeEntry {
             episode,
             file: file.clone(),
@@ -645,6 +660,7 @@ impl Controller<'_> {
             duration_s: stop_mono_ns.saturating_sub(start_mono_ns) as f64 / 1e9,
             messages: messages.clone(),
             dropped: dropped.clone(),
+            outcome,
         };
         self.idx.episodes.push(entry);
         let summary = serde_json::json!({

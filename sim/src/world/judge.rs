@@ -1,7 +1,12 @@
 //! The outcome judge: per-tick tallies of force, grasps and releases, and the verdict
 //! under the paper's three success conditions.
 
+use crate::vec3::{norm, sub};
 use serde::{Deserialize, Serialize};
+
+fn mm(v: [f64; 3]) -> [f64; 3] {
+    [v[0] * 1e3, v[1] * 1e3, v[2] * 1e3]
+}
 
 /// Why a grasp ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -42,6 +47,41 @@ pub struct Tally {
     pub longest_hold_s: f64,
     /// Releases (drop or slip) after the flap was first uncovered.
     pub releases_after_uncover: u32,
+    /// How far each tool got: where a failed attempt stopped.
+    pub tools: [ToolTrack; 2],
+}
+
+/// One tool's path over the episode, in board coordinates (what a failed rollout's
+/// record needs to say how far it got).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ToolTrack {
+    /// Tip at the first tick, m.
+    pub start: Option<[f64; 3]>,
+    /// Tip at the latest tick, m.
+    pub last: [f64; 3],
+    /// Farthest the tip got from its start, m.
+    pub max_travel: f64,
+    /// Closest the tip came to the resting flap's tip (the grasp point), m.
+    pub closest_to_grasp_point: Option<f64>,
+    /// Time of the tip's first contact with the tissue or the board, s.
+    pub first_contact_t: Option<f64>,
+}
+
+impl ToolTrack {
+    /// Counts one tick at episode time `t`: the tip at `tip_b`, the grasp point at
+    /// `grasp_b` (both in B), `touching` whether it presses on the tissue or board.
+    pub(super) fn record(&mut self, t: f64, tip_b: [f64; 3], grasp_b: [f64; 3], touching: bool) {
+        let start = *self.start.get_or_insert(tip_b);
+        self.last = tip_b;
+        self.max_travel = self.max_travel.max(norm(sub(tip_b, start)));
+        let d = norm(sub(tip_b, grasp_b));
+        if self.closest_to_grasp_point.is_none_or(|c| d < c) {
+            self.closest_to_grasp_point = Some(d);
+        }
+        if touching && self.first_contact_t.is_none() {
+            self.first_contact_t = Some(t);
+        }
+    }
 }
 
 impl Tally {
@@ -106,6 +146,11 @@ impl Tally {
             && still_up
             && self.longest_hold_s + 1e-9 >= judge.min_hold_s;
         let c = !self.damaged;
+        let [t0, t1] = &self.tools;
+        let earliest = |a: Option<f64>, b: Option<f64>| match (a, b) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
         Outcome {
             grasped_and_uncovered: a,
             held_without_drop: b,
@@ -125,6 +170,11 @@ impl Tally {
             drops: self.drops,
             slips: self.slips,
             arm_fault,
+            first_contact_s: earliest(t0.first_contact_t, t1.first_contact_t),
+            closest_tip_mm: earliest(t0.closest_to_grasp_point, t1.closest_to_grasp_point)
+                .map(|m| m * 1e3),
+            max_travel_mm: t0.max_travel.max(t1.max_travel) * 1e3,
+            final_tip_mm: [mm(t0.last), mm(t1.last)],
         }
     }
 }

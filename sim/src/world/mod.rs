@@ -193,6 +193,10 @@ impl World {
         let tip_b = self.pose.to_board(self.arms[i].tip);
         let vel_b = self.pose.vec_to_board(self.arms[i].tip_velocity);
         let contact = tissue::surface_contact(&self.cfg, self.contact_k, tip_b, vel_b, lifted);
+        let grasp_point = tissue::flap_tip_b(&self.cfg, 0.0);
+        // Stamped with the tick being computed (the tally's other records use the same).
+        let t = (self.tick + 1) as f64 * self.dt;
+        self.tally.tools[i].record(t, tip_b, grasp_point, contact.pen > 0.0);
         let mut f_on_tissue = contact.force;
         if let Some(t) = contact.torque {
             *torque_b = add(*torque_b, t);
