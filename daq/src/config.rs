@@ -6,9 +6,16 @@
 //! Addresses are parsed here, so a bad one is reported with its key before anything
 //! starts. See `daq/rigs/stanford-dvrk.toml` for a commented example.
 
+use crate::drivers::ati::can::{self, cannelloni, AtiCanConfig, CanCalibration};
+use crate::drivers::ati::rdt::{AtiConfig as RdtConfig, BiasMode, StreamMode};
+use crate::drivers::ati::serial::AtiSerialConfig;
+use crate::drivers::ati::{
+    force_unit_to_newton, torque_unit_to_newton_metre, Calibration, TransportConfig,
+};
 use serde::{Deserialize, Serialize};
 use std::net::{IpAddr, SocketAddr};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 /// Why a rig file was refused.
 #[derive(Debug, thiserror::Error)]
@@ -112,23 +119,24 @@ impl Default for RecorderConfig {
     }
 }
 
-/// ATI Net F/T over RDT (UDP).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+/// The F/T sensor: the keys every transport has, and those of its transport
+/// (`transport = "rdt" | "can" | "serial"`, default `rdt`, so rig files written before
+/// CAN and serial existed parse unchanged).
+///
+/// Read through [`RawAtiSection`] (one flat table, so that an unknown key is refused
+/// with its line) and written back the same way (`daq check` prints only the keys of
+/// the chosen transport, defaults filled in).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "RawAtiSection", into = "RawAtiSection")]
 pub struct AtiSection {
-    /// `rdt` (Net F/T). CAN and serial come with their drivers.
-    pub transport: String,
-    /// The sensor's RDT address, `ip:49152`.
-    pub sensor: String,
-    /// Local address to receive on (`0.0.0.0:0`: any interface, ephemeral port).
-    pub local: String,
-    /// The sensor's web server (calibration page); empty: `<sensor ip>:80`; `off`: offline.
-    pub http: String,
-    /// The rate the sensor is set to (`comrdtrate`), Hz: what the monitor expects.
+    /// The transport and its keys.
+    pub transport: AtiTransport,
+    /// The rate the sensor is set to (`comrdtrate`; CAN: the poll rate; serial: what the
+    /// controller streams), Hz: what the monitor expects.
     pub rate_hz: f64,
-    /// `realtime` (one record per datagram) or `buffered`.
-    pub mode: String,
-    /// Offline calibration (used when the page cannot be read, or `http = "off"`).
+    /// Offline calibration (RDT: used when the page cannot be read, or `http = "off"`;
+    /// CAN: with `matrix`, instead of reading the board; serial: the counts the ASCII
+    /// values are in, 1 when the controller prints units).
     pub counts_per_force: Option<f64>,
     pub counts_per_torque: Option<f64>,
     /// Units of the offline calibration (`N`, `Nm`, ...).
@@ -146,15 +154,117 @@ pub struct AtiSection {
     pub ring_capacity: usize,
 }
 
-impl Default for AtiSection {
+/// `ati.transport` and the keys that belong to it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "transport", rename_all = "lowercase")]
+pub enum AtiTransport {
+    /// Net F/T over UDP (RDT).
+    Rdt(RdtSection),
+    /// The NETCANOEM board over CAN.
+    Can(CanSection),
+    /// The F/T controller over RS-232 (ASCII).
+    Serial(SerialSection),
+}
+
+impl AtiTransport {
+    /// Its `transport` value.
+    pub fn name(&self) -> &'static str {
+        match self {
+            AtiTransport::Rdt(_) => "rdt",
+            AtiTransport::Can(_) => "can",
+            AtiTransport::Serial(_) => "serial",
+        }
+    }
+}
+
+/// `transport = "rdt"`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RdtSection {
+    /// The sensor's RDT address, `ip:49152`.
+    pub sensor: String,
+    /// Local address to receive on (`0.0.0.0:0`: any interface, ephemeral port).
+    pub local: String,
+    /// The sensor's web server (calibration page); empty: `<sensor ip>:80`; `off`: offline.
+    pub http: String,
+    /// `realtime` (one record per datagram) or `buffered`.
+    pub mode: StreamMode,
+}
+
+impl Default for RdtSection {
     fn default() -> Self {
-        AtiSection {
-            transport: "rdt".into(),
+        RdtSection {
             sensor: String::new(),
             local: "0.0.0.0:0".into(),
             http: String::new(),
+            mode: StreamMode::RealTime,
+        }
+    }
+}
+
+/// `transport = "can"`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CanSection {
+    /// SocketCAN interface (`can0`), or `udp://ip:port`: the far end of a cannelloni
+    /// CAN-over-UDP tunnel.
+    pub interface: String,
+    /// Local address of the cannelloni tunnel (its `-l` port); unused for SocketCAN.
+    pub local: String,
+    /// The board's base id (0..=0x7F).
+    pub base_id: u8,
+    /// Select this calibration slot (0..=15) first; absent: the active one.
+    pub calibration_index: Option<u8>,
+    /// How long a reply may take, ms.
+    pub reply_timeout_ms: u64,
+    /// Offline 6×6 calibration matrix (rows Fx..Tz, columns gauges 0..5), with
+    /// `counts_per_force`/`counts_per_torque` and the units; absent: read over CAN.
+    pub matrix: Option<[[f32; 6]; 6]>,
+}
+
+impl Default for CanSection {
+    fn default() -> Self {
+        CanSection {
+            interface: String::new(),
+            local: "0.0.0.0:0".into(),
+            base_id: 0x7F,
+            calibration_index: None,
+            reply_timeout_ms: 20,
+            matrix: None,
+        }
+    }
+}
+
+/// `transport = "serial"`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SerialSection {
+    /// Device path, e.g. `/dev/ttyUSB0`.
+    pub port: String,
+    /// The controller's baud rate (its `CB` setting).
+    pub baud: u32,
+    /// `SA n`: average n samples in the controller; absent: leave it.
+    pub sample_average: Option<u32>,
+    /// A stream silent this long is restarted, ms.
+    pub stall_timeout_ms: u64,
+}
+
+impl Default for SerialSection {
+    fn default() -> Self {
+        SerialSection {
+            port: String::new(),
+            baud: 115_200,
+            sample_average: None,
+            stall_timeout_ms: 1000,
+        }
+    }
+}
+
+impl Default for AtiSection {
+    fn default() -> Self {
+        AtiSection {
+            transport: AtiTransport::Rdt(RdtSection::default()),
             rate_hz: 800.0,
-            mode: "realtime".into(),
             counts_per_force: None,
             counts_per_torque: None,
             force_units: "N".into(),
@@ -165,6 +275,357 @@ impl Default for AtiSection {
             frame_id: "ati_ft".into(),
             ring_capacity: 1 << 16,
         }
+    }
+}
+
+/// `[ati]` as written: every key of every transport, all optional. Keys that do not
+/// belong to the chosen transport are refused by [`AtiSection`]'s conversion.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawAtiSection {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub transport: Option<String>,
+    // rdt
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<String>,
+    /// rdt and can.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub local: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub http: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mode: Option<String>,
+    // can
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub interface: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub base_id: Option<u8>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration_index: Option<u8>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reply_timeout_ms: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub matrix: Option<[[f32; 6]; 6]>,
+    // serial
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub port: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub baud: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sample_average: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stall_timeout_ms: Option<u64>,
+    // every transport
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rate_hz: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub counts_per_force: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub counts_per_torque: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub force_units: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub torque_units: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_at_start: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_each_episode: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_samples: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frame_id: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ring_capacity: Option<usize>,
+}
+
+impl TryFrom<RawAtiSection> for AtiSection {
+    type Error = String;
+
+    fn try_from(r: RawAtiSection) -> Result<Self, String> {
+        let transport = r.transport.as_deref().unwrap_or("rdt");
+        // Keys set for another transport than the chosen one: refused, naming both.
+        let given: [(&str, bool, &[&str]); 11] = [
+            ("sensor", r.sensor.is_some(), &["rdt"]),
+            ("local", r.local.is_some(), &["rdt", "can"]),
+            ("http", r.http.is_some(), &["rdt"]),
+            ("mode", r.mode.is_some(), &["rdt"]),
+            ("interface", r.interface.is_some(), &["can"]),
+            ("base_id", r.base_id.is_some(), &["can"]),
+            ("calibration_index", r.calibration_index.is_some(), &["can"]),
+            ("reply_timeout_ms", r.reply_timeout_ms.is_some(), &["can"]),
+            ("matrix", r.matrix.is_some(), &["can"]),
+            ("port", r.port.is_some(), &["serial"]),
+            ("baud", r.baud.is_some(), &["serial"]),
+        ];
+        let more: [(&str, bool, &[&str]); 2] = [
+            ("sample_average", r.sample_average.is_some(), &["serial"]),
+            (
+                "stall_timeout_ms",
+                r.stall_timeout_ms.is_some(),
+                &["serial"],
+            ),
+        ];
+        if !matches!(transport, "rdt" | "can" | "serial") {
+            return Err(format!(
+                "ati.transport = {transport:?} must be \"rdt\" (Net F/T over UDP), \"can\" \
+                 (NETCANOEM over SocketCAN or cannelloni) or \"serial\" (F/T controller, ASCII)"
+            ));
+        }
+        for (key, set, owners) in given.iter().chain(&more) {
+            if *set && !owners.contains(&transport) {
+                return Err(format!(
+                    "ati.{key} belongs to transport = {:?}, but this [ati] has transport = \
+                     {transport:?}",
+                    owners[0]
+                ));
+            }
+        }
+        let t = match transport {
+            "rdt" => {
+                let d = RdtSection::default();
+                let mode = match r.mode.as_deref() {
+                    None | Some("realtime") => StreamMode::RealTime,
+                    Some("buffered") => StreamMode::Buffered,
+                    Some(other) => {
+                        return Err(format!(
+                            "ati.mode = {other:?} must be \"realtime\" or \"buffered\""
+                        ))
+                    }
+                };
+                AtiTransport::Rdt(RdtSection {
+                    sensor: r.sensor.unwrap_or(d.sensor),
+                    local: r.local.unwrap_or(d.local),
+                    http: r.http.unwrap_or(d.http),
+                    mode,
+                })
+            }
+            "can" => {
+                let d = CanSection::default();
+                AtiTransport::Can(CanSection {
+                    interface: r.interface.unwrap_or(d.interface),
+                    local: r.local.unwrap_or(d.local),
+                    base_id: r.base_id.unwrap_or(d.base_id),
+                    calibration_index: r.calibration_index,
+                    reply_timeout_ms: r.reply_timeout_ms.unwrap_or(d.reply_timeout_ms),
+                    matrix: r.matrix,
+                })
+            }
+            _ => {
+                let d = SerialSection::default();
+                AtiTransport::Serial(SerialSection {
+                    port: r.port.unwrap_or(d.port),
+                    baud: r.baud.unwrap_or(d.baud),
+                    sample_average: r.sample_average,
+                    stall_timeout_ms: r.stall_timeout_ms.unwrap_or(d.stall_timeout_ms),
+                })
+            }
+        };
+        let d = AtiSection::default();
+        Ok(AtiSection {
+            transport: t,
+            rate_hz: r.rate_hz.unwrap_or(d.rate_hz),
+            counts_per_force: r.counts_per_force,
+            counts_per_torque: r.counts_per_torque,
+            force_units: r.force_units.unwrap_or(d.force_units),
+            torque_units: r.torque_units.unwrap_or(d.torque_units),
+            bias_at_start: r.bias_at_start.unwrap_or(d.bias_at_start),
+            bias_each_episode: r.bias_each_episode.unwrap_or(d.bias_each_episode),
+            bias_samples: r.bias_samples.unwrap_or(d.bias_samples),
+            frame_id: r.frame_id.unwrap_or(d.frame_id),
+            ring_capacity: r.ring_capacity.unwrap_or(d.ring_capacity),
+        })
+    }
+}
+
+impl From<AtiSection> for RawAtiSection {
+    fn from(a: AtiSection) -> Self {
+        let mut r = RawAtiSection {
+            transport: Some(a.transport.name().into()),
+            rate_hz: Some(a.rate_hz),
+            counts_per_force: a.counts_per_force,
+            counts_per_torque: a.counts_per_torque,
+            force_units: Some(a.force_units),
+            torque_units: Some(a.torque_units),
+            bias_at_start: Some(a.bias_at_start),
+            bias_each_episode: Some(a.bias_each_episode),
+            bias_samples: Some(a.bias_samples),
+            frame_id: Some(a.frame_id),
+            ring_capacity: Some(a.ring_capacity),
+            ..Default::default()
+        };
+        match a.transport {
+            AtiTransport::Rdt(t) => {
+                r.sensor = Some(t.sensor);
+                r.local = Some(t.local);
+                r.http = Some(t.http);
+                r.mode = Some(
+                    match t.mode {
+                        StreamMode::RealTime => "realtime",
+                        StreamMode::Buffered => "buffered",
+                    }
+                    .into(),
+                );
+            }
+            AtiTransport::Can(t) => {
+                r.interface = Some(t.interface);
+                r.local = Some(t.local);
+                r.base_id = Some(t.base_id);
+                r.calibration_index = t.calibration_index;
+                r.reply_timeout_ms = Some(t.reply_timeout_ms);
+                r.matrix = t.matrix;
+            }
+            AtiTransport::Serial(t) => {
+                r.port = Some(t.port);
+                r.baud = Some(t.baud);
+                r.sample_average = t.sample_average;
+                r.stall_timeout_ms = Some(t.stall_timeout_ms);
+            }
+        }
+        r
+    }
+}
+
+impl AtiSection {
+    /// The driver configuration this section describes, addresses parsed and values
+    /// checked (`path` only names the file in errors).
+    pub fn resolve(&self, path: &Path) -> Result<TransportConfig, ConfigError> {
+        let invalid = |msg: String| ConfigError::Invalid {
+            path: path.to_owned(),
+            msg,
+        };
+        let positive = |key: &str, v: Option<f64>| match v {
+            Some(x) if !(x.is_finite() && x > 0.0) => Err(invalid(format!(
+                "ati.{key} = {x} must be a positive number"
+            ))),
+            _ => Ok(()),
+        };
+        positive("counts_per_force", self.counts_per_force)?;
+        positive("counts_per_torque", self.counts_per_torque)?;
+        // Checked where a transport uses them (RDT reads its units from the sensor).
+        let force_n = || {
+            force_unit_to_newton(&self.force_units).ok_or_else(|| {
+                invalid(format!(
+                    "ati.force_units = {:?}: use N, kN, lbf, klbf, kgf or gf",
+                    self.force_units
+                ))
+            })
+        };
+        let torque_nm = || {
+            torque_unit_to_newton_metre(&self.torque_units).ok_or_else(|| {
+                invalid(format!(
+                    "ati.torque_units = {:?}: use Nm, Nmm, kNm, lbf-in, lbf-ft, kgf-cm or \
+                     gf-cm",
+                    self.torque_units
+                ))
+            })
+        };
+        let samples = self.bias_samples.max(1);
+        Ok(match &self.transport {
+            AtiTransport::Rdt(t) => {
+                let sensor = parse_addr(path, "ati.sensor", &t.sensor, "192.168.1.1:49152")?;
+                let local = parse_addr(path, "ati.local", &t.local, "0.0.0.0:0")?;
+                let http = match t.http.as_str() {
+                    "off" => None,
+                    "" => Some(SocketAddr::new(sensor.ip(), 80)),
+                    s => Some(parse_addr(path, "ati.http", s, "192.168.1.1:80")?),
+                };
+                let mut c = RdtConfig::new(sensor);
+                c.local = local;
+                c.http = http;
+                if let (Some(f), Some(t)) = (self.counts_per_force, self.counts_per_torque) {
+                    let mut cal = Calibration::offline(f, t);
+                    cal.force_unit = self.force_units.clone();
+                    cal.torque_unit = self.torque_units.clone();
+                    c.calibration = Some(cal);
+                }
+                c.mode = t.mode;
+                c.bias = BiasMode::Host { samples };
+                TransportConfig::Rdt(c)
+            }
+            AtiTransport::Can(t) => {
+                if t.base_id > 0x7F {
+                    return Err(invalid(format!(
+                        "ati.base_id = {:#X} must be at most 0x7F (11-bit ids)",
+                        t.base_id
+                    )));
+                }
+                match t.interface.strip_prefix(cannelloni::SCHEME) {
+                    Some(peer) => {
+                        parse_addr(path, "ati.interface", peer, "udp://192.168.1.50:20000")?;
+                    }
+                    None if t.interface.is_empty() || t.interface.len() > 15 => {
+                        return Err(invalid(format!(
+                            "ati.interface = {:?}: give the SocketCAN interface (can0) or \
+                             a cannelloni peer (udp://ip:port)",
+                            t.interface
+                        )))
+                    }
+                    None => {}
+                }
+                if t.calibration_index.is_some_and(|i| i > 15) {
+                    return Err(invalid(
+                        "ati.calibration_index must be in 0..=15".to_string(),
+                    ));
+                }
+                if t.reply_timeout_ms == 0 {
+                    return Err(invalid("ati.reply_timeout_ms must be positive".into()));
+                }
+                let mut c = AtiCanConfig::new(t.interface.clone(), t.base_id);
+                c.local = parse_addr(path, "ati.local", &t.local, "0.0.0.0:20000")?;
+                c.poll_hz = self.rate_hz;
+                c.calibration_index = t.calibration_index;
+                c.reply_timeout = Duration::from_millis(t.reply_timeout_ms);
+                c.bias_samples = samples;
+                if let Some(matrix) = t.matrix {
+                    force_n()?;
+                    torque_nm()?;
+                    let whole = |key: &str, v: Option<f64>| match v {
+                        Some(x) if x.fract() == 0.0 && x >= 1.0 && x <= u32::MAX as f64 => {
+                            Ok(x as u32)
+                        }
+                        _ => Err(invalid(format!(
+                            "ati.matrix needs ati.{key}, a whole number of counts"
+                        ))),
+                    };
+                    let code_err = |key: &str, v: &str| {
+                        invalid(format!("ati.{key} = {v:?} has no ATI unit code"))
+                    };
+                    c.calibration = Some(CanCalibration {
+                        matrix,
+                        counts_per_force: whole("counts_per_force", self.counts_per_force)?,
+                        counts_per_torque: whole("counts_per_torque", self.counts_per_torque)?,
+                        force_unit: can::force_unit_code(&self.force_units)
+                            .ok_or_else(|| code_err("force_units", &self.force_units))?,
+                        torque_unit: can::torque_unit_code(&self.torque_units)
+                            .ok_or_else(|| code_err("torque_units", &self.torque_units))?,
+                        serial: String::new(),
+                        firmware: (0, 0, 0),
+                    });
+                }
+                TransportConfig::Can(c)
+            }
+            AtiTransport::Serial(t) => {
+                if t.port.trim().is_empty() {
+                    return Err(invalid(
+                        "ati.port is empty: give the serial device, e.g. /dev/ttyUSB0".into(),
+                    ));
+                }
+                if t.baud == 0 || t.stall_timeout_ms == 0 {
+                    return Err(invalid(
+                        "ati.baud and ati.stall_timeout_ms must be positive".into(),
+                    ));
+                }
+                let mut c = AtiSerialConfig::new(t.port.clone(), t.baud);
+                c.counts_per_force = self.counts_per_force.unwrap_or(1.0);
+                c.counts_per_torque = self.counts_per_torque.unwrap_or(1.0);
+                c.force_unit_newton = force_n()?;
+                c.torque_unit_newton_metre = torque_nm()?;
+                c.sample_average = t.sample_average;
+                c.stall_timeout = Duration::from_millis(t.stall_timeout_ms);
+                c.bias_samples = samples;
+                TransportConfig::Serial(c)
+            }
+        })
     }
 }
 
@@ -253,14 +714,6 @@ impl Default for CommandsSection {
     }
 }
 
-/// An ATI section with its addresses parsed.
-#[derive(Clone, Debug)]
-pub struct AtiResolved {
-    pub sensor: SocketAddr,
-    pub local: SocketAddr,
-    pub http: Option<SocketAddr>,
-}
-
 /// A PSM section with its addresses parsed.
 #[derive(Clone, Debug)]
 pub struct PsmResolved {
@@ -312,24 +765,11 @@ impl RigConfig {
             )));
         }
         if let Some(a) = &self.ati {
-            self.resolve_ati(a, path)?;
-            if a.transport != "rdt" {
-                return Err(invalid(format!(
-                    "ati.transport = {:?}: only \"rdt\" (Net F/T over UDP) is driven by this \
-                     version",
-                    a.transport
-                )));
-            }
+            a.resolve(path)?;
             if !(a.rate_hz > 0.0 && a.rate_hz <= 7000.0) {
                 return Err(invalid(format!(
                     "ati.rate_hz = {} must be in (0, 7000]",
                     a.rate_hz
-                )));
-            }
-            if a.mode != "realtime" && a.mode != "buffered" {
-                return Err(invalid(format!(
-                    "ati.mode = {:?} must be \"realtime\" or \"buffered\"",
-                    a.mode
                 )));
             }
             check_capacity("ati.ring_capacity", a.ring_capacity).map_err(invalid)?;
@@ -390,22 +830,6 @@ impl RigConfig {
             )));
         }
         Ok(())
-    }
-
-    /// The ATI addresses, parsed.
-    pub fn resolve_ati(&self, a: &AtiSection, path: &Path) -> Result<AtiResolved, ConfigError> {
-        let sensor = parse_addr(path, "ati.sensor", &a.sensor, "192.168.1.1:49152")?;
-        let local = parse_addr(path, "ati.local", &a.local, "0.0.0.0:0")?;
-        let http = match a.http.as_str() {
-            "off" => None,
-            "" => Some(SocketAddr::new(sensor.ip(), 80)),
-            s => Some(parse_addr(path, "ati.http", s, "192.168.1.1:80")?),
-        };
-        Ok(AtiResolved {
-            sensor,
-            local,
-            http,
-        })
     }
 
     /// The `i`th PSM's addresses, parsed.

@@ -16,9 +16,8 @@
 //! process on ephemeral loopback ports, wires its streamers to the drivers' sockets and
 //! starts the same drivers against it: the data path is the real one, byte for byte.
 
-use crate::config::{AtiResolved, RigConfig};
-use crate::drivers::ati_rdt::AtiStats;
-use crate::drivers::ati_rdt::{AtiConfig, AtiRdt, BiasMode, Calibration, StreamMode};
+use crate::config::RigConfig;
+use crate::drivers::ati::{AtiDriver, AtiError, AtiStats, Calibration, TransportConfig};
 use crate::drivers::dvrk::{PsmCommands, PsmConfig, PsmDriver, PsmRings, PsmStats};
 use crate::drivers::DriverError;
 use crate::ring::{Producer, ProducerStatus, Reader, RingError, RingHandle, ShmAccess, Start};
@@ -46,6 +45,8 @@ pub enum RigError {
     #[error(transparent)]
     Driver(#[from] DriverError),
     #[error(transparent)]
+    Ati(#[from] AtiError),
+    #[error(transparent)]
     Camera(#[from] crate::drivers::camera::CameraError),
     #[error("camera: {0}; fix the rig file")]
     CameraUrl(String),
@@ -71,7 +72,8 @@ pub struct WrenchStream {
     pub calibration: Calibration,
     pub expected_hz: f64,
     pub frame_id: String,
-    pub sensor: SocketAddr,
+    /// Where the sensor is: RDT address, CAN interface and base id, or serial port.
+    pub sensor: String,
 }
 
 /// The streams of one arm.
@@ -129,7 +131,7 @@ pub struct Rig {
     pub rings: Vec<(String, PathBuf)>,
     // Field order is drop order: drivers before the relay, the simulator last.
     cams: Vec<crate::drivers::camera::CameraThread>,
-    ati: Option<AtiRdt>,
+    ati: Option<AtiDriver>,
     psms: Vec<PsmDriver>,
     relay: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
     pub sim: Option<SimRig>,
@@ -187,7 +189,7 @@ impl Rig {
             });
         }
         let ati = match &cfg.ati {
-            Some(a) => Some((cfg.resolve_ati(a, cfg_path)?, a.clone())),
+            Some(a) => Some((a.resolve(cfg_path)?, a.clone())),
             None => None,
         };
         let camera = cfg.camera.clone();
@@ -233,18 +235,18 @@ impl Rig {
             // Tared before every episode, as the lab biases the sensor before each trial:
             // force is then the tool's load, without the board's weight or drift.
             let sec = crate::config::AtiSection {
-                sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
-                local: "127.0.0.1:0".into(),
+                transport: crate::config::AtiTransport::Rdt(crate::config::RdtSection {
+                    sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
+                    local: lo(0).to_string(),
+                    http: ports.ati_http.ok_or_else(missing)?.to_string(),
+                    ..Default::default()
+                }),
                 rate_hz: opts.ati_rate_hz,
                 bias_at_start: true,
                 bias_each_episode: true,
                 ..Default::default()
             };
-            let resolved = AtiResolved {
-                sensor: ports.ati_rdt.ok_or_else(missing)?,
-                local: lo(0),
-                http: Some(ports.ati_http.ok_or_else(missing)?),
-            };
+            let resolved = sec.resolve(Path::new("(simulated rig)"))?;
             let control = ports.control.ok_or_else(missing)?;
             let camera = ports.camera.map(|c| crate::config::CameraSection {
                 left: format!("http://{c}/left"),
@@ -265,7 +267,7 @@ impl Rig {
             &[SocketAddr],
         ) -> Result<
             (
-                Option<(AtiResolved, crate::config::AtiSection)>,
+                Option<(TransportConfig, crate::config::AtiSection)>,
                 Option<crate::config::CameraSection>,
                 Option<SimRig>,
             ),
@@ -390,28 +392,11 @@ impl Rig {
         let mut wrench = None;
         let mut ati = None;
         let mut bias_each_episode = false;
-        if let Some((r, sec)) = ati_plan {
+        if let Some((tc, sec)) = ati_plan {
             bias_each_episode = sec.bias_each_episode;
             let ring = b.create::<WrenchSample>("wrench", sec.ring_capacity)?;
             let handle = ring.handle();
-            let mut ac = AtiConfig::new(r.sensor);
-            ac.local = r.local;
-            ac.http = r.http;
-            if let (Some(f), Some(t)) = (sec.counts_per_force, sec.counts_per_torque) {
-                let mut c = Calibration::offline(f, t);
-                c.force_unit = sec.force_units.clone();
-                c.torque_unit = sec.torque_units.clone();
-                ac.calibration = Some(c);
-            }
-            ac.mode = if sec.mode == "buffered" {
-                StreamMode::Buffered
-            } else {
-                StreamMode::RealTime
-            };
-            ac.bias = BiasMode::Host {
-                samples: sec.bias_samples.max(1),
-            };
-            let drv = AtiRdt::start(ac, ring)?;
+            let drv = AtiDriver::start(tc, ring)?;
             if sec.bias_at_start {
                 drv.request_bias();
             }
@@ -421,7 +406,7 @@ impl Rig {
                 calibration: drv.calibration().clone(),
                 expected_hz: sec.rate_hz,
                 frame_id: sec.frame_id.clone(),
-                sensor: r.sensor,
+                sensor: drv.endpoint().to_owned(),
             });
             ati = Some(drv);
         }

@@ -3,8 +3,8 @@
 //! The CAN board is a fixed-array mock; the serial controller is a pty whose emulator
 //! writes one pre-built block of lines (records and malformed lines) again and again.
 
-use daq::drivers::ati_can::{can_id, opcode, AtiCan, AtiCanConfig, CanBus, CanCalibration, Frame};
-use daq::drivers::ati_serial::{AtiSerial, AtiSerialConfig};
+use daq::drivers::ati::can::{can_id, opcode, AtiCan, AtiCanConfig, CanBus, CanCalibration, Frame};
+use daq::drivers::ati::serial::{AtiSerial, AtiSerialConfig};
 use daq::ring::Producer;
 use schemas::WrenchSample;
 use std::alloc::{GlobalAlloc, Layout, System};

@@ -4,7 +4,7 @@
 //! maths run on the host and samples reach the ring; no CAN interface is needed.
 //! Opening an interface that does not exist fails with a message naming it and the fix.
 
-use daq::drivers::ati_can::{
+use daq::drivers::ati::can::{
     can_id, opcode, read_calibration, AtiCan, AtiCanConfig, CanBus, CanCalibration, Frame,
 };
 use daq::ring::{Producer, Start};

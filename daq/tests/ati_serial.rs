@@ -4,7 +4,7 @@
 //! with a `>` prompt, answers `QS` with its echo and a stream of records, stops on a
 //! bare CR) and injects malformed lines, which the driver counts and skips.
 
-use daq::drivers::ati_serial::{AtiSerial, AtiSerialConfig};
+use daq::drivers::ati::serial::{AtiSerial, AtiSerialConfig};
 use daq::ring::{Producer, Start};
 use schemas::WrenchSample;
 use std::fs::File;

@@ -1,7 +1,7 @@
 //! The drivers' hot paths (datagram → parse → push, command → format) must not
 //! allocate: a counting global allocator watches them.
 
-use daq::drivers::ati_rdt::{AtiStats, Calibration, RdtDecoder, RECORD_LEN};
+use daq::drivers::ati::rdt::{AtiStats, Calibration, RdtDecoder, RECORD_LEN};
 use daq::drivers::dvrk::{format_command, PsmDecoder, PsmRings, PsmStats, MAX_COMMAND};
 use daq::ring::{Producer, Start};
 use schemas::{Arm, CommandKind, CommandSample, WrenchSample};

@@ -4,7 +4,7 @@
 //! The sim binary is taken from `$SIM_BIN`, or from this target directory
 //! (`cargo test --workspace` builds it), or built here with `cargo build -p sim`.
 
-use daq::drivers::ati_rdt::{AtiConfig, AtiRdt, CalibrationSource, StreamMode};
+use daq::drivers::ati::rdt::{AtiConfig, AtiRdt, CalibrationSource, StreamMode};
 use daq::drivers::dvrk::{PsmCommands, PsmConfig, PsmDriver, PsmRings};
 use daq::drivers::http;
 use daq::ring::{Producer, Reader, ShmAccess, Start};

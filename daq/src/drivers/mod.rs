@@ -1,20 +1,20 @@
 //! Device drivers: one thread per device, each stamping a sample on arrival with
 //! `CLOCK_MONOTONIC` ([`schemas::clock::mono_now_ns`]), parsing it and pushing it into
 //! its ring. The hot loop (receive → stamp → parse → push) does not allocate, lock or
-//! log; counters live in atomics ([`ati_rdt::AtiStats`], [`dvrk::PsmStats`]) that any
+//! log; counters live in atomics ([`ati::AtiStats`], [`dvrk::PsmStats`]) that any
 //! thread can read, and warnings are logged from a once-a-second path.
 //!
-//! - [`ati_rdt`]: ATI Net F/T over UDP (RDT), calibration from `netftapi2.xml`.
+//! - [`ati`]: ATI F/T sensors — Net F/T over UDP (RDT, calibration from
+//!   `netftapi2.xml`), the NETCANOEM board over CAN, the F/T controller over serial —
+//!   behind one [`ati::AtiDriver`].
 //! - [`dvrk`]: one dVRK PSM through sawSocketStreamer (UDP JSON), telemetry in and
 //!   commands out through the same socket.
 
-pub mod ati_can;
-pub mod ati_rdt;
-pub mod ati_serial;
+pub mod ati;
 pub mod camera;
 pub mod dvrk;
 pub mod http;
-mod net;
+pub(crate) mod net;
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
@@ -82,23 +82,6 @@ pub enum DriverError {
         #[source]
         source: std::io::Error,
     },
-    /// The ATI calibration could not be read and none was configured.
-    #[error(
-        "ATI Net F/T at {sensor}: cannot read the calibration from http://{http}/netftapi2.xml \
-         ({reason}); check the sensor's web server address, or give counts_per_force, \
-         counts_per_torque and units in the rig file to run offline"
-    )]
-    Calibration {
-        sensor: SocketAddr,
-        http: SocketAddr,
-        reason: String,
-    },
-    /// The device accepted the start request but sent nothing.
-    #[error(
-        "ATI Net F/T at {sensor}: no data for {after:?} after start; check the address, that \
-         RDT is enabled (comrdte) and that UDP 49152 is not filtered"
-    )]
-    NoData { sensor: SocketAddr, after: Duration },
     /// The configuration is inconsistent.
     #[error("{device}: invalid configuration: {msg}; fix the rig file")]
     Config { device: String, msg: String },

@@ -246,7 +246,7 @@ impl Drop for Recorder {
 struct WrenchIn {
     r: Reader<WrenchSample>,
     c: StreamCounters,
-    stats: Arc<crate::drivers::ati_rdt::AtiStats>,
+    stats: Arc<crate::drivers::ati::AtiStats>,
     frame_id: String,
     hw: String,
     msg: WrenchStamped,

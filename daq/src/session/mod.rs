@@ -486,14 +486,7 @@ impl Controller<'_> {
                     (rec::KEY_CPT.into(), c.counts_per_torque.to_string()),
                     (rec::KEY_FORCE_UNITS.into(), c.force_unit.clone()),
                     (rec::KEY_TORQUE_UNITS.into(), c.torque_unit.clone()),
-                    (
-                        rec::KEY_CALIBRATION_SOURCE.into(),
-                        match c.source {
-                            crate::drivers::ati_rdt::CalibrationSource::Sensor => "netftapi2.xml",
-                            crate::drivers::ati_rdt::CalibrationSource::Config => "rig file",
-                        }
-                        .into(),
-                    ),
+                    (rec::KEY_CALIBRATION_SOURCE.into(), c.source.label().into()),
                 ]),
             });
         }

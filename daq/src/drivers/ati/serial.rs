@@ -15,7 +15,7 @@
 //! the controller echoes `QS` and streams one record per line. Echoes, prompts (`>`)
 //! and blank lines before the first record are not data; after it, any line that is
 //! not a record (wrong field count, not numbers, longer than [`MAX_LINE`]) is counted in
-//! [`AtiSerialStats::malformed`] and skipped. Each record is stamped with
+//! [`AtiStats::malformed`] and skipped. Each record is stamped with
 //! `CLOCK_MONOTONIC` right after the read that brought its line end, divided by counts
 //! per force / torque and converted to N and N·m. The error field goes into
 //! `WrenchSample::status`. A stream silent for `stall_timeout` is restarted (CR, `QS`).
@@ -23,53 +23,23 @@
 //!
 //! Rates: ASCII at 115200 baud carries about 11 500 characters per second, so a
 //! 45-character record tops out near 250 Hz; the paper's 800 Hz needs Net F/T (RDT).
+//!
+//! The codec (record parsing, line splitting, conversion) is sans-io; the port, the
+//! session and the thread are the transport.
 
+// The shared types, also from here.
+pub use super::{AtiError, AtiStats, AtiStatsSnapshot};
+
+use super::{inc, Calibration, CalibrationSource, Control, Lifecycle, Tare};
 use crate::ring::Producer;
 use schemas::clock::mono_now_ns;
 use schemas::WrenchSample;
 use std::io::{Read, Write};
-use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 /// Longest line accepted; longer ones are malformed.
 pub const MAX_LINE: usize = 160;
-
-/// Why the serial driver could not start.
-#[derive(Debug, thiserror::Error)]
-pub enum AtiSerialError {
-    #[error(
-        "ATI serial on {port}: cannot open the port: {reason}; check the device path \
-         (`ls /dev/ttyUSB* /dev/ttyS*`), that the adapter is plugged in and that this user \
-         may open it (group dialout)"
-    )]
-    Open { port: String, reason: String },
-    #[error("ATI serial on {port}: {what} failed: {source}; check the cable and the baud rate")]
-    Io {
-        port: String,
-        what: &'static str,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error(
-        "ATI serial on {port}: no F/T record within {after:?} of `QS`; check the baud rate \
-         (the controller's `CB` setting), the cable (null-modem?) and that the controller is on"
-    )]
-    NoData { port: String, after: Duration },
-    #[error("ATI serial on {port}: invalid configuration: {msg}; fix the rig file")]
-    Config { port: String, msg: String },
-    #[error("ATI serial on {port}: cannot start the driver thread: {source}; the system is out of resources")]
-    Spawn {
-        port: String,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error(
-        "ATI serial on {port}: the driver thread panicked; this is a bug, report it with the log"
-    )]
-    Panicked { port: String },
-}
 
 /// Configuration of one serial F/T controller.
 #[derive(Clone, Debug)]
@@ -94,6 +64,8 @@ pub struct AtiSerialConfig {
     pub stall_timeout: Duration,
     /// Average this many records into a host bias at start (0 = no bias).
     pub bias_samples_at_start: u32,
+    /// Records a bias request without a count averages ([`super::AtiDriver`]).
+    pub bias_samples: u32,
 }
 
 impl AtiSerialConfig {
@@ -109,66 +81,9 @@ impl AtiSerialConfig {
             first_data_timeout: Duration::from_secs(2),
             stall_timeout: Duration::from_secs(1),
             bias_samples_at_start: 0,
+            bias_samples: 100,
         }
     }
-}
-
-/// Live counters (only the driver thread writes them).
-#[derive(Debug, Default)]
-pub struct AtiSerialStats {
-    /// Lines that were not chatter (blank, `QS` echo, prompt): records and malformed.
-    pub lines: AtomicU64,
-    pub records: AtomicU64,
-    pub malformed: AtomicU64,
-    /// Lines longer than [`MAX_LINE`] (also counted malformed).
-    pub overlong: AtomicU64,
-    /// Records whose error field was not 0.
-    pub errors_reported: AtomicU64,
-    pub last_error: AtomicU32,
-    pub restarts: AtomicU64,
-    pub read_errors: AtomicU64,
-    pub biases: AtomicU64,
-    pub bytes: AtomicU64,
-    pub last_arrival_ns: AtomicU64,
-}
-
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
-pub struct AtiSerialStatsSnapshot {
-    pub lines: u64,
-    pub records: u64,
-    pub malformed: u64,
-    pub overlong: u64,
-    pub errors_reported: u64,
-    pub last_error: u32,
-    pub restarts: u64,
-    pub read_errors: u64,
-    pub biases: u64,
-    pub bytes: u64,
-    pub last_arrival_ns: u64,
-}
-
-impl AtiSerialStats {
-    pub fn snapshot(&self) -> AtiSerialStatsSnapshot {
-        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
-        AtiSerialStatsSnapshot {
-            lines: g(&self.lines),
-            records: g(&self.records),
-            malformed: g(&self.malformed),
-            overlong: g(&self.overlong),
-            errors_reported: g(&self.errors_reported),
-            last_error: self.last_error.load(Ordering::Relaxed),
-            restarts: g(&self.restarts),
-            read_errors: g(&self.read_errors),
-            biases: g(&self.biases),
-            bytes: g(&self.bytes),
-            last_arrival_ns: g(&self.last_arrival_ns),
-        }
-    }
-}
-
-#[inline]
-fn inc(a: &AtomicU64, n: u64) {
-    a.store(a.load(Ordering::Relaxed).wrapping_add(n), Ordering::Relaxed);
 }
 
 /// One ASCII record: the error field and six values (counts).
@@ -265,10 +180,7 @@ impl LineSplitter {
 #[derive(Clone, Debug)]
 pub struct SerialConverter {
     scale: [f64; 6],
-    bias: [f64; 6],
-    sum: [f64; 6],
-    n: u32,
-    target: u32,
+    tare: Tare,
 }
 
 impl SerialConverter {
@@ -285,81 +197,42 @@ impl SerialConverter {
         let t = cfg.torque_unit_newton_metre / cfg.counts_per_torque;
         Ok(SerialConverter {
             scale: [f, f, f, t, t, t],
-            bias: [0.0; 6],
-            sum: [0.0; 6],
-            n: 0,
-            target: 0,
+            tare: Tare::default(),
         })
     }
 
     pub fn start_bias(&mut self, samples: u32) {
-        self.sum = [0.0; 6];
-        self.n = 0;
-        self.target = samples.max(1);
+        self.tare.start(samples);
     }
 
     pub fn clear_bias(&mut self) {
-        self.bias = [0.0; 6];
-        self.target = 0;
+        self.tare.clear();
     }
 
     pub fn bias(&self) -> [f64; 6] {
-        self.bias
+        self.tare.bias()
     }
 
     /// Converts one record; the second value is true when it completed a bias.
-    // Six axes in parallel arrays (counts, scale, sums, bias): indexing is clearer.
-    #[allow(clippy::needless_range_loop)]
     #[inline]
     pub fn convert(&mut self, counts: &[f64; 6]) -> ([f64; 6], bool) {
-        let mut w = [0.0; 6];
-        for k in 0..6 {
-            w[k] = counts[k] * self.scale[k];
-        }
-        let mut biased = false;
-        if self.target > 0 {
-            for k in 0..6 {
-                self.sum[k] += w[k];
-            }
-            self.n += 1;
-            if self.n >= self.target {
-                for k in 0..6 {
-                    self.bias[k] = self.sum[k] / self.n as f64;
-                }
-                self.target = 0;
-                biased = true;
-            }
-        }
-        for k in 0..6 {
-            w[k] -= self.bias[k];
-        }
-        (w, biased)
+        let w: [f64; 6] = std::array::from_fn(|k| counts[k] * self.scale[k]);
+        self.tare.apply(&w)
     }
-}
-
-const REQ_BIAS: u32 = 1;
-const REQ_UNBIAS: u32 = 2;
-
-struct Control {
-    stop: AtomicBool,
-    requests: AtomicU32,
-    bias_samples: AtomicU32,
 }
 
 /// A running serial F/T driver. Dropping it stops the stream and joins the thread.
 pub struct AtiSerial {
+    core: Lifecycle,
     port: String,
-    stats: Arc<AtiSerialStats>,
-    control: Arc<Control>,
-    thread: Option<JoinHandle<()>>,
 }
 
 type Port = Box<dyn serialport::SerialPort>;
 
-fn send(port: &mut Port, name: &str, cmd: &[u8]) -> Result<(), AtiSerialError> {
+fn send(port: &mut Port, name: &str, cmd: &[u8]) -> Result<(), AtiError> {
     port.write_all(cmd)
         .and_then(|_| port.flush())
-        .map_err(|source| AtiSerialError::Io {
+        .map_err(|source| AtiError::SerialIo {
             port: name.to_string(),
             what: "write",
             source,
@@ -369,13 +242,10 @@ fn send(port: &mut Port, name: &str, cmd: &[u8]) -> Result<(), AtiSerialError> {
 impl AtiSerial {
     /// Opens the port, configures the controller, starts the stream and waits for the
     /// first record, then hands the port to the driver thread.
-    pub fn start(
-        cfg: AtiSerialConfig,
-        out: Producer<WrenchSample>,
-    ) -> Result<Self, AtiSerialError> {
+    pub fn start(cfg: AtiSerialConfig, out: Producer<WrenchSample>) -> Result<Self, AtiError> {
         let name = cfg.port.clone();
-        let bad = |msg: String| AtiSerialError::Config {
-            port: name.clone(),
+        let bad = |msg: String| AtiError::Config {
+            device: format!("ATI serial on {name}"),
             msg,
         };
         let mut conv = SerialConverter::new(&cfg).map_err(bad)?;
@@ -385,7 +255,7 @@ impl AtiSerial {
             ));
         }
         if !std::path::Path::new(&cfg.port).exists() {
-            return Err(AtiSerialError::Open {
+            return Err(AtiError::SerialOpen {
                 port: name.clone(),
                 reason: "no such device".into(),
             });
@@ -397,7 +267,7 @@ impl AtiSerial {
             .flow_control(serialport::FlowControl::None)
             .timeout(Duration::from_millis(50))
             .open()
-            .map_err(|e| AtiSerialError::Open {
+            .map_err(|e| AtiError::SerialOpen {
                 port: name.clone(),
                 reason: e.to_string(),
             })?;
@@ -428,17 +298,17 @@ impl AtiSerial {
         while leftover_len == 0 {
             if Instant::now() > deadline {
                 let _ = send(&mut port, &name, b"\r");
-                return Err(AtiSerialError::NoData {
+                return Err(AtiError::SerialNoData {
                     port: name,
                     after: cfg.first_data_timeout,
                 });
             }
             let n = match port.read(&mut chunk) {
                 Ok(n) => n,
-                Err(e) if super::net::is_timeout(&e) => 0,
+                Err(e) if crate::drivers::net::is_timeout(&e) => 0,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => 0,
                 Err(source) => {
-                    return Err(AtiSerialError::Io {
+                    return Err(AtiError::SerialIo {
                         port: name,
                         what: "read",
                         source,
@@ -466,80 +336,62 @@ impl AtiSerial {
                 }
             }
         }
-        let stats = Arc::new(AtiSerialStats::default());
-        let control = Arc::new(Control {
-            stop: AtomicBool::new(false),
-            requests: AtomicU32::new(0),
-            bias_samples: AtomicU32::new(100),
-        });
-        let th = {
-            let (stats, control) = (stats.clone(), control.clone());
-            std::thread::Builder::new()
-                .name("ati-serial".into())
-                .spawn(move || {
-                    super::enter_driver_thread();
-                    run(
-                        port,
-                        cfg,
-                        conv,
-                        out,
-                        stats,
-                        control,
-                        &leftover[..leftover_len],
-                        t_first,
-                    );
-                })
-                .map_err(|source| AtiSerialError::Spawn {
-                    port: name.clone(),
-                    source,
-                })?
+        // The summary of what the rig file gave (the ASCII values are counts).
+        let calibration = Calibration {
+            counts_per_force: cfg.counts_per_force,
+            counts_per_torque: cfg.counts_per_torque,
+            force_unit: super::calibration::force_unit_named(cfg.force_unit_newton),
+            torque_unit: super::calibration::torque_unit_named(cfg.torque_unit_newton_metre),
+            source: CalibrationSource::Config,
         };
-        Ok(AtiSerial {
-            port: name,
-            stats,
-            control,
-            thread: Some(th),
-        })
+        let core = Lifecycle::spawn(
+            "ati-serial",
+            format!("ATI serial on {name}"),
+            Arc::new(AtiStats::default()),
+            Arc::new(Control::new(cfg.bias_samples)),
+            calibration,
+            move |stats, control| {
+                run(
+                    port,
+                    cfg,
+                    conv,
+                    out,
+                    stats,
+                    control,
+                    &leftover[..leftover_len],
+                    t_first,
+                )
+            },
+        )?;
+        Ok(AtiSerial { core, port: name })
     }
 
-    pub fn stats(&self) -> &Arc<AtiSerialStats> {
-        &self.stats
+    pub fn stats(&self) -> &Arc<AtiStats> {
+        self.core.stats()
     }
 
     /// Averages the next `samples` records into a host bias (tare); returns at once.
     pub fn request_bias(&self, samples: u32) {
-        self.control
-            .bias_samples
-            .store(samples.max(1), Ordering::Relaxed);
-        self.control.requests.fetch_or(REQ_BIAS, Ordering::Release);
+        self.core.control().request_bias(Some(samples));
     }
 
     pub fn clear_bias(&self) {
-        self.control
-            .requests
-            .fetch_or(REQ_UNBIAS, Ordering::Release);
+        self.core.control().clear_bias();
+    }
+
+    /// True while the driver thread runs.
+    pub fn is_running(&self) -> bool {
+        self.core.is_running()
     }
 
     /// Stops the stream (bare CR) and the thread.
-    pub fn stop(mut self) -> Result<AtiSerialStatsSnapshot, AtiSerialError> {
-        self.join()?;
-        Ok(self.stats.snapshot())
+    pub fn stop(self) -> Result<AtiStatsSnapshot, AtiError> {
+        self.core.stop()
     }
 
-    fn join(&mut self) -> Result<(), AtiSerialError> {
-        self.control.stop.store(true, Ordering::Release);
-        if let Some(t) = self.thread.take() {
-            t.join().map_err(|_| AtiSerialError::Panicked {
-                port: self.port.clone(),
-            })?;
-        }
-        Ok(())
-    }
-}
-
-impl Drop for AtiSerial {
-    fn drop(&mut self) {
-        let _ = self.join();
+    /// The shared lifecycle and the port (for [`super::AtiDriver`]).
+    pub(super) fn into_parts(self) -> (Lifecycle, String) {
+        (self.core, self.port)
     }
 }
 
@@ -559,7 +411,7 @@ fn handle(
     conv: &mut SerialConverter,
     lines: &mut LineSplitter,
     out: &mut Producer<WrenchSample>,
-    s: &AtiSerialStats,
+    s: &AtiStats,
 ) -> bool {
     let mut got = false;
     lines.feed(data, |l| {
@@ -578,6 +430,7 @@ fn handle(
         };
         let (w, biased) = conv.convert(&r.values);
         if biased {
+            s.set_bias(&conv.bias());
             inc(&s.biases, 1);
         }
         out.push(&WrenchSample {
@@ -589,12 +442,10 @@ fn handle(
             status: r.error,
             index_in_datagram: 0,
         });
-        inc(&s.records, 1);
+        s.sample_pushed(r.error, t);
         if r.error != 0 {
             inc(&s.errors_reported, 1);
         }
-        s.last_error.store(r.error, Ordering::Relaxed);
-        s.last_arrival_ns.store(t, Ordering::Relaxed);
         got = true;
     });
     got
@@ -608,7 +459,7 @@ fn run(
     cfg: AtiSerialConfig,
     mut conv: SerialConverter,
     mut out: Producer<WrenchSample>,
-    stats: Arc<AtiSerialStats>,
+    stats: Arc<AtiStats>,
     control: Arc<Control>,
     leftover: &[u8],
     t_first: u64,
@@ -616,16 +467,17 @@ fn run(
     let s = &*stats;
     let mut lines = LineSplitter::default();
     let mut chunk = [0u8; 1024];
-    let stall_ns = super::nanos(cfg.stall_timeout);
+    let stall_ns = crate::drivers::nanos(cfg.stall_timeout);
     let mut last_data = mono_now_ns();
     handle(leftover, t_first, &mut conv, &mut lines, &mut out, s);
-    while !control.stop.load(Ordering::Acquire) {
-        let reqs = control.requests.swap(0, Ordering::Acquire);
-        if reqs & REQ_UNBIAS != 0 {
+    while !control.stopping() {
+        let reqs = control.take();
+        if reqs.unbias {
             conv.clear_bias();
+            s.set_bias(&conv.bias());
         }
-        if reqs & REQ_BIAS != 0 {
-            conv.start_bias(control.bias_samples.load(Ordering::Relaxed));
+        if let Some(n) = reqs.bias {
+            conv.start_bias(n);
         }
         out.beat(mono_now_ns());
         match port.read(&mut chunk) {
@@ -637,10 +489,10 @@ fn run(
                     last_data = t;
                 }
             }
-            Err(e) if super::net::is_timeout(&e) => {}
+            Err(e) if crate::drivers::net::is_timeout(&e) => {}
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
             Err(_) => {
-                inc(&s.read_errors, 1);
+                inc(&s.recv_errors, 1);
                 std::thread::sleep(Duration::from_millis(10));
             }
         }
