@@ -91,6 +91,14 @@ pub struct AtiConfig {
     pub drift_tau_s: f64,
     /// Seed of the sensor noise.
     pub seed: u64,
+    /// Also serve a NETCANOEM board over cannelloni UDP on this address (`""`: off);
+    /// it answers whoever sends it requests.
+    pub can_addr: String,
+    /// The board's CAN base id (0..=0x7F).
+    pub can_base_id: u8,
+    /// Also serve an F/T controller (ASCII) on a pseudo-terminal, streaming at
+    /// `rate_hz`.
+    pub serial: bool,
 }
 
 impl Default for AtiConfig {
@@ -110,6 +118,9 @@ impl Default for AtiConfig {
             drift_torque_nm: 0.0005,
             drift_tau_s: 60.0,
             seed: 7,
+            can_addr: String::new(),
+            can_base_id: 0x7F,
+            serial: false,
         }
     }
 }

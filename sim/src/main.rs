@@ -12,7 +12,8 @@ use sim::expert::{run_expert, ExpertConfig, Feel, NetRig};
 use sim::world::Material;
 use sim::{Scenario, Sim};
 
-/// Rig simulator: ATI Net F/T (RDT/UDP 49152 + netftapi2.xml), dVRK sawSocketStreamer
+/// Rig simulator: ATI Net F/T (RDT/UDP 49152 + netftapi2.xml; optionally its CAN board
+/// over cannelloni UDP and its serial controller on a pty), dVRK sawSocketStreamer
 /// PSM1/PSM2 (telemetry to UDP 48051/48052), stereo MJPEG camera and a tissue-retraction
 /// world, all on loopback.
 ///
@@ -48,6 +49,14 @@ enum Cmd {
         /// Quantise the RDT rate to 7000/N.
         #[arg(long)]
         ati_quantize: bool,
+        /// Also serve the NETCANOEM board over cannelloni UDP on this address
+        /// (e.g. 127.0.0.1:0; printed as `ati_can`).
+        #[arg(long)]
+        ati_can: Option<String>,
+        /// Also serve the F/T controller (ASCII) on a pseudo-terminal (its path is
+        /// printed as `ati_serial`).
+        #[arg(long)]
+        ati_serial: bool,
         /// Disable the camera.
         #[arg(long)]
         no_camera: bool,
@@ -102,6 +111,8 @@ fn main() -> Result<()> {
         material: None,
         ati_rate: None,
         ati_quantize: false,
+        ati_can: None,
+        ati_serial: false,
         no_camera: false,
         duration: 0.0,
     }) {
@@ -111,6 +122,8 @@ fn main() -> Result<()> {
             material,
             ati_rate,
             ati_quantize,
+            ati_can,
+            ati_serial,
             no_camera,
             duration,
         } => {
@@ -130,6 +143,10 @@ fn main() -> Result<()> {
                 sc.ati.rate_hz = r;
             }
             sc.ati.quantize |= ati_quantize;
+            if let Some(a) = ati_can {
+                sc.ati.can_addr = a;
+            }
+            sc.ati.serial |= ati_serial;
             if no_camera {
                 sc.camera.enabled = false;
             }

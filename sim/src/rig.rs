@@ -114,6 +114,10 @@ pub struct Ports {
     pub ati_rdt: Option<SocketAddr>,
     /// ATI HTTP (`/netftapi2.xml`).
     pub ati_http: Option<SocketAddr>,
+    /// ATI NETCANOEM board over cannelloni (UDP), when `ati.can_addr` is set.
+    pub ati_can: Option<SocketAddr>,
+    /// ATI F/T controller's pseudo-terminal (its slave path), when `ati.serial`.
+    pub ati_serial: Option<String>,
     /// dVRK streamers.
     pub streamers: Vec<StreamerPort>,
     /// Camera HTTP (`/left`, `/right`).
@@ -178,6 +182,8 @@ impl Sim {
             ports: Ports {
                 ati_rdt: None,
                 ati_http: None,
+                ati_can: None,
+                ati_serial: None,
                 streamers: Vec::new(),
                 camera: None,
                 control: None,
@@ -190,6 +196,16 @@ impl Sim {
             sim.threads.extend(t);
             sim.ports.ati_rdt = Some(rdt);
             sim.ports.ati_http = Some(http);
+        }
+        if !scenario.ati.can_addr.is_empty() {
+            let (t, addr) = crate::ati::can::spawn(shared.clone())?;
+            sim.threads.push(t);
+            sim.ports.ati_can = Some(addr);
+        }
+        if scenario.ati.serial {
+            let (t, path) = crate::ati::serial::spawn(shared.clone())?;
+            sim.threads.push(t);
+            sim.ports.ati_serial = Some(path);
         }
         if scenario.dvrk.enabled {
             for sc in &scenario.dvrk.streamers {

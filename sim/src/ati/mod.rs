@@ -1,4 +1,6 @@
 //! ATI Net F/T emulator: RDT over UDP and the HTTP calibration page (ati_ft.md §1).
+//! The same simulated wrench also feeds the NETCANOEM board over cannelloni UDP
+//! ([`can`]) and the F/T controller on a pseudo-terminal ([`serial`]).
 //!
 //! RDT request (8 bytes, big-endian): `u16 0x1234`, `u16 command`, `u32 sample_count`
 //! (0 = until stopped). Records (36 bytes, big-endian): `u32 rdt_sequence` (from 1 per
@@ -16,6 +18,9 @@
 //!   §1.9 Net F/T table) while a reading exceeds the rated range of `cfgmr`;
 //! - in buffered mode a datagram is sent when `comrdtbsiz` records are collected; a
 //!   limited stream flushes its last, partial datagram.
+
+pub mod can;
+pub mod serial;
 
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::Ordering;
