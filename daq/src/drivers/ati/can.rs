@@ -532,7 +532,9 @@ fn run<B: CanBus>(
             }
         }
         if !done {
+            // A poll without its reading is a sample the device did not deliver.
             inc(&s.timeouts, 1);
+            inc(&s.lost, 1);
         }
         next += period;
         let now = mono_now_ns();

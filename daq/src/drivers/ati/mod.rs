@@ -44,7 +44,9 @@ pub struct AtiStats {
     pub datagrams: AtomicU64,
     /// Samples pushed into the ring (records, CAN readings, ASCII lines).
     pub records: AtomicU64,
-    /// RDT: records missing from the stream (gaps in `rdt_sequence`).
+    /// Samples the device did not deliver: RDT records missing from the stream (gaps in
+    /// `rdt_sequence`), CAN polls left unanswered (= `timeouts`); serial has no way to
+    /// tell.
     pub lost: AtomicU64,
     /// RDT: records with the same `rdt_sequence` as the previous one (dropped).
     pub duplicates: AtomicU64,
