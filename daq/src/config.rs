@@ -993,4 +993,119 @@ mod tests {
         .to_string();
         assert!(e.contains("PSM3"), "{e}");
     }
+
+    #[test]
+    fn ati_transports_are_a_tagged_enum() {
+        let p = Path::new("r.toml");
+        // No transport key: RDT, as every rig file written before CAN and serial.
+        let rdt = RigConfig::parse("[ati]\nsensor = \"1.2.3.4:49152\"\n", p).unwrap();
+        let a = rdt.ati.unwrap();
+        assert!(matches!(&a.transport, AtiTransport::Rdt(r) if r.mode == StreamMode::RealTime));
+        let can = RigConfig::parse(
+            "[ati]\ntransport = \"can\"\ninterface = \"udp://127.0.0.1:20000\"\n\
+             local = \"127.0.0.1:20001\"\nbase_id = 0x20\nrate_hz = 500.0\n",
+            p,
+        )
+        .unwrap();
+        let a = can.ati.unwrap();
+        match a.resolve(p).unwrap() {
+            TransportConfig::Can(c) => {
+                assert_eq!((c.base_id, c.poll_hz), (0x20, 500.0));
+                assert_eq!(c.local, "127.0.0.1:20001".parse().unwrap());
+                assert!(c.calibration.is_none());
+            }
+            other => panic!("{other:?}"),
+        }
+        let serial = RigConfig::parse(
+            "[ati]\ntransport = \"serial\"\nport = \"/dev/ttyUSB0\"\nbaud = 19200\n\
+             counts_per_force = 100.0\nforce_units = \"lbf\"\n",
+            p,
+        )
+        .unwrap();
+        match serial.ati.unwrap().resolve(p).unwrap() {
+            TransportConfig::Serial(c) => {
+                assert_eq!(
+                    (c.baud, c.counts_per_force, c.counts_per_torque),
+                    (19200, 100.0, 1.0)
+                );
+                assert!((c.force_unit_newton - 4.448_221_615_260_5).abs() < 1e-12);
+            }
+            other => panic!("{other:?}"),
+        }
+        // An offline CAN calibration: matrix, whole counts and unit codes.
+        let mut m = String::from("matrix = [");
+        for i in 0..6 {
+            let row: Vec<String> = (0..6)
+                .map(|j| if i == j { "1.0".into() } else { "0.0".into() })
+                .collect();
+            m.push_str(&format!("[{}],", row.join(", ")));
+        }
+        m.push(']');
+        let text = format!(
+            "[ati]\ntransport = \"can\"\ninterface = \"can0\"\n{m}\n\
+             counts_per_force = 1000.0\ncounts_per_torque = 2000.0\n"
+        );
+        let c = RigConfig::parse(&text, p).unwrap();
+        match c.ati.unwrap().resolve(p).unwrap() {
+            TransportConfig::Can(c) => {
+                let cal = c.calibration.unwrap();
+                assert_eq!(
+                    (cal.counts_per_force, cal.force_unit, cal.torque_unit),
+                    (1000, 2, 3)
+                );
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn bad_ati_values_name_the_key() {
+        let e = |text: &str| {
+            RigConfig::parse(text, Path::new("r.toml"))
+                .unwrap_err()
+                .to_string()
+        };
+        let m = e("[ati]\ntransport = \"usb\"\n");
+        assert!(m.contains("ati.transport = \"usb\""), "{m}");
+        let m = e("[ati]\nsensor = \"1.2.3.4:49152\"\nmode = \"fast\"\n");
+        assert!(m.contains("ati.mode = \"fast\""), "{m}");
+        let m = e("[ati]\ntransport = \"serial\"\nport = \"/dev/ttyS0\"\nsensor = \"1.2.3.4:1\"\n");
+        assert!(
+            m.contains("ati.sensor belongs to transport = \"rdt\""),
+            "{m}"
+        );
+        let m = e("[ati]\ntransport = \"can\"\ninterface = \"can0\"\nbase_id = 0x80\n");
+        assert!(m.contains("ati.base_id"), "{m}");
+        let m = e("[ati]\ntransport = \"can\"\ninterface = \"udp://nowhere\"\n");
+        assert!(m.contains("ati.interface"), "{m}");
+        let m = e("[ati]\ntransport = \"can\"\n");
+        assert!(m.contains("ati.interface"), "{m}");
+        let m = e("[ati]\ntransport = \"serial\"\n");
+        assert!(m.contains("ati.port"), "{m}");
+        let m = e("[ati]\ntransport = \"serial\"\nport = \"/dev/x\"\nforce_units = \"furlong\"\n");
+        assert!(m.contains("ati.force_units"), "{m}");
+        let m = e("[ati]\ntransport = \"can\"\ninterface = \"can0\"\nmatrix = [[1.0,0.0,0.0,0.0,0.0,0.0],[0.0,1.0,0.0,0.0,0.0,0.0],[0.0,0.0,1.0,0.0,0.0,0.0],[0.0,0.0,0.0,1.0,0.0,0.0],[0.0,0.0,0.0,0.0,1.0,0.0],[0.0,0.0,0.0,0.0,0.0,1.0]]\n");
+        assert!(m.contains("ati.counts_per_force"), "{m}");
+    }
+
+    #[test]
+    fn printed_rigs_parse_back_the_same() {
+        let p = Path::new("r.toml");
+        for text in [
+            EXAMPLE,
+            include_str!("../rigs/sim-loopback.toml"),
+            "[ati]\ntransport = \"can\"\ninterface = \"udp://10.0.0.2:20000\"\n",
+            "[ati]\ntransport = \"serial\"\nport = \"/dev/ttyUSB0\"\nsample_average = 4\n",
+        ] {
+            let cfg = RigConfig::parse(text, p).unwrap();
+            let printed = toml::to_string_pretty(&cfg).unwrap();
+            let again = RigConfig::parse(&printed, p).unwrap();
+            assert_eq!(again.ati, cfg.ati, "{printed}");
+            let t = cfg.ati.as_ref().map_or("rdt", |a| a.transport.name());
+            assert!(
+                printed.contains(&format!("transport = \"{t}\"")),
+                "{printed}"
+            );
+        }
+    }
 }
