@@ -33,7 +33,7 @@
 //! order of ATI's calibration-file torque units. Check them on hardware.
 
 pub mod cannelloni;
-mod codec;
+pub mod codec;
 
 pub use codec::{
     can_id, force_unit_code, force_unit_name, force_unit_newton, opcode, torque_unit_code,

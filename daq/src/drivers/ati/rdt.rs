@@ -20,9 +20,9 @@
 //! [`RESYNC_RUN`] consecutive rejected records that follow each other re-synchronises
 //! the tracker (the sensor restarted its stream).
 
-mod codec;
-mod decoder;
-mod seq;
+pub mod codec;
+pub mod decoder;
+pub mod seq;
 
 pub use codec::{
     command, decode_record, encode_request, records, xml_tag, RdtRecord, MAX_RATE_HZ, MAX_RECORDS,
