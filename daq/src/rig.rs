@@ -17,9 +17,8 @@
 //! drivers read it, so the data path is the real one, byte for byte. This file knows no
 //! simulator.
 
-use crate::config::{AtiResolved, RigConfig};
-use crate::drivers::ati_rdt::AtiStats;
-use crate::drivers::ati_rdt::{AtiConfig, AtiRdt, BiasMode, Calibration, StreamMode};
+use crate::config::RigConfig;
+use crate::drivers::ati::{AtiDriver, AtiError, AtiStats, Calibration, TransportConfig};
 use crate::drivers::dvrk::{PsmCommands, PsmConfig, PsmDriver, PsmRings, PsmStats};
 use crate::drivers::DriverError;
 use crate::ring::{Producer, ProducerStatus, Reader, RingError, RingHandle, ShmAccess, Start};
@@ -48,6 +47,8 @@ pub enum RigError {
     #[error(transparent)]
     Driver(#[from] DriverError),
     #[error(transparent)]
+    Ati(#[from] AtiError),
+    #[error(transparent)]
     Camera(#[from] crate::drivers::camera::CameraError),
     #[error("camera: {0}; fix the rig file")]
     CameraUrl(String),
@@ -64,7 +65,8 @@ pub struct WrenchStream {
     pub calibration: Calibration,
     pub expected_hz: f64,
     pub frame_id: String,
-    pub sensor: SocketAddr,
+    /// Where the sensor is: RDT address, CAN interface and base id, or serial port.
+    pub sensor: String,
 }
 
 /// The streams of one arm.
@@ -126,7 +128,7 @@ pub struct Rig {
     pub rings: Vec<(Stream, PathBuf)>,
     // Field order is drop order: drivers before the relay, the simulator last.
     cams: Vec<crate::drivers::camera::CameraThread>,
-    ati: Option<AtiRdt>,
+    ati: Option<AtiDriver>,
     psms: Vec<PsmDriver>,
     relay: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
     world: Option<SimulatedWorld>,
@@ -180,7 +182,7 @@ impl Rig {
             });
         }
         let ati = match &cfg.ati {
-            Some(a) => Some((cfg.resolve_ati(a, cfg_path)?, a.clone())),
+            Some(a) => Some((a.resolve(cfg_path)?, a.clone())),
             None => None,
         };
         let camera = cfg.camera.clone();
@@ -200,7 +202,7 @@ impl Rig {
             &[SocketAddr],
         ) -> Result<
             (
-                Option<(AtiResolved, crate::config::AtiSection)>,
+                Option<(TransportConfig, crate::config::AtiSection)>,
                 Option<crate::config::CameraSection>,
                 Option<SimulatedWorld>,
             ),
@@ -324,28 +326,11 @@ impl Rig {
         let mut wrench = None;
         let mut ati = None;
         let mut bias_each_episode = false;
-        if let Some((r, sec)) = ati_plan {
+        if let Some((tc, sec)) = ati_plan {
             bias_each_episode = sec.bias_each_episode;
             let ring = b.create::<WrenchSample>(Stream::Wrench, sec.ring_capacity)?;
             let handle = ring.handle();
-            let mut ac = AtiConfig::new(r.sensor);
-            ac.local = r.local;
-            ac.http = r.http;
-            if let (Some(f), Some(t)) = (sec.counts_per_force, sec.counts_per_torque) {
-                let mut c = Calibration::offline(f, t);
-                c.force_unit = sec.force_units.clone();
-                c.torque_unit = sec.torque_units.clone();
-                ac.calibration = Some(c);
-            }
-            ac.mode = if sec.mode == "buffered" {
-                StreamMode::Buffered
-            } else {
-                StreamMode::RealTime
-            };
-            ac.bias = BiasMode::Host {
-                samples: sec.bias_samples.max(1),
-            };
-            let drv = AtiRdt::start(ac, ring)?;
+            let drv = AtiDriver::start(tc, ring)?;
             if sec.bias_at_start {
                 drv.request_bias();
             }
@@ -355,7 +340,7 @@ impl Rig {
                 calibration: drv.calibration().clone(),
                 expected_hz: sec.rate_hz,
                 frame_id: sec.frame_id.clone(),
-                sensor: r.sensor,
+                sensor: drv.endpoint().to_owned(),
             });
             ati = Some(drv);
         }

@@ -11,6 +11,10 @@ pub struct Ports {
     pub ati_rdt: Option<SocketAddr>,
     /// ATI HTTP (`/netftapi2.xml`).
     pub ati_http: Option<SocketAddr>,
+    /// ATI NETCANOEM board over cannelloni (UDP), when `ati.can_addr` is set.
+    pub ati_can: Option<SocketAddr>,
+    /// ATI F/T controller's pseudo-terminal (its slave path), when `ati.serial`.
+    pub ati_serial: Option<String>,
     /// dVRK streamers.
     pub streamers: Vec<StreamerPort>,
     /// Camera HTTP (`/left`, `/right`).

@@ -50,6 +50,8 @@ impl Sim {
             ports: Ports {
                 ati_rdt: None,
                 ati_http: None,
+                ati_can: None,
+                ati_serial: None,
                 streamers: Vec::new(),
                 camera: None,
                 control: None,
@@ -62,6 +64,16 @@ impl Sim {
             sim.threads.extend(t);
             sim.ports.ati_rdt = Some(rdt);
             sim.ports.ati_http = Some(http);
+        }
+        if !scenario.ati.can_addr.is_empty() {
+            let (t, addr) = crate::ati::can::spawn(shared.clone())?;
+            sim.threads.push(t);
+            sim.ports.ati_can = Some(addr);
+        }
+        if scenario.ati.serial {
+            let (t, path) = crate::ati::serial::spawn(shared.clone())?;
+            sim.threads.push(t);
+            sim.ports.ati_serial = Some(path);
         }
         if scenario.dvrk.enabled {
             for sc in &scenario.dvrk.streamers {

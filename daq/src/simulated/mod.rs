@@ -12,11 +12,12 @@ pub mod expert;
 
 pub use episodes::SimEpisodes;
 
-use crate::config::{AtiResolved, RigConfig};
+use crate::config::RigConfig;
 use crate::drivers::dvrk::PsmConfig;
 use crate::rig::{ArmPlan, Rig, RigError, SimulatedWorld};
 use schemas::Arm;
 use std::net::SocketAddr;
+use std::path::Path;
 use std::time::Duration;
 
 /// Options of the built-in simulated rig.
@@ -51,18 +52,18 @@ pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, R
         // Tared before every episode, as the lab biases the sensor before each trial:
         // force is then the tool's load, without the board's weight or drift.
         let sec = crate::config::AtiSection {
-            sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
-            local: "127.0.0.1:0".into(),
+            transport: crate::config::AtiTransport::Rdt(crate::config::RdtSection {
+                sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
+                local: lo(0).to_string(),
+                http: ports.ati_http.ok_or_else(missing)?.to_string(),
+                ..Default::default()
+            }),
             rate_hz: opts.ati_rate_hz,
             bias_at_start: true,
             bias_each_episode: true,
             ..Default::default()
         };
-        let resolved = AtiResolved {
-            sensor: ports.ati_rdt.ok_or_else(missing)?,
-            local: lo(0),
-            http: Some(ports.ati_http.ok_or_else(missing)?),
-        };
+        let resolved = sec.resolve(Path::new("(simulated rig)"))?;
         let control = ports.control.ok_or_else(missing)?;
         let camera = ports.camera.map(|c| crate::config::CameraSection {
             left: format!("http://{c}/left"),
