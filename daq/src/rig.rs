@@ -158,6 +158,144 @@ impl Builder<'_> {
         self.rings.push((stream, path));
         Ok(p)
     }
+
+    /// One arm's rings and its driver, forwarding the relayed commands when `plan` says.
+    fn arm(
+        &mut self,
+        cfg: &RigConfig,
+        plan: ArmPlan,
+        relay: &RingHandle<CommandSample>,
+    ) -> Result<(ArmStreams, PsmDriver), RigError> {
+        let arm = plan.cfg.arm;
+        let capacity = cfg
+            .psm
+            .iter()
+            .find(|p| p.arm == arm.name())
+            .map_or(1 << 12, |p| p.ring_capacity);
+        let rings = PsmRings {
+            measured: self.create(Stream::Arm(arm, ArmStream::Measured), capacity)?,
+            setpoint: self.create(Stream::Arm(arm, ArmStream::Setpoint), capacity)?,
+            state: self.create(Stream::Arm(arm, ArmStream::State), 256)?,
+        };
+        let sent = self.create::<CommandSample>(
+            Stream::Arm(arm, ArmStream::Sent),
+            cfg.commands.ring_capacity,
+        )?;
+        let (measured, setpoint, state, sent_h) = (
+            rings.measured.handle(),
+            rings.setpoint.handle(),
+            rings.state.handle(),
+            sent.handle(),
+        );
+        let commands = (plan.forward && cfg.commands.enabled).then(|| PsmCommands {
+            input: relay.reader(Start::Next),
+            sent,
+        });
+        let drv = PsmDriver::start(plan.cfg, rings, commands)?;
+        let st = ArmStreams {
+            arm,
+            measured,
+            setpoint,
+            state,
+            sent: sent_h,
+            stats: drv.stats().clone(),
+            expected_hz: plan.expected_hz,
+            local: drv.local_addr(),
+        };
+        Ok((st, drv))
+    }
+
+    /// One camera eye's frame pool and the driver the rig file names for it.
+    fn camera_eye(
+        &mut self,
+        c: &crate::config::CameraSection,
+        eye: schemas::Eye,
+        url: &str,
+    ) -> Result<(CameraStream, crate::drivers::camera::CameraThread), RigError> {
+        use crate::drivers::camera as cam;
+        let path = Stream::Camera(eye).path(self.dir, self.session);
+        let pool = crate::ring::FrameProducer::<schemas::FrameMeta>::create(
+            &path,
+            c.slots,
+            c.max_frame_kib * 1024,
+            ShmAccess::default(),
+        )
+        .map_err(|source| RigError::Ring {
+            path: path.clone(),
+            source,
+        })?;
+        self.rings.push((Stream::Camera(eye), path.clone()));
+        let t = match c.driver.as_str() {
+            "v4l2" => {
+                let mut vc = cam::v4l2::V4l2Config::new(eye, url, c.width, c.height);
+                vc.fps = c.fps.round().max(1.0) as u32;
+                cam::v4l2::start(vc, pool)?
+            }
+            #[cfg(feature = "gstreamer")]
+            "gstreamer" => cam::gstreamer::start(cam::gstreamer::GstConfig::new(eye, url), pool)?,
+            _ => {
+                let (addr, http_path) =
+                    crate::config::parse_http_url(url).map_err(RigError::CameraUrl)?;
+                cam::mjpeg_http::start(
+                    cam::mjpeg_http::MjpegHttpConfig::new(eye, addr, http_path),
+                    pool,
+                )?
+            }
+        };
+        let st = CameraStream {
+            eye,
+            path,
+            expected_fps: c.fps,
+            frame_id: match eye {
+                schemas::Eye::Left => "camera_left".into(),
+                schemas::Eye::Right => "camera_right".into(),
+            },
+            stats: t.stats().clone(),
+            source: url.to_owned(),
+        };
+        Ok((st, t))
+    }
+
+    /// The F/T ring and its driver (tared at start when the rig file asks).
+    fn wrench(
+        &mut self,
+        tc: TransportConfig,
+        sec: &crate::config::AtiSection,
+    ) -> Result<(WrenchStream, AtiDriver), RigError> {
+        let ring = self.create::<WrenchSample>(Stream::Wrench, sec.ring_capacity)?;
+        let handle = ring.handle();
+        let drv = AtiDriver::start(tc, ring)?;
+        if sec.bias_at_start {
+            drv.request_bias();
+        }
+        let st = WrenchStream {
+            handle,
+            stats: drv.stats().clone(),
+            calibration: drv.calibration().clone(),
+            expected_hz: sec.rate_hz,
+            frame_id: sec.frame_id.clone(),
+            sensor: drv.endpoint().to_owned(),
+        };
+        Ok((st, drv))
+    }
+}
+
+/// The command relay's thread: the runner's ring at `path` into the drivers' ring.
+fn start_relay(
+    path: PathBuf,
+    out: Producer<CommandSample>,
+    st: Arc<RelayStats>,
+) -> Result<(Arc<AtomicBool>, JoinHandle<()>), RigError> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let t = std::thread::Builder::new()
+        .name("cmd-relay".into())
+        .spawn(move || relay_loop(&path, out, &s, &st))
+        .map_err(|source| DriverError::Spawn {
+            device: "command relay".into(),
+            source,
+        })?;
+    Ok((stop, t))
 }
 
 /// One arm to start: its driver's configuration and what to expect of it.
@@ -230,40 +368,9 @@ impl Rig {
         let mut psms = Vec::new();
         let mut locals = Vec::new();
         for plan in arms {
-            let arm = plan.cfg.arm;
-            let capacity = cfg
-                .psm
-                .iter()
-                .find(|p| p.arm == arm.name())
-                .map_or(1 << 12, |p| p.ring_capacity);
-            let rings = PsmRings {
-                measured: b.create(Stream::Arm(arm, ArmStream::Measured), capacity)?,
-                setpoint: b.create(Stream::Arm(arm, ArmStream::Setpoint), capacity)?,
-                state: b.create(Stream::Arm(arm, ArmStream::State), 256)?,
-            };
-            let sent = b.create::<CommandSample>(Stream::Arm(arm, ArmStream::Sent), cap)?;
-            let (measured, setpoint, state, sent_h) = (
-                rings.measured.handle(),
-                rings.setpoint.handle(),
-                rings.state.handle(),
-                sent.handle(),
-            );
-            let commands = (plan.forward && cfg.commands.enabled).then(|| PsmCommands {
-                input: relay_handle.reader(Start::Next),
-                sent,
-            });
-            let drv = PsmDriver::start(plan.cfg, rings, commands)?;
+            let (st, drv) = b.arm(cfg, plan, &relay_handle)?;
             locals.push(drv.local_addr());
-            streams.push(ArmStreams {
-                arm,
-                measured,
-                setpoint,
-                state,
-                sent: sent_h,
-                stats: drv.stats().clone(),
-                expected_hz: plan.expected_hz,
-                local: drv.local_addr(),
-            });
+            streams.push(st);
             psms.push(drv);
         }
 
@@ -275,51 +382,8 @@ impl Rig {
                 (schemas::Eye::Left, &c.left),
                 (schemas::Eye::Right, &c.right),
             ] {
-                let path = Stream::Camera(eye).path(dir, session);
-                let pool = crate::ring::FrameProducer::<schemas::FrameMeta>::create(
-                    &path,
-                    c.slots,
-                    c.max_frame_kib * 1024,
-                    ShmAccess::default(),
-                )
-                .map_err(|source| RigError::Ring {
-                    path: path.clone(),
-                    source,
-                })?;
-                b.rings.push((Stream::Camera(eye), path.clone()));
-                use crate::drivers::camera as cam;
-                let t = match c.driver.as_str() {
-                    "v4l2" => {
-                        let mut vc =
-                            cam::v4l2::V4l2Config::new(eye, url.as_str(), c.width, c.height);
-                        vc.fps = c.fps.round().max(1.0) as u32;
-                        cam::v4l2::start(vc, pool)?
-                    }
-                    #[cfg(feature = "gstreamer")]
-                    "gstreamer" => cam::gstreamer::start(
-                        cam::gstreamer::GstConfig::new(eye, url.as_str()),
-                        pool,
-                    )?,
-                    _ => {
-                        let (addr, http_path) =
-                            crate::config::parse_http_url(url).map_err(RigError::CameraUrl)?;
-                        cam::mjpeg_http::start(
-                            cam::mjpeg_http::MjpegHttpConfig::new(eye, addr, http_path),
-                            pool,
-                        )?
-                    }
-                };
-                cameras.push(CameraStream {
-                    eye,
-                    path,
-                    expected_fps: c.fps,
-                    frame_id: match eye {
-                        schemas::Eye::Left => "camera_left".into(),
-                        schemas::Eye::Right => "camera_right".into(),
-                    },
-                    stats: t.stats().clone(),
-                    source: url.clone(),
-                });
+                let (st, t) = b.camera_eye(&c, eye, url)?;
+                cameras.push(st);
                 cams.push(t);
             }
         }
@@ -328,35 +392,18 @@ impl Rig {
         let mut bias_each_episode = false;
         if let Some((tc, sec)) = ati_plan {
             bias_each_episode = sec.bias_each_episode;
-            let ring = b.create::<WrenchSample>(Stream::Wrench, sec.ring_capacity)?;
-            let handle = ring.handle();
-            let drv = AtiDriver::start(tc, ring)?;
-            if sec.bias_at_start {
-                drv.request_bias();
-            }
-            wrench = Some(WrenchStream {
-                handle,
-                stats: drv.stats().clone(),
-                calibration: drv.calibration().clone(),
-                expected_hz: sec.rate_hz,
-                frame_id: sec.frame_id.clone(),
-                sensor: drv.endpoint().to_owned(),
-            });
+            let (st, drv) = b.wrench(tc, &sec)?;
+            wrench = Some(st);
             ati = Some(drv);
         }
 
         let relay_stats = Arc::new(RelayStats::default());
         let relay = if cfg.commands.enabled {
-            let stop = Arc::new(AtomicBool::new(false));
-            let (s, st, path) = (stop.clone(), relay_stats.clone(), command_ring.clone());
-            let t = std::thread::Builder::new()
-                .name("cmd-relay".into())
-                .spawn(move || relay_loop(&path, relay_ring, &s, &st))
-                .map_err(|source| DriverError::Spawn {
-                    device: "command relay".into(),
-                    source,
-                })?;
-            Some((stop, t))
+            Some(start_relay(
+                command_ring.clone(),
+                relay_ring,
+                relay_stats.clone(),
+            )?)
         } else {
             None
         };

@@ -553,158 +553,18 @@ impl Worker {
     /// Reads every ring once (up to [`BATCH`] each); returns samples read.
     fn drain(&mut self) -> usize {
         let wall = self.wall;
-        let mut n = 0;
         let ep = &mut self.ep;
+        let mut n = 0;
         if let Some(wi) = &mut self.inputs.wrench {
-            let mut prev_t = wi.last.t_mono_ns;
-            for _ in 0..BATCH {
-                let Some(x) = wi.r.try_next() else { break };
-                n += 1;
-                let s = x.sample;
-                let rec_on = in_episode(ep, s.t_mono_ns);
-                // Records of one datagram share their stamp: measure jitter per datagram.
-                wi.c.sample(s.t_mono_ns, x.lost_before, rec_on, s.t_mono_ns != prev_t);
-                prev_t = s.t_mono_ns;
-                wi.last = s;
-                if rec_on {
-                    let o = ep.as_mut().expect("in_episode checked");
-                    let t = wall.to_wall_ns(s.t_mono_ns);
-                    schemas::convert::wrench_stamped_into(&mut wi.msg, &s, &wi.frame_id, wall);
-                    let _ = o.w.write(Topic::AtiWrench, t, &wi.msg);
-                    let st = &mut wi.status;
-                    st.header.stamp = wi.msg.header.stamp;
-                    if st.header.frame_id != wi.frame_id {
-                        st.header.frame_id.clone_from(&wi.frame_id);
-                    }
-                    st.rdt_sequence = s.rdt_sequence;
-                    st.ft_sequence = s.ft_sequence;
-                    st.status = s.status;
-                    st.lost = wi.stats.lost.load(Ordering::Relaxed);
-                    st.duplicated = wi.stats.duplicates.load(Ordering::Relaxed);
-                    st.out_of_order = wi.stats.out_of_order.load(Ordering::Relaxed);
-                    let _ = o.w.write(Topic::AtiStatus, t, &wi.status);
-                }
-            }
+            n += drain_wrench(wi, ep, wall);
         }
         for a in &mut self.inputs.arms {
-            for (kind, r, c) in [
-                (
-                    schemas::JointKind::Measured,
-                    &mut a.measured,
-                    &mut a.c_measured,
-                ),
-                (
-                    schemas::JointKind::Setpoint,
-                    &mut a.setpoint,
-                    &mut a.c_setpoint,
-                ),
-            ] {
-                for _ in 0..BATCH {
-                    let Some(x) = r.try_next() else { break };
-                    n += 1;
-                    let s = x.sample;
-                    let rec_on = in_episode(ep, s.t_mono_ns);
-                    c.sample(s.t_mono_ns, x.lost_before, rec_on, true);
-                    if kind == schemas::JointKind::Measured {
-                        a.last = s;
-                    }
-                    if rec_on {
-                        let o = ep.as_mut().expect("in_episode checked");
-                        schemas::convert::joint_state_into(&mut a.js, &s, wall);
-                        let _ = o.w.write(
-                            Topic::joints(a.arm, kind),
-                            wall.to_wall_ns(s.t_mono_ns),
-                            &a.js,
-                        );
-                    }
-                }
-            }
-            for _ in 0..BATCH {
-                let Some(x) = a.state.try_next() else { break };
-                n += 1;
-                let s = x.sample;
-                let rec_on = in_episode(ep, s.t_mono_ns);
-                a.c_state.sample(s.t_mono_ns, x.lost_before, rec_on, false);
-                a.last_state = s;
-                if rec_on {
-                    let o = ep.as_mut().expect("in_episode checked");
-                    let m = &mut a.state_msg;
-                    m.header.stamp = schemas::convert::stamp(s.t_mono_ns, wall);
-                    let word = s.state().map_or("UNKNOWN", |st| st.as_crtk());
-                    if m.operating_state != word {
-                        m.operating_state.clear();
-                        m.operating_state.push_str(word);
-                    }
-                    if m.arm != a.arm.name() {
-                        m.arm.clear();
-                        m.arm.push_str(a.arm.name());
-                    }
-                    m.is_homed = s.is_homed != 0;
-                    m.is_busy = s.is_busy != 0;
-                    let m = &a.state_msg;
-                    let _ = o.w.write(
-                        Topic::operating_state(a.arm),
-                        wall.to_wall_ns(s.t_mono_ns),
-                        m,
-                    );
-                }
-            }
-            for _ in 0..BATCH {
-                let Some(x) = a.sent.try_next() else { break };
-                n += 1;
-                let c = x.sample;
-                // Commands are stamped by the runner; file them by when daq saw them.
-                let t_seen = mono_now_ns();
-                let rec_on = in_episode(ep, t_seen);
-                a.c_sent.sample(t_seen, x.lost_before, rec_on, false);
-                if rec_on {
-                    let o = ep.as_mut().expect("in_episode checked");
-                    fill_command(&mut a.cmd, &c, wall);
-                    let _ =
-                        o.w.write(Topic::commands(a.arm), wall.to_wall_ns(t_seen), &a.cmd);
-                }
-            }
+            n += drain_arm(a, ep, wall);
         }
         for cam in &mut self.inputs.cameras {
-            // Frames are large: a few per pass keep the other rings flowing.
-            for _ in 0..8 {
-                let Some(f) = cam.r.try_next(&mut cam.buf) else {
-                    break;
-                };
-                n += 1;
-                let t = f.meta.t_mono_ns;
-                let rec_on = in_episode(ep, t);
-                cam.c.sample(t, f.lost_before, rec_on, true);
-                if rec_on {
-                    let o = ep.as_mut().expect("in_episode checked");
-                    let bytes = &cam.buf[..f.len];
-                    match schemas::convert::frame_message(&f.meta, bytes, &cam.frame_id, wall) {
-                        Ok(schemas::convert::FrameMessage::Compressed(m)) => {
-                            let _ =
-                                o.w.write(Topic::camera(cam.eye, true), wall.to_wall_ns(t), &m);
-                        }
-                        Ok(schemas::convert::FrameMessage::Raw(m)) => {
-                            let _ =
-                                o.w.write(Topic::camera(cam.eye, false), wall.to_wall_ns(t), &m);
-                        }
-                        Err(_) => cam.bad += 1,
-                    }
-                }
-            }
+            n += drain_camera(cam, ep, wall);
         }
-        while let Some(x) = self.inputs.episode.try_next() {
-            n += 1;
-            let e = x.sample;
-            // Episode events are written when they belong to the open episode, whatever
-            // their stamp (a stop event is stamped at the stop).
-            if let Some(o) = ep.as_mut() {
-                if o.episode == e.episode && o.w.failed.is_none() {
-                    let m = schemas::convert::episode_event(&e, wall);
-                    let _ = o.w.write(Topic::Episode, wall.to_wall_ns(e.t_mono_ns), &m);
-                }
-            }
-        }
-        n
+        n + drain_events(&mut self.inputs.episode, ep, wall)
     }
 
     fn stream_live(&self) -> Vec<StreamLive> {
@@ -932,6 +792,173 @@ impl Worker {
             }
         }
     }
+}
+
+/// The F/T ring: counted always, written as `/ati/wrench` and `/ati/status` in an episode.
+fn drain_wrench(wi: &mut WrenchIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
+    let mut n = 0;
+    let mut prev_t = wi.last.t_mono_ns;
+    for _ in 0..BATCH {
+        let Some(x) = wi.r.try_next() else { break };
+        n += 1;
+        let s = x.sample;
+        let rec_on = in_episode(ep, s.t_mono_ns);
+        // Records of one datagram share their stamp: measure jitter per datagram.
+        wi.c.sample(s.t_mono_ns, x.lost_before, rec_on, s.t_mono_ns != prev_t);
+        prev_t = s.t_mono_ns;
+        wi.last = s;
+        if rec_on {
+            let o = ep.as_mut().expect("in_episode checked");
+            let t = wall.to_wall_ns(s.t_mono_ns);
+            schemas::convert::wrench_stamped_into(&mut wi.msg, &s, &wi.frame_id, wall);
+            let _ = o.w.write(Topic::AtiWrench, t, &wi.msg);
+            let st = &mut wi.status;
+            st.header.stamp = wi.msg.header.stamp;
+            if st.header.frame_id != wi.frame_id {
+                st.header.frame_id.clone_from(&wi.frame_id);
+            }
+            st.rdt_sequence = s.rdt_sequence;
+            st.ft_sequence = s.ft_sequence;
+            st.status = s.status;
+            st.lost = wi.stats.lost.load(Ordering::Relaxed);
+            st.duplicated = wi.stats.duplicates.load(Ordering::Relaxed);
+            st.out_of_order = wi.stats.out_of_order.load(Ordering::Relaxed);
+            let _ = o.w.write(Topic::AtiStatus, t, &wi.status);
+        }
+    }
+    n
+}
+
+/// One arm's rings: joints, operating state and the commands sent.
+fn drain_arm(a: &mut ArmIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
+    let mut n = 0;
+    for (kind, r, c) in [
+        (
+            schemas::JointKind::Measured,
+            &mut a.measured,
+            &mut a.c_measured,
+        ),
+        (
+            schemas::JointKind::Setpoint,
+            &mut a.setpoint,
+            &mut a.c_setpoint,
+        ),
+    ] {
+        for _ in 0..BATCH {
+            let Some(x) = r.try_next() else { break };
+            n += 1;
+            let s = x.sample;
+            let rec_on = in_episode(ep, s.t_mono_ns);
+            c.sample(s.t_mono_ns, x.lost_before, rec_on, true);
+            if kind == schemas::JointKind::Measured {
+                a.last = s;
+            }
+            if rec_on {
+                let o = ep.as_mut().expect("in_episode checked");
+                schemas::convert::joint_state_into(&mut a.js, &s, wall);
+                let _ = o.w.write(
+                    Topic::joints(a.arm, kind),
+                    wall.to_wall_ns(s.t_mono_ns),
+                    &a.js,
+                );
+            }
+        }
+    }
+    for _ in 0..BATCH {
+        let Some(x) = a.state.try_next() else { break };
+        n += 1;
+        let s = x.sample;
+        let rec_on = in_episode(ep, s.t_mono_ns);
+        a.c_state.sample(s.t_mono_ns, x.lost_before, rec_on, false);
+        a.last_state = s;
+        if rec_on {
+            let o = ep.as_mut().expect("in_episode checked");
+            let m = &mut a.state_msg;
+            m.header.stamp = schemas::convert::stamp(s.t_mono_ns, wall);
+            let word = s.state().map_or("UNKNOWN", |st| st.as_crtk());
+            if m.operating_state != word {
+                m.operating_state.clear();
+                m.operating_state.push_str(word);
+            }
+            if m.arm != a.arm.name() {
+                m.arm.clear();
+                m.arm.push_str(a.arm.name());
+            }
+            m.is_homed = s.is_homed != 0;
+            m.is_busy = s.is_busy != 0;
+            let m = &a.state_msg;
+            let _ = o.w.write(
+                Topic::operating_state(a.arm),
+                wall.to_wall_ns(s.t_mono_ns),
+                m,
+            );
+        }
+    }
+    for _ in 0..BATCH {
+        let Some(x) = a.sent.try_next() else { break };
+        n += 1;
+        let c = x.sample;
+        // Commands are stamped by the runner; file them by when daq saw them.
+        let t_seen = mono_now_ns();
+        let rec_on = in_episode(ep, t_seen);
+        a.c_sent.sample(t_seen, x.lost_before, rec_on, false);
+        if rec_on {
+            let o = ep.as_mut().expect("in_episode checked");
+            fill_command(&mut a.cmd, &c, wall);
+            let _ =
+                o.w.write(Topic::commands(a.arm), wall.to_wall_ns(t_seen), &a.cmd);
+        }
+    }
+    n
+}
+
+/// One camera eye's frame pool.
+fn drain_camera(cam: &mut CamIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
+    let mut n = 0;
+    // Frames are large: a few per pass keep the other rings flowing.
+    for _ in 0..8 {
+        let Some(f) = cam.r.try_next(&mut cam.buf) else {
+            break;
+        };
+        n += 1;
+        let t = f.meta.t_mono_ns;
+        let rec_on = in_episode(ep, t);
+        cam.c.sample(t, f.lost_before, rec_on, true);
+        if rec_on {
+            let o = ep.as_mut().expect("in_episode checked");
+            let bytes = &cam.buf[..f.len];
+            match schemas::convert::frame_message(&f.meta, bytes, &cam.frame_id, wall) {
+                Ok(schemas::convert::FrameMessage::Compressed(m)) => {
+                    let _ =
+                        o.w.write(Topic::camera(cam.eye, true), wall.to_wall_ns(t), &m);
+                }
+                Ok(schemas::convert::FrameMessage::Raw(m)) => {
+                    let _ =
+                        o.w.write(Topic::camera(cam.eye, false), wall.to_wall_ns(t), &m);
+                }
+                Err(_) => cam.bad += 1,
+            }
+        }
+    }
+    n
+}
+
+/// Episode events, written when they belong to the open episode.
+fn drain_events(r: &mut Reader<EpisodeEvent>, ep: &mut Option<Open>, wall: WallOffset) -> usize {
+    let mut n = 0;
+    while let Some(x) = r.try_next() {
+        n += 1;
+        let e = x.sample;
+        // Episode events are written when they belong to the open episode, whatever
+        // their stamp (a stop event is stamped at the stop).
+        if let Some(o) = ep.as_mut() {
+            if o.episode == e.episode && o.w.failed.is_none() {
+                let m = schemas::convert::episode_event(&e, wall);
+                let _ = o.w.write(Topic::Episode, wall.to_wall_ns(e.t_mono_ns), &m);
+            }
+        }
+    }
+    n
 }
 
 fn fill_command(m: &mut CommandSent, c: &CommandSample, wall: WallOffset) {
