@@ -112,7 +112,9 @@ fn the_cannelloni_hot_loop_does_not_allocate() {
         "cannelloni: {} allocations",
         after - before
     );
-    assert_eq!(s.malformed, 0, "{s:?}");
+    // A reply that arrives after its poll timed out (a loaded machine) leaves its second
+    // half orphaned at the next poll, counted as malformed; nothing else may be.
+    assert!(s.malformed <= s.timeouts, "{s:?}");
     assert!(s.foreign >= 10, "the garbage datagrams were counted: {s:?}");
     assert_eq!(s.samples, s.records);
 }
