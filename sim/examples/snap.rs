@@ -172,21 +172,30 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             println!("{name}: flap {:.1}°", rs.flap_angle.to_degrees());
         }
-        // Frame time: the first render draws the background, the rest reuse it.
-        let Some((_, rs)) = io.shots.iter().find(|(n, _)| *n == "lift70") else {
-            continue;
-        };
-        let mut r = Renderer::new(w as u32, h as u32, 40.0, default_eye());
-        let t0 = Instant::now();
-        r.render(rs);
-        let first = t0.elapsed();
-        let n = 50;
-        let t1 = Instant::now();
-        for _ in 0..n {
-            r.render(rs);
+        // Frame time: the first render draws the background, the rest reuse it; a flat
+        // flap is cached with it, a lifting one (its angle changing every frame) is not.
+        for phase in ["approach", "lift70"] {
+            let Some((_, rs)) = io.shots.iter().find(|(n, _)| *n == phase) else {
+                continue;
+            };
+            let mut rs = *rs;
+            let mut r = Renderer::new(w as u32, h as u32, 40.0, default_eye());
+            let t0 = Instant::now();
+            r.render(&rs);
+            let first = t0.elapsed();
+            let n = 50u32;
+            let t1 = Instant::now();
+            for i in 0..n {
+                if rs.flap_angle > 0.0 {
+                    rs.flap_angle += 1e-4 * i as f64;
+                }
+                r.render(&rs);
+            }
+            let per = t1.elapsed() / n;
+            println!(
+                "{w}x{h} {phase}: first frame (with background) {first:?}, then {per:?} per frame"
+            );
         }
-        let per = t1.elapsed() / n;
-        println!("{w}x{h}: first frame (with background) {first:?}, then {per:?} per frame");
     }
     Ok(())
 }

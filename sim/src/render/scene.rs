@@ -511,7 +511,7 @@ pub(super) struct AoGrid {
 }
 
 /// Grid steps of the occlusion samples on the notch floor (under the flap, where the
-/// darkening changes fastest) and on the pad, m.
+/// darkening changes fastest) and on the pad, m, at most (coarser for small images).
 const AO_STEP_FLOOR: f64 = 0.00125;
 const AO_STEP_PAD: f64 = 0.002;
 
@@ -641,19 +641,23 @@ impl Occlusion {
         let hi = [o.b[0] + m, o.a[1] + back + m];
         // Floor only inside the notch (the board beyond the pad is out of the flap's reach).
         let floor = ([o.a[0], o.tip[1]], [o.b[0], o.a[1]]);
+        // No finer than the pixels: a small image needs few samples.
+        let hinge = rs.pose.to_world([0.0, geom::HINGE_Y, geom::PAD_TOP]);
+        let px = norm(sub(hinge, cam.eye.pos)) / cam.f;
+        let (floor_step, pad_step) = (AO_STEP_FLOOR.max(2.0 * px), AO_STEP_PAD.max(3.0 * px));
         self.grids = vec![
             AoGrid::new(
                 floor,
                 (lo, hi),
                 geom::BOARD_TOP,
-                (AO_STEP_FLOOR, FLAP_AO_FLOOR),
+                (floor_step, FLAP_AO_FLOOR),
                 &poly,
             ),
             AoGrid::new(
                 (lo, hi),
                 (lo, hi),
                 geom::PAD_TOP,
-                (AO_STEP_PAD, FLAP_AO_PAD),
+                (pad_step, FLAP_AO_PAD),
                 &poly,
             ),
         ];
