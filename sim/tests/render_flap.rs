@@ -106,7 +106,7 @@ fn flat_flap_shows_its_cut_at_the_camera_size() {
         min > 0.35,
         "every cut pixel clearly darker than the pad ({min:.2})"
     );
-    assert!(median > 0.5, "the cut is a dark line ({median:.2})");
+    assert!(median > 0.6, "the cut is a dark line ({median:.2})");
     // Pad and flap are one material: the outline, not the colour, tells them apart.
     assert!(
         (pad - flap).abs() / pad < 0.1,
@@ -119,7 +119,7 @@ fn flat_flap_shows_its_cut_at_the_training_size() {
     // 128×96: the groove is under a pixel wide, so it darkens its pixels only in part.
     let (min, median, pad, _) = cut_contrast(128, 96, 0.004);
     eprintln!("128x96: cut contrast min {min:.2} median {median:.2}, pad {pad:.0}");
-    assert!(min > 0.08, "the cut never vanishes ({min:.2})");
+    assert!(min > 0.2, "the cut never vanishes ({min:.2})");
     assert!(
         median > 0.2,
         "the cut shows at the training size ({median:.2})"
