@@ -2,6 +2,35 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Normalisation after each convolution of the ResNet18 backbone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackboneNorm {
+    /// GroupNorm (eps 1e-5, trainable affine) with [`group_count`] groups, as Diffusion
+    /// Policy and LeRobot put in backbones trained from scratch.
+    Group,
+    /// DETR's `FrozenBatchNorm2d`: fixed statistics and affine parameters, as ACT uses
+    /// with ImageNet weights (the identity until pretrained statistics are loaded).
+    FrozenBatch,
+}
+
+impl BackboneNorm {
+    /// What a config without `backbone_norm` means (see [`ActConfig::backbone_norm`]).
+    pub fn legacy() -> Self {
+        BackboneNorm::FrozenBatch
+    }
+}
+
+/// Groups of the group norm over `channels`: one per 16 channels (Diffusion Policy's
+/// `num_features // 16`), at least one, lowered until it divides `channels`.
+pub fn group_count(channels: i64) -> i64 {
+    let mut g = (channels / 16).max(1);
+    while channels % g != 0 {
+        g -= 1;
+    }
+    g
+}
+
 /// Everything that shapes an ACT model and its training.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -23,6 +52,13 @@ pub struct ActConfig {
     /// ResNet18 channel width of the first stage (64 is torchvision's; the tiny preset
     /// narrows every stage by the same factor to train on a CPU).
     pub backbone_width: i64,
+    /// The backbone's normalisation layers. The presets use group norm (a backbone
+    /// trained from scratch needs one: frozen batch norm without ImageNet statistics is
+    /// the identity); `policy train --pretrained` switches to frozen batch norm. A
+    /// config without the key (checkpoints written before it existed) means frozen
+    /// batch norm, which those checkpoints were trained with.
+    #[serde(default = "BackboneNorm::legacy")]
+    pub backbone_norm: BackboneNorm,
     /// Images are resized to this (height, width) before the model sees them.
     pub image_height: i64,
     pub image_width: i64,
@@ -51,6 +87,7 @@ impl ActConfig {
             dropout: 0.1,
             kl_weight: 10.0,
             backbone_width: 64,
+            backbone_norm: BackboneNorm::Group,
             image_height: 480,
             image_width: 640,
             state_dim: 14,
@@ -150,5 +187,26 @@ mod tests {
             ..ActConfig::tiny()
         };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn a_config_without_backbone_norm_is_frozen_batch_norm() {
+        // The presets train from scratch: group norm.
+        assert_eq!(ActConfig::tiny().backbone_norm, BackboneNorm::Group);
+        assert_eq!(ActConfig::paper().backbone_norm, BackboneNorm::Group);
+        // A checkpoint's config.toml from before the key existed keeps its model.
+        let mut old = toml::Table::try_from(ActConfig::tiny()).unwrap();
+        old.remove("backbone_norm");
+        let c: ActConfig = old.try_into().unwrap();
+        assert_eq!(c.backbone_norm, BackboneNorm::FrozenBatch);
+        let partial: ActConfig = toml::from_str("use_force = false").unwrap();
+        assert_eq!(partial.backbone_norm, BackboneNorm::FrozenBatch);
+        let g: ActConfig = toml::from_str("backbone_norm = \"group\"").unwrap();
+        assert_eq!(g.backbone_norm, BackboneNorm::Group);
+        assert!(toml::from_str::<ActConfig>("backbone_norm = \"batch\"").is_err());
+        assert_eq!(
+            [8, 16, 24, 32, 64, 128, 512, 50].map(group_count),
+            [1, 1, 1, 2, 4, 8, 32, 2]
+        );
     }
 }

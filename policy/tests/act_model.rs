@@ -1,8 +1,9 @@
 //! The ACT model builds in both variants, has the shapes ACT has, and learns: a few
-//! AdamW steps on one fixed batch lower the loss.
+//! AdamW steps on one fixed batch lower the loss. The backbone's group norm (the
+//! presets') is trainable where frozen batch norm is not.
 
 use policy::act::{act_loss, Act, ActInput};
-use policy::config::ActConfig;
+use policy::config::{ActConfig, BackboneNorm};
 use tch::{nn, nn::OptimizerConfig, Device, Kind, Tensor};
 
 fn small(use_force: bool) -> ActConfig {
@@ -11,6 +12,7 @@ fn small(use_force: bool) -> ActConfig {
         image_height: 64,
         image_width: 64,
         chunk_size: 8,
+        backbone_norm: BackboneNorm::FrozenBatch,
         ..ActConfig::tiny()
     }
 }
@@ -116,4 +118,37 @@ fn loss_ignores_padded_steps() {
     let (_, l1, kl) = act_loss(&out, &actions, &is_pad, 10.0);
     assert_eq!(l1.double_value(&[]), 0.0);
     assert_eq!(kl.double_value(&[]), 0.0);
+}
+
+#[test]
+fn the_group_norm_backbone_is_trained() {
+    let cfg = ActConfig {
+        backbone_norm: BackboneNorm::Group,
+        ..small(true)
+    };
+    tch::manual_seed(1);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let act = Act::new(&vs.root(), &cfg).unwrap();
+    let names: Vec<String> = vs.variables().into_keys().collect();
+    assert!(!names.iter().any(|n| n.contains("running")));
+    let (images, qpos, force, actions, is_pad) = batch(&cfg, 2);
+    let input = ActInput {
+        images: &images,
+        qpos: &qpos,
+        force: Some(&force),
+    };
+    let out = act.forward(&input, Some((&actions, &is_pad)), true);
+    act_loss(&out, &actions, &is_pad, cfg.kl_weight)
+        .0
+        .backward();
+    let vars = vs.variables();
+    for n in ["backbone.bn1.weight", "backbone.layer4.1.bn2.bias"] {
+        let g = vars[n].grad();
+        assert!(
+            vars[n].requires_grad()
+                && g.defined()
+                && g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+            "{n} is not trained"
+        );
+    }
 }

@@ -8,10 +8,12 @@
 //! LeCun-normal weights (image features of order 1, neither vanishing nor exploding),
 //! embeddings and biases random values. Images are not square and differ per camera (a wrong
 //! height/width order or camera order would show), batch 2, three decoder layers (a
-//! model using only the first would differ).
+//! model using only the first would differ). The backbone is checked with frozen batch
+//! norm (ACT's, and what checkpoints without `backbone_norm` have) and with the group
+//! norm the presets train from scratch with (random gains and biases too).
 
 use policy::checkpoint::{self, TrainState};
-use policy::config::ActConfig;
+use policy::config::{ActConfig, BackboneNorm};
 use policy::model::{ChunkPolicy, NativePolicy};
 use policy::stats::{MeanStd, NormStats};
 use std::path::{Path, PathBuf};
@@ -22,9 +24,10 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-fn cfg(use_force: bool) -> ActConfig {
+fn cfg(use_force: bool, backbone_norm: BackboneNorm) -> ActConfig {
     ActConfig {
         use_force,
+        backbone_norm,
         hidden_dim: 32,
         dim_feedforward: 48,
         n_heads: 4,
@@ -126,9 +129,9 @@ fn python(args: &[&std::ffi::OsStr]) {
 /// The tests seed libtorch's global generator; one at a time keeps them reproducible.
 static SEQUENTIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-fn parity(use_force: bool) {
+fn parity(use_force: bool, norm: BackboneNorm) {
     let _one = SEQUENTIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let c = cfg(use_force);
+    let c = cfg(use_force, norm);
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("ckpt");
     random_checkpoint(&ckpt, &c, 11 + use_force as i64);
@@ -207,10 +210,15 @@ fn parity(use_force: bool) {
 
 #[test]
 fn rust_act_equals_pytorch_reference_with_force() {
-    parity(true);
+    parity(true, BackboneNorm::FrozenBatch);
 }
 
 #[test]
 fn rust_act_equals_pytorch_reference_without_force() {
-    parity(false);
+    parity(false, BackboneNorm::FrozenBatch);
+}
+
+#[test]
+fn rust_act_equals_pytorch_reference_with_group_norm() {
+    parity(true, BackboneNorm::Group);
 }

@@ -12,6 +12,9 @@ documented changes):
 - ImageNet normalisation inside the model: (x - mean) / std, x in [0, 1];
 - ResNet18 trunk (torchvision layout, ``backbone_width`` first-stage channels) with
   DETR's ``FrozenBatchNorm2d`` (eps 1e-5): y = x * w * rsqrt(var + eps) + (b - mean * that),
+  or, with ``backbone_norm = "group"``, ``nn.GroupNorm`` (eps 1e-5, affine) with one group
+  per 16 channels (at least one, lowered until it divides the channels) under the same
+  names; a config.toml without ``backbone_norm`` means frozen batch norm;
   layer4 output (stride 32), then a 1x1 ``input_proj`` conv to ``hidden_dim``;
 - each camera through the same backbone; feature maps and their 2-D sine positions
   (DETR ``PositionEmbeddingSine``, normalize=True, scale 2pi, temperature 1e4,
@@ -53,8 +56,10 @@ from torch import nn
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-# Defaults of policy::config::ActConfig::tiny() (the Default a partial config.toml uses).
+# Defaults of policy::config::ActConfig::tiny() (the Default a partial config.toml uses;
+# a missing backbone_norm is "frozen_batch", what checkpoints from before the key have).
 TINY = dict(
+    backbone_norm="frozen_batch",
     use_force=True,
     hidden_dim=64,
     dim_feedforward=256,
@@ -95,6 +100,22 @@ class FrozenBatchNorm2d(nn.Module):
         return x * scale + bias
 
 
+def group_count(c):
+    """policy::config::group_count: Diffusion Policy's c // 16, at least 1, dividing c."""
+    g = max(c // 16, 1)
+    while c % g:
+        g -= 1
+    return g
+
+
+def make_norm(c, kind):
+    if kind == "frozen_batch":
+        return FrozenBatchNorm2d(c)
+    if kind == "group":
+        return nn.GroupNorm(group_count(c), c, eps=1e-5)
+    raise ValueError(f"backbone_norm {kind!r}: group or frozen_batch")
+
+
 def conv3x3(cin, cout, stride=1):
     return nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False)
 
@@ -102,17 +123,17 @@ def conv3x3(cin, cout, stride=1):
 class BasicBlock(nn.Module):
     """torchvision.models.resnet.BasicBlock."""
 
-    def __init__(self, cin, cout, stride):
+    def __init__(self, cin, cout, stride, norm):
         super().__init__()
         self.conv1 = conv3x3(cin, cout, stride)
-        self.bn1 = FrozenBatchNorm2d(cout)
+        self.bn1 = make_norm(cout, norm)
         self.conv2 = conv3x3(cout, cout)
-        self.bn2 = FrozenBatchNorm2d(cout)
+        self.bn2 = make_norm(cout, norm)
         self.downsample = None
         if stride != 1 or cin != cout:
             self.downsample = nn.Sequential(
                 nn.Conv2d(cin, cout, 1, stride=stride, bias=False),
-                FrozenBatchNorm2d(cout),
+                make_norm(cout, norm),
             )
 
     def forward(self, x):
@@ -125,10 +146,10 @@ class BasicBlock(nn.Module):
 class ResNet18(nn.Module):
     """torchvision's resnet18 up to layer4 (no avgpool/fc), first stage `width` wide."""
 
-    def __init__(self, width):
+    def __init__(self, width, norm="frozen_batch"):
         super().__init__()
         self.conv1 = nn.Conv2d(3, width, 7, stride=2, padding=3, bias=False)
-        self.bn1 = FrozenBatchNorm2d(width)
+        self.bn1 = make_norm(width, norm)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
         cin = width
         for i, mult in enumerate((1, 2, 4, 8)):
@@ -136,7 +157,7 @@ class ResNet18(nn.Module):
             stride = 1 if i == 0 else 2
             self.add_module(
                 f"layer{i + 1}",
-                nn.Sequential(BasicBlock(cin, cout, stride), BasicBlock(cout, cout, 1)),
+                nn.Sequential(BasicBlock(cin, cout, stride, norm), BasicBlock(cout, cout, 1, norm)),
             )
             cin = cout
         self.out_channels = cin
@@ -262,7 +283,7 @@ class Act(nn.Module):
         d = cfg["hidden_dim"]
         heads, ff = cfg["n_heads"], cfg["dim_feedforward"]
         sd, fd, ld = cfg["state_dim"], cfg["force_dim"], cfg["latent_dim"]
-        self.backbone = ResNet18(cfg["backbone_width"])
+        self.backbone = ResNet18(cfg["backbone_width"], cfg["backbone_norm"])
         self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
         self.input_proj_robot_state = nn.Linear(sd, d)
         self.use_force = bool(cfg["use_force"])

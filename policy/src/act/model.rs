@@ -63,7 +63,11 @@ impl Act {
         cfg.validate()?;
         let d = cfg.hidden_dim;
         let lin = |p: nn::Path, i: i64, o: i64| nn::linear(p, i, o, Default::default());
-        let backbone = ResNet18::new(&(root.set_group(1) / "backbone"), cfg.backbone_width);
+        let backbone = ResNet18::new(
+            &(root.set_group(1) / "backbone"),
+            cfg.backbone_width,
+            cfg.backbone_norm,
+        );
         let n_extra = if cfg.use_force { 3 } else { 2 };
         let dev = root.device();
         Ok(Act {
