@@ -1,6 +1,7 @@
 //! ACT HDF5 datasets (`episode_N.hdf5`, as `host build` writes them and original ACT
 //! reads them), sampled as ACT samples them: a random episode, a random start step,
-//! the action chunk from there, zero-padded with a mask past the episode's end.
+//! the action chunk from there, zero-padded with a mask past the episode's end; and
+//! the trivial predictor every loss is judged against (copy the current joints).
 
 use crate::stats::{MeanStd, NormStats};
 use std::path::{Path, PathBuf};
@@ -250,4 +251,32 @@ pub fn make_batch(
             .view([b, chunk as i64])
             .to_device(device),
     })
+}
+
+/// The L1 of the copy-current-joints predictor on the batch `picks` would give: every
+/// action of the chunk = the current qpos. Measured as the model's L1 is (`act_loss`):
+/// in the actions' normalised space, padded steps counted as zero, mean over batch ×
+/// chunk × joints. Needs no images, so no file is read.
+pub fn copy_current_l1(
+    ds: &ActDataset,
+    picks: &[(usize, usize)],
+    chunk: usize,
+    stats: &NormStats,
+) -> f64 {
+    let mut sum = 0.0f64;
+    for &(e, t) in picks {
+        let ep = &ds.episodes[e];
+        let mut hold = ep.qpos[t * STATE..][..STATE].to_vec();
+        stats.action.normalize(&mut hold);
+        for k in 0..(ep.len - t).min(chunk) {
+            let mut a = ep.action[(t + k) * STATE..][..STATE].to_vec();
+            stats.action.normalize(&mut a);
+            sum += hold
+                .iter()
+                .zip(&a)
+                .map(|(h, a)| (h - a).abs() as f64)
+                .sum::<f64>();
+        }
+    }
+    sum / (picks.len().max(1) * chunk * STATE) as f64
 }

@@ -64,6 +64,12 @@ enum Cmd {
         /// Continue the run in --out.
         #[arg(long)]
         resume: bool,
+        /// Start the backbone from a torchvision ResNet-18 (ImageNet weights, as the
+        /// paper): the safetensors file scripts/convert-resnet18.py writes. Needs
+        /// backbone_width = 64 (the paper preset); sets backbone_norm = "frozen_batch"
+        /// unless the --config file names one.
+        #[arg(long)]
+        pretrained: Option<PathBuf>,
     },
     /// Run a policy in closed loop on a running `daq record` session (its rings).
     ///
@@ -136,9 +142,13 @@ enum Cmd {
 /// Which policy to run and how (shared by `run` and `rollout`).
 #[derive(clap::Args)]
 struct PolicyArgs {
-    /// A `policy train` checkpoint folder.
+    /// A `policy train` checkpoint folder: its best/ checkpoint (lowest validation L1
+    /// at z = 0) is run when it has one, else the folder's own (last) checkpoint.
     #[arg(long, conflicts_with = "torchscript")]
     checkpoint: Option<PathBuf>,
+    /// Run the last checkpoint of the --checkpoint folder, not its best/ one.
+    #[arg(long, requires = "checkpoint")]
+    last: bool,
     /// A TorchScript policy (see the contract in the README) ...
     #[arg(long, requires = "stats")]
     torchscript: Option<PathBuf>,
@@ -190,6 +200,8 @@ fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
     let (policy, chunk, hw): (Box<dyn ChunkPolicy>, usize, (u32, u32)) =
         match (a.checkpoint, a.torchscript) {
             (Some(dir), _) => {
+                let dir = policy::checkpoint::pick(&dir, a.last);
+                tracing::info!("policy checkpoint {}", dir.display());
                 let l = policy::checkpoint::load(&dir, device)?;
                 let (c, hw) = (
                     l.config.chunk_size as usize,
@@ -352,8 +364,10 @@ fn main() -> Result<()> {
             device,
             threads,
             resume,
+            pretrained,
         } => {
             let mut cfg = preset(&p)?;
+            let mut norm_given = false;
             if let Some(path) = config {
                 let text = std::fs::read_to_string(&path)
                     .with_context(|| format!("reading {}", path.display()))?;
@@ -361,6 +375,7 @@ fn main() -> Result<()> {
                 let mut table = toml::Table::try_from(&cfg)?;
                 let over: toml::Table = toml::from_str(&text)
                     .with_context(|| format!("{}: not valid TOML", path.display()))?;
+                norm_given = over.contains_key("backbone_norm");
                 table.extend(over);
                 cfg = table
                     .try_into()
@@ -368,6 +383,10 @@ fn main() -> Result<()> {
             }
             if no_force {
                 cfg.use_force = false;
+            }
+            if pretrained.is_some() && !norm_given {
+                // ImageNet weights come with their batch-norm statistics (ACT's way).
+                cfg.backbone_norm = policy::config::BackboneNorm::FrozenBatch;
             }
             if threads > 0 {
                 tch::set_num_threads(threads);
@@ -388,17 +407,33 @@ fn main() -> Result<()> {
                 val_batches,
                 resume,
                 progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+                pretrained,
             })?;
+            let f = |v: Option<f64>| v.map_or_else(|| "n/a".into(), |v| format!("{v:.4}"));
             let last = state.history.last();
             eprintln!(
-                "trained {} steps: train loss {:.4}, validation loss {}; checkpoint in {}",
+                "trained {} steps: train loss {:.4}; last validation: loss {} (posterior z), \
+                 L1 at z = 0 {}, copy-current-joints L1 {}; checkpoint in {}",
                 state.step,
                 last.map(|p| p.train_loss).unwrap_or(f64::NAN),
-                last.and_then(|p| p.val_loss)
-                    .map(|v| format!("{v:.4}"))
-                    .unwrap_or_else(|| "n/a".into()),
+                f(last.and_then(|p| p.val_loss)),
+                f(last.and_then(|p| p.val_l1_z0)),
+                f(last.and_then(|p| p.baseline_l1)),
                 out.display()
             );
+            match state.best() {
+                Some(b) => eprintln!(
+                    "best: step {} with L1 at z = 0 {} (copy-current-joints {}), in {}; \
+                     `policy run/rollout --checkpoint {}` runs it (add --last for step {})",
+                    b.step,
+                    f(b.val_l1_z0),
+                    f(b.baseline_l1),
+                    out.join(policy::checkpoint::BEST).display(),
+                    out.display(),
+                    state.step
+                ),
+                None => eprintln!("no validation at z = 0: no best checkpoint, the last is run"),
+            }
         }
     }
     Ok(())

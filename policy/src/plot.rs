@@ -1,5 +1,6 @@
 //! The loss curve of a training run, as SVG written by hand: a log loss axis against the
-//! step, a few ticks with labels, one polyline per series and a legend. SVG text is laid
+//! step, a few ticks with labels, one polyline per series, dashed horizontal reference
+//! lines (the trivial predictor's score) and a legend. SVG text is laid
 //! out by the viewer, so no font file and no plotting library are needed (`policy`
 //! links neither).
 
@@ -15,31 +16,62 @@ struct Series {
     points: Vec<(f64, f64)>,
 }
 
-/// Writes the training (and validation) loss of `history` to `path`; nothing when the
+/// A horizontal dashed line across the whole chart at `y`, with a legend entry.
+struct Reference {
+    label: String,
+    colour: &'static str,
+    y: f64,
+}
+
+/// Writes the losses of `history` to `path`: training and validation with z from the
+/// posterior (L1 + w·KL), validation L1 at z = 0, and the copy-current-joints L1 as a
+/// dashed line (the last point's; it is the same at every point). Nothing when the
 /// history is empty.
 pub fn loss_curve(path: &Path, history: &[LossPoint]) -> Result<()> {
     if history.is_empty() {
         return Ok(());
     }
+    let of = |f: fn(&LossPoint) -> Option<f64>| -> Vec<(f64, f64)> {
+        history
+            .iter()
+            .filter_map(|p| f(p).map(|v| (p.step as f64, v)))
+            .collect()
+    };
     let series = [
         Series {
-            label: "train".into(),
+            label: "train (L1 + w·KL)".into(),
             colour: "blue",
-            points: history
-                .iter()
-                .map(|p| (p.step as f64, p.train_loss))
-                .collect(),
+            points: of(|p| Some(p.train_loss)),
         },
         Series {
-            label: "validation".into(),
+            label: "validation (L1 + w·KL)".into(),
             colour: "red",
-            points: history
-                .iter()
-                .filter_map(|p| p.val_loss.map(|v| (p.step as f64, v)))
-                .collect(),
+            points: of(|p| p.val_loss),
+        },
+        Series {
+            label: "validation L1, z = 0".into(),
+            colour: "darkorange",
+            points: of(|p| p.val_l1_z0),
         },
     ];
-    let svg = log_chart("ACT training loss (L1 + KL·w)", "step", "loss", &series);
+    let refs: Vec<Reference> = history
+        .iter()
+        .rev()
+        .find_map(|p| p.baseline_l1)
+        .map(|y| Reference {
+            label: "copy current joints, L1".into(),
+            colour: "gray",
+            y,
+        })
+        .into_iter()
+        .collect();
+    let svg = chart(
+        "ACT training loss (w = kl_weight)",
+        "step",
+        "loss",
+        &series,
+        &refs,
+    );
     std::fs::write(path, svg).with_context(|| format!("{}: cannot write", path.display()))
 }
 
@@ -67,9 +99,17 @@ struct Area {
 }
 
 impl Area {
-    /// Ranges that hold every shown point of `series` (y with 10% to spare).
-    fn of(series: &[Series]) -> Self {
-        let pts = || series.iter().flat_map(|s| s.points.iter().filter(shown));
+    /// Ranges that hold every shown point of `series` and the references' levels (y with
+    /// 10% to spare).
+    fn of(series: &[Series], refs: &[Reference]) -> Self {
+        let levels: Vec<(f64, f64)> = refs.iter().map(|r| (0.0, r.y)).collect();
+        let pts = || {
+            series
+                .iter()
+                .flat_map(|s| s.points.iter())
+                .chain(&levels)
+                .filter(shown)
+        };
         let x_max = pts().map(|p| p.0).fold(1.0f64, f64::max);
         let (lo, hi) = pts().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
         let (lo, hi) = if lo <= hi {
@@ -100,9 +140,17 @@ impl Area {
 }
 
 /// A chart of `series` with a linear x axis from 0 and a log y axis (points with y <= 0
-/// or not finite are left out). Series without points get no legend entry.
+/// or not finite are left out). Series without points get no legend entry. (The charts
+/// drawn have a reference line: this form is the tests'.)
+#[cfg(test)]
 fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> String {
-    let area = Area::of(series);
+    chart(title, x_desc, y_desc, series, &[])
+}
+
+/// [`log_chart`] with dashed horizontal reference lines (those a log axis cannot show
+/// are left out, legend entry included).
+fn chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series], refs: &[Reference]) -> String {
+    let area = Area::of(series, refs);
     let mut s = String::new();
     let _ = write!(
         s,
@@ -129,7 +177,18 @@ fn log_chart(title: &str, x_desc: &str, y_desc: &str, series: &[Series]) -> Stri
             line.join(" ")
         );
     }
-    legend(&mut s, &area, series);
+    let refs: Vec<&Reference> = refs.iter().filter(|r| shown(&&(0.0, r.y))).collect();
+    for r in &refs {
+        let py = area.sy(r.y);
+        let _ = writeln!(
+            s,
+            r#"<line x1="{:.1}" y1="{py:.1}" x2="{:.1}" y2="{py:.1}" stroke="{}" stroke-width="1.5" stroke-dasharray="6 4"/>"#,
+            area.l,
+            area.l + area.pw,
+            r.colour
+        );
+    }
+    legend(&mut s, &area, series, &refs);
     s.push_str("</svg>\n");
     s
 }
@@ -172,32 +231,45 @@ fn axes(s: &mut String, a: &Area, x_desc: &str, y_desc: &str) {
     );
 }
 
-/// The legend, top right inside the plot: one entry per series with points.
-fn legend(s: &mut String, a: &Area, series: &[Series]) {
-    let entries: Vec<&Series> = series
+/// The legend, top right inside the plot: one entry per series with points, then one
+/// (dashed) per reference line. Wide enough for the longest label (about 7.5 units a
+/// character at font size 13).
+fn legend(s: &mut String, a: &Area, series: &[Series], refs: &[&Reference]) {
+    let entries: Vec<(&str, &str, &str)> = series
         .iter()
         .filter(|se| se.points.iter().any(|p| shown(&p)))
+        .map(|se| (se.label.as_str(), se.colour, ""))
+        .chain(
+            refs.iter()
+                .map(|r| (r.label.as_str(), r.colour, r#" stroke-dasharray="6 4""#)),
+        )
         .collect();
-    let (lw, lx) = (150.0, a.l + a.pw - 160.0);
+    let longest = entries
+        .iter()
+        .map(|e| e.0.chars().count())
+        .max()
+        .unwrap_or(0);
+    let lw = (50.0 + 7.5 * longest as f64).max(150.0);
+    let lx = a.l + a.pw - lw - 10.0;
     let _ = writeln!(
         s,
         r#"<rect x="{lx}" y="{}" width="{lw}" height="{}" fill="white" stroke="black"/>"#,
         a.t + 10.0,
         8.0 + 20.0 * entries.len() as f64
     );
-    for (i, se) in entries.iter().enumerate() {
+    for (i, (label, colour, dash)) in entries.iter().enumerate() {
         let y = a.t + 28.0 + 20.0 * i as f64;
         let _ = writeln!(
             s,
-            r#"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="1.5"/><text x="{:.1}" y="{:.1}">{}</text>"#,
+            r#"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="1.5"{dash}/><text x="{:.1}" y="{:.1}">{}</text>"#,
             lx + 8.0,
             y - 4.0,
             lx + 32.0,
             y - 4.0,
-            se.colour,
+            colour,
             lx + 40.0,
             y,
-            xml(&se.label)
+            xml(label)
         );
     }
 }
@@ -296,5 +368,46 @@ mod tests {
         assert!(svg.contains("val &lt;z=0&gt;"));
         assert!(!svg.contains(">empty<"));
         assert!(svg.trim_end().ends_with("</svg>"));
+    }
+
+    #[test]
+    fn the_loss_curve_has_three_series_and_the_baseline_line() {
+        let p = |step, v: Option<f64>| LossPoint {
+            step,
+            train_loss: 1.0 / step as f64,
+            train_l1: 0.5,
+            val_loss: v,
+            val_l1_z0: v.map(|v| v / 2.0),
+            baseline_l1: v.map(|_| 0.03),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("loss.svg");
+        loss_curve(&path, &[p(10, Some(0.8)), p(20, Some(0.4))]).unwrap();
+        let svg = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(svg.matches("<polyline").count(), 3);
+        assert_eq!(svg.matches(r#"stroke-dasharray="6 4""#).count(), 2);
+        for label in ["train", "validation L1, z = 0", "copy current joints"] {
+            assert!(svg.contains(label), "{label} missing");
+        }
+        // The baseline is inside the plot: the y range reaches down to it.
+        let a = Area::of(
+            &[],
+            &[Reference {
+                label: String::new(),
+                colour: "gray",
+                y: 0.03,
+            }],
+        );
+        assert!(a.lo <= 0.03 && a.hi >= 0.03);
+        // A history from before z = 0 and the baseline existed: two series, no line.
+        let old = LossPoint {
+            val_l1_z0: None,
+            baseline_l1: None,
+            ..p(10, Some(0.8))
+        };
+        loss_curve(&path, &[old]).unwrap();
+        let svg = std::fs::read_to_string(&path).unwrap();
+        assert!(!svg.contains("stroke-dasharray"));
+        assert!(!svg.contains("z = 0"));
     }
 }

@@ -1,9 +1,14 @@
 //! `policy train`: ACT on an ACT HDF5 dataset, with or without the force token.
+//!
+//! Every validation reports three numbers on the same fixed validation picks: the
+//! training loss with z from the posterior, the L1 at z = 0 (what the runner does), and
+//! the L1 of copying the current joints into the whole chunk (the trivial predictor a
+//! policy must beat). The checkpoint with the lowest z = 0 L1 is kept in `best/`.
 
 use crate::act::{act_loss, Act, ActInput};
 use crate::checkpoint::{self, LossPoint, TrainState};
-use crate::config::ActConfig;
-use crate::dataset::{make_batch, ActDataset, Batch};
+use crate::config::{ActConfig, BackboneNorm};
+use crate::dataset::{copy_current_l1, make_batch, ActDataset, Batch};
 use crate::stats::NormStats;
 use anyhow::{Context, Result};
 use rand::{Rng, SeedableRng};
@@ -27,6 +32,10 @@ pub struct TrainOptions {
     /// estimates are not part of a checkpoint and restart from zero.
     pub resume: bool,
     pub progress: bool,
+    /// A torchvision ResNet-18 trunk as safetensors (scripts/convert-resnet18.py) to
+    /// start the backbone from; needs `backbone_norm = "frozen_batch"`. Ignored on
+    /// resume (the checkpoint's weights are loaded instead).
+    pub pretrained: Option<PathBuf>,
 }
 
 /// Splits episodes 80/20 (at least one of each when there are two or more) with a
@@ -87,21 +96,64 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         opts.data.display()
     );
 
+    if opts.pretrained.is_some() && cfg.backbone_norm != BackboneNorm::FrozenBatch {
+        anyhow::bail!(
+            "--pretrained needs backbone_norm = \"frozen_batch\" (the ImageNet statistics \
+             live in the batch norms); the config says {:?}",
+            cfg.backbone_norm
+        );
+    }
+
     tch::manual_seed(opts.seed as i64);
     let mut vs = nn::VarStore::new(opts.device);
     let act = Act::new(&vs.root(), cfg).map_err(anyhow::Error::msg)?;
+    match (&opts.pretrained, opts.resume) {
+        (Some(p), false) => {
+            let n = crate::act::load_pretrained(&vs, p)?;
+            tracing::info!(tensors = n, "backbone from {}", p.display());
+        }
+        (Some(p), true) => tracing::warn!(
+            "resuming: {} not loaded, the checkpoint's backbone is",
+            p.display()
+        ),
+        (None, _) => {}
+    }
     let (stats, mut state) = if opts.resume {
         let loaded = checkpoint::load(&opts.out, Device::Cpu)
             .with_context(|| format!("resuming from {}", opts.out.display()))?;
-        anyhow::ensure!(
-            &loaded.config == cfg,
-            "{}: its config differs from this run's; resume with the same preset/config",
-            opts.out.display()
-        );
+        if &loaded.config != cfg {
+            let only_norm = ActConfig {
+                backbone_norm: cfg.backbone_norm,
+                ..loaded.config.clone()
+            } == *cfg;
+            let hint = if only_norm {
+                format!(
+                    " (it differs in backbone_norm only: the checkpoint has {:?}; a config \
+                     file with backbone_norm = \"{}\" resumes it)",
+                    loaded.config.backbone_norm,
+                    match loaded.config.backbone_norm {
+                        BackboneNorm::Group => "group",
+                        BackboneNorm::FrozenBatch => "frozen_batch",
+                    }
+                )
+            } else {
+                String::new()
+            };
+            anyhow::bail!(
+                "{}: its config differs from this run's; resume with the same preset/config{hint}",
+                opts.out.display()
+            );
+        }
         vs.load(opts.out.join(checkpoint::WEIGHTS))?;
         let state = loaded.state.context("checkpoint has no train_state.json")?;
         (loaded.stats, state)
     } else {
+        // A best/ left by an earlier run in this folder would outlive this run's.
+        let stale = opts.out.join(checkpoint::BEST);
+        if stale.exists() {
+            std::fs::remove_dir_all(&stale)
+                .with_context(|| format!("removing the earlier run's {}", stale.display()))?;
+        }
         (
             ds.stats(),
             TrainState {
@@ -130,6 +182,15 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         .collect();
     let hw = (cfg.image_height, cfg.image_width);
     let chunk = cfg.chunk_size as usize;
+    // The trivial predictor's score depends on the data only: computed once.
+    let baseline = (!val_sets.is_empty()).then(|| {
+        val_sets
+            .iter()
+            .map(|p| copy_current_l1(&ds, p, chunk, &stats))
+            .sum::<f64>()
+            / val_sets.len() as f64
+    });
+    let mut best = state.best().and_then(|p| p.val_l1_z0);
 
     let bar = progress_bar(opts, state.step);
     let mut acc = (0.0, 0.0, 0u64);
@@ -147,15 +208,30 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
             b.set_message(format!("loss {:.4}", acc.0 / acc.2 as f64));
         }
         if state.step % opts.eval_every == 0 || state.step == opts.steps {
-            let val_loss = validate(&act, &ds, &val_sets, cfg, &stats, opts.device)?;
-            state.history.push(LossPoint {
+            let val = validate(&act, &ds, &val_sets, cfg, &stats, opts.device)?;
+            let point = LossPoint {
                 step: state.step,
                 train_loss: acc.0 / acc.2 as f64,
                 train_l1: acc.1 / acc.2 as f64,
-                val_loss,
-            });
+                val_loss: val.map(|v| v.0),
+                val_l1_z0: val.map(|v| v.1),
+                baseline_l1: baseline,
+            };
+            let line = progress_line(&point);
+            match &bar {
+                Some(b) => b.suspend(|| tracing::info!("{line}")),
+                None => tracing::info!("{line}"),
+            }
+            state.history.push(point);
             acc = (0.0, 0.0, 0);
             checkpoint::save(&opts.out, &vs, cfg, &stats, &state)?;
+            // Strictly lower: among equals the earliest step stays the best.
+            if let Some(z0) = val.map(|v| v.1).filter(|v| v.is_finite()) {
+                if best.is_none_or(|b| z0 < b) {
+                    best = Some(z0);
+                    checkpoint::save(&opts.out.join(checkpoint::BEST), &vs, cfg, &stats, &state)?;
+                }
+            }
             // A figure that cannot be drawn (no font) must not stop a training run.
             if let Err(e) = crate::plot::loss_curve(&opts.out.join("loss.svg"), &state.history) {
                 tracing::warn!("loss curve not drawn: {e:#}");
@@ -168,6 +244,23 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     Ok(state)
 }
 
+/// One validation line: the three numbers side by side, and how far z = 0 is from
+/// the trivial predictor.
+fn progress_line(p: &LossPoint) -> String {
+    let f = |v: Option<f64>| v.map_or_else(|| "n/a".into(), |v| format!("{v:.4}"));
+    format!(
+        "step {}: train loss {:.4}; validation loss {} (posterior z), L1 at z = 0 {}, \
+         copy-current-joints L1 {}",
+        p.step,
+        p.train_loss,
+        f(p.val_loss),
+        f(p.val_l1_z0),
+        f(p.baseline_l1)
+    )
+}
+
+/// Validation on `sets`: (L1 + w·KL with z from the posterior, L1 at z = 0), each the
+/// mean over the batches; `None` without validation batches.
 fn validate(
     act: &Act,
     ds: &ActDataset,
@@ -175,11 +268,12 @@ fn validate(
     cfg: &ActConfig,
     stats: &NormStats,
     device: Device,
-) -> Result<Option<f64>> {
+) -> Result<Option<(f64, f64)>> {
     if sets.is_empty() {
         return Ok(None);
     }
     let mut sum = 0.0;
+    let mut sum_z0 = 0.0;
     for p in sets {
         let b = make_batch(
             ds,
@@ -190,8 +284,21 @@ fn validate(
             device,
         )?;
         sum += tch::no_grad(|| loss_of(act, &b, cfg, false).0.double_value(&[]));
+        // z = 0 draws no random numbers, so the training stream is as without it.
+        sum_z0 += tch::no_grad(|| {
+            let input = ActInput {
+                images: &b.images,
+                qpos: &b.qpos,
+                force: cfg.use_force.then_some(&b.force),
+            };
+            let out = act.forward(&input, None, false);
+            act_loss(&out, &b.actions, &b.is_pad, cfg.kl_weight)
+                .1
+                .double_value(&[])
+        });
     }
-    Ok(Some(sum / sets.len() as f64))
+    let n = sets.len() as f64;
+    Ok(Some((sum / n, sum_z0 / n)))
 }
 
 fn progress_bar(opts: &TrainOptions, at: u64) -> Option<indicatif::ProgressBar> {

@@ -1,13 +1,16 @@
 //! Training end to end on a small synthetic ACT HDF5 dataset written here with the
-//! hdf5 crate: the no-force variant and error messages (determinism, checkpoints and
-//! resume are in train_determinism.rs).
+//! hdf5 crate: the no-force variant, error messages, the three validation numbers and
+//! the best checkpoint (determinism, checkpoints and resume are in
+//! train_determinism.rs).
 
 mod common;
 
 use common::*;
+use policy::act::{act_loss, ActOutput};
 use policy::checkpoint;
+use policy::dataset::{copy_current_l1, make_batch, ActDataset};
 use policy::train::train;
-use tch::Device;
+use tch::{Device, Kind, Tensor};
 
 #[test]
 fn the_no_force_variant_trains_without_the_force_token() {
@@ -29,4 +32,79 @@ fn a_missing_dataset_is_a_clear_error() {
         .unwrap()
         .to_string();
     assert!(err.contains("no episode_*.hdf5"), "{err}");
+}
+
+#[test]
+fn validation_has_z0_and_the_baseline_and_best_is_kept() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let out = tmp.path().join("f");
+    let state = train(&opts(&data, &out, true, 6)).unwrap();
+    assert_eq!(state.history.len(), 3);
+    let base = state.history[0].baseline_l1.unwrap();
+    assert!(base.is_finite() && base > 0.0, "{base}");
+    for p in &state.history {
+        assert!(p.val_loss.unwrap().is_finite());
+        assert!(p.val_l1_z0.unwrap().is_finite());
+        // A property of the validation set: the same at every point.
+        assert_eq!(p.baseline_l1, Some(base));
+    }
+    let best = state.best().unwrap();
+    let min = state
+        .history
+        .iter()
+        .map(|p| p.val_l1_z0.unwrap())
+        .fold(f64::INFINITY, f64::min);
+    assert_eq!(best.val_l1_z0, Some(min));
+    // best/ is the checkpoint of that step; runs pick it unless asked for the last.
+    let best_dir = out.join(checkpoint::BEST);
+    let b = checkpoint::load(&best_dir, Device::Cpu).unwrap();
+    assert_eq!(b.state.unwrap().step, best.step);
+    assert_eq!(checkpoint::pick(&out, false), best_dir);
+    assert_eq!(checkpoint::pick(&out, true), out);
+    assert_eq!(checkpoint::pick(&best_dir, false), best_dir);
+    let svg = std::fs::read_to_string(out.join("loss.svg")).unwrap();
+    assert!(svg.contains("z = 0") && svg.contains("copy current joints"));
+}
+
+#[test]
+fn the_baseline_is_the_model_l1_of_a_chunk_of_current_joints() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let ds = ActDataset::open(&data, &["left".into(), "right".into()]).unwrap();
+    let stats = ds.stats();
+    // Near an episode's end too, where the chunk is padded.
+    let picks = [(0, 0), (1, 13), (2, 16), (2, 5)];
+    let chunk = 6;
+    let b = make_batch(&ds, &picks, chunk, (32, 32), &stats, Device::Cpu).unwrap();
+    assert!(b.is_pad.any().int64_value(&[]) == 1, "no padded step");
+    let v = |x: &[f32]| Tensor::from_slice(x).view([1, 14]);
+    let raw = b.qpos * v(&stats.qpos.std) + v(&stats.qpos.mean);
+    let hold = ((raw - v(&stats.action.mean)) / v(&stats.action.std))
+        .unsqueeze(1)
+        .expand([picks.len() as i64, chunk as i64, 14], false)
+        .to_kind(Kind::Float);
+    let out = ActOutput {
+        actions: hold,
+        mu: None,
+        logvar: None,
+    };
+    let want = act_loss(&out, &b.actions, &b.is_pad, 10.0)
+        .1
+        .double_value(&[]);
+    let got = copy_current_l1(&ds, &picks, chunk, &stats);
+    assert!((got - want).abs() < 1e-5 * want, "{got} vs {want}");
+}
+
+#[test]
+fn pretrained_weights_need_frozen_batch_norm() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let mut o = opts(&data, &tmp.path().join("o"), true, 1);
+    o.pretrained = Some(tmp.path().join("r18.safetensors"));
+    let err = train(&o).err().unwrap().to_string();
+    assert!(err.contains("frozen_batch"), "{err}");
 }

@@ -75,6 +75,7 @@ pub fn opts(data: &Path, out: &Path, use_force: bool, steps: u64) -> TrainOption
         val_batches: 1,
         resume: false,
         progress: false,
+        pretrained: None,
     }
 }
 
