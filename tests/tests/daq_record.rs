@@ -302,7 +302,10 @@ fn sim_daq(out: &Path, session: &str, extra: &[&str]) -> Reap {
 fn threads(pid: u32) -> Vec<(String, u32, u32)> {
     let mut v = Vec::new();
     for t in std::fs::read_dir(format!("/proc/{pid}/task")).unwrap() {
-        let stat = std::fs::read_to_string(t.unwrap().path().join("stat")).unwrap();
+        // A thread that ended since the listing (a control connection's) is not counted.
+        let Ok(stat) = std::fs::read_to_string(t.unwrap().path().join("stat")) else {
+            continue;
+        };
         let (name, rest) = stat.split_once(" (").unwrap().1.rsplit_once(") ").unwrap();
         // Fields from the 3rd on; rt_priority is the 40th, policy the 41st (proc(5)).
         let f: Vec<&str> = rest.split(' ').collect();
