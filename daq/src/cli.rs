@@ -31,7 +31,7 @@ enum Cmd {
     /// Keys (terminal): s start/stop, d discard, y success, n failure, q quit.
     /// Lines (stdin whenever the monitor is off, and <out>/<session>/control.sock): start,
     /// stop, discard, success, failure, status, quit; one reply line each.
-    Record(RecordArgs),
+    Record(Box<RecordArgs>),
     /// Parse and check a rig file, print it with every default filled in.
     Check {
         #[arg(long)]
@@ -69,6 +69,27 @@ struct RecordArgs {
     /// `unseen` (151 kPa, the paper's generalisation test).
     #[arg(long, default_value = "seen", requires = "sim")]
     sim_material: Material,
+    /// With --sim: where the tissue may lie, as a preset: `paper` (x, y ±15 mm, yaw
+    /// ±30°, height ±10 mm), `small` (x, y ±3 mm, yaw ±5°, height fixed at 0), `height`
+    /// (x, y, yaw fixed at 0, height ±10 mm) or `fixed` (everything 0). The --sim-*-mm /
+    /// --sim-yaw-deg options below override single axes. Each episode's pose is drawn
+    /// from its seed within these ranges; they are written into every episode's metadata.
+    /// [default: paper]
+    #[arg(long, value_name = "PRESET")]
+    sim_ranges: Option<RangesPreset>,
+    /// With --sim: range of the board's x offset, mm, as MIN,MAX (e.g. `-3,3`), or one
+    /// value for a fixed offset (e.g. `0`).
+    #[arg(long, allow_hyphen_values = true, value_name = "MIN,MAX")]
+    sim_x_mm: Option<String>,
+    /// With --sim: range of the board's y offset, mm (MIN,MAX or one value).
+    #[arg(long, allow_hyphen_values = true, value_name = "MIN,MAX")]
+    sim_y_mm: Option<String>,
+    /// With --sim: range of the board's yaw, degrees (MIN,MAX or one value).
+    #[arg(long, allow_hyphen_values = true, value_name = "MIN,MAX")]
+    sim_yaw_deg: Option<String>,
+    /// With --sim: range of the board's height offset, mm (MIN,MAX or one value).
+    #[arg(long, allow_hyphen_values = true, value_name = "MIN,MAX")]
+    sim_height_mm: Option<String>,
     /// Unattended: record N episodes of --duration seconds, then quit.
     #[arg(long)]
     episodes: Option<u32>,
@@ -106,6 +127,108 @@ struct RecordArgs {
     /// Plain status lines even when stdout is a terminal.
     #[arg(long)]
     no_tui: bool,
+}
+
+/// Named sets of randomisation ranges (`--sim-ranges`), the rungs of the sanity ladder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum RangesPreset {
+    /// The paper's ranges (`Ranges::default()`).
+    Paper,
+    /// x, y ±3 mm, yaw ±5°, height fixed.
+    Small,
+    /// Height alone (the paper's ±10 mm); x, y, yaw fixed.
+    Height,
+    /// Every axis fixed at 0.
+    Fixed,
+}
+
+impl RangesPreset {
+    fn ranges(self) -> Ranges {
+        let paper = Ranges::default();
+        let zero = [0.0, 0.0];
+        match self {
+            RangesPreset::Paper => paper,
+            RangesPreset::Small => Ranges {
+                x_mm: [-3.0, 3.0],
+                y_mm: [-3.0, 3.0],
+                yaw_deg: [-5.0, 5.0],
+                height_mm: zero,
+            },
+            RangesPreset::Height => Ranges {
+                x_mm: zero,
+                y_mm: zero,
+                yaw_deg: zero,
+                height_mm: paper.height_mm,
+            },
+            RangesPreset::Fixed => Ranges {
+                x_mm: zero,
+                y_mm: zero,
+                yaw_deg: zero,
+                height_mm: zero,
+            },
+        }
+    }
+}
+
+/// Parses one axis, `MIN,MAX` or a single value (a fixed axis); refuses NaN, infinities
+/// and MIN > MAX, naming the option.
+fn parse_range(option: &str, text: &str) -> anyhow::Result<[f64; 2]> {
+    let num = |s: &str| -> anyhow::Result<f64> {
+        let v: f64 = s.trim().parse().map_err(|_| {
+            anyhow::anyhow!("{option} {text:?}: {s:?} is not a number; give MIN,MAX, e.g. -3,3")
+        })?;
+        if !v.is_finite() {
+            anyhow::bail!("{option} {text:?}: {s:?} is not a finite number");
+        }
+        Ok(v)
+    };
+    let r = match text.split_once(',') {
+        Some((a, b)) => [num(a)?, num(b)?],
+        None => {
+            let v = num(text)?;
+            [v, v]
+        }
+    };
+    if r[0] > r[1] {
+        anyhow::bail!(
+            "{option} {text:?}: MIN {} is above MAX {}; give MIN,MAX",
+            r[0],
+            r[1]
+        );
+    }
+    Ok(r)
+}
+
+/// The session's ranges: the preset, then each axis given on the command line.
+fn sim_ranges(a: &RecordArgs) -> anyhow::Result<Ranges> {
+    let given = [&a.sim_x_mm, &a.sim_y_mm, &a.sim_yaw_deg, &a.sim_height_mm];
+    if !a.sim && (a.sim_ranges.is_some() || given.iter().any(|g| g.is_some())) {
+        // Checked here, not by clap: `requires = "sim"` is met by the flag's default.
+        anyhow::bail!(
+            "--sim-ranges, --sim-x-mm, --sim-y-mm, --sim-yaw-deg and --sim-height-mm place \
+             the simulated tissue; they go with --sim, not with a rig file"
+        );
+    }
+    let mut r = a.sim_ranges.unwrap_or(RangesPreset::Paper).ranges();
+    for (option, given, axis) in [
+        ("--sim-x-mm", &a.sim_x_mm, &mut r.x_mm),
+        ("--sim-y-mm", &a.sim_y_mm, &mut r.y_mm),
+        ("--sim-yaw-deg", &a.sim_yaw_deg, &mut r.yaw_deg),
+        ("--sim-height-mm", &a.sim_height_mm, &mut r.height_mm),
+    ] {
+        if let Some(text) = given {
+            *axis = parse_range(option, text)?;
+        }
+    }
+    Ok(r)
+}
+
+/// The ranges as one line, for the rig text and the log.
+fn describe_ranges(r: &Ranges) -> String {
+    format!(
+        "x {:?} mm, y {:?} mm, yaw {:?} deg, height {:?} mm",
+        r.x_mm, r.y_mm, r.yaw_deg, r.height_mm
+    )
 }
 
 /// `daq` entry point: a one-line error and exit code 1 on failure.
@@ -153,7 +276,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Cmd::Record(a) => record(a),
+        Cmd::Record(a) => record(*a),
     }
 }
 
@@ -165,6 +288,8 @@ fn sim_rig_config() -> RigConfig {
 }
 
 fn record(a: RecordArgs) -> anyhow::Result<()> {
+    // Checked before anything starts: a typo must not cost a session.
+    let ranges = sim_ranges(&a)?;
     let (mut cfg, rig_toml, cfg_path) = match &a.rig {
         Some(p) => {
             let (cfg, text) = RigConfig::load(p)?;
@@ -175,8 +300,11 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
             let text = format!(
                 "# built-in simulated rig (daq record --sim): sim::rig::Sim in-process on \
                  ephemeral loopback ports, RDT at {} Hz, PSM1/PSM2 streamers at 100 Hz, no \
-                 camera\n{}",
+                 camera\n# tissue pose ranges: {}; material {}; episode k seeded {} + k\n{}",
                 a.sim_rate,
+                describe_ranges(&ranges),
+                a.sim_material,
+                a.seed,
                 toml::to_string(&cfg).unwrap_or_default()
             );
             (cfg, text, PathBuf::from("(built-in sim rig)"))
@@ -228,6 +356,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     };
     if let Some(c) = rig.sim_control() {
         tracing::info!("simulator control endpoint http://{c}");
+        tracing::info!("tissue pose ranges: {}", describe_ranges(&ranges));
     }
     let opts = SessionOptions {
         session,
@@ -242,7 +371,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         world_spec: EpisodeSpec {
             seed: a.seed,
             material: a.sim_material,
-            ranges: Ranges::default(),
+            ranges,
         },
         tui,
         // Without the monitor (no terminal, or --no-tui) stdin takes protocol lines.

@@ -31,6 +31,10 @@ pub const META_CALIBRATION: &str = "forceact.calibration";
 /// [`KEY_START_NS`], [`KEY_STOP_NS`] (wall ns), and per-topic drop counts as
 /// `dropped:<topic>`.
 pub const META_EPISODE: &str = "forceact.episode";
+/// MCAP metadata record of an episode on a simulated rig: the world it was recorded in
+/// ([`crate::sim_api::EpisodeSpec`]). Keys: [`KEY_SEED`], [`KEY_MATERIAL`],
+/// [`KEY_RANGES`] (the [`crate::sim_api::Ranges`] as JSON).
+pub const META_WORLD: &str = "forceact.world";
 
 pub const KEY_SESSION: &str = "session";
 pub const KEY_EPISODE: &str = "episode";
@@ -51,6 +55,9 @@ pub const KEY_CALIBRATION_SOURCE: &str = "source";
 pub const KEY_LABEL: &str = "label";
 pub const KEY_START_NS: &str = "start_ns";
 pub const KEY_STOP_NS: &str = "stop_ns";
+pub const KEY_SEED: &str = "seed";
+pub const KEY_MATERIAL: &str = "material";
+pub const KEY_RANGES: &str = "ranges";
 /// In [`META_EPISODE`] on a simulated rig: the judge's [`crate::sim_api::Outcome`] as JSON.
 pub const KEY_OUTCOME: &str = "outcome";
 

@@ -484,6 +484,22 @@ impl Controller<'_> {
                 metadata: BTreeMap::from([(rec::KEY_RIG_TOML.into(), self.opts.rig_toml.clone())]),
             },
         ];
+        if self.world.is_some() {
+            // The simulated world this episode is recorded in, so that a replay or a
+            // dataset can tell its seed and ranges.
+            let spec = self.world_spec(episode);
+            v.push(Metadata {
+                name: rec::META_WORLD.into(),
+                metadata: BTreeMap::from([
+                    (rec::KEY_SEED.into(), spec.seed.to_string()),
+                    (rec::KEY_MATERIAL.into(), spec.material.to_string()),
+                    (
+                        rec::KEY_RANGES.into(),
+                        serde_json::to_string(&spec.ranges).unwrap_or_default(),
+                    ),
+                ]),
+            });
+        }
         if let Some(w) = &self.rig.wrench {
             let c = &w.calibration;
             v.push(Metadata {
