@@ -12,6 +12,7 @@ pub mod interp;
 pub mod model;
 pub mod parity;
 pub mod plot;
+pub mod replay;
 pub mod rollout;
 pub mod runner;
 pub mod safety;

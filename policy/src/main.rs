@@ -1,4 +1,5 @@
-//! `policy`: train ACT with or without force, and run it in closed loop.
+//! `policy`: train ACT with or without force, run it in closed loop, and replay
+//! demonstrations through the same loop (the replay check).
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -102,6 +103,55 @@ enum Cmd {
         /// Length of a rollout, seconds.
         #[arg(long, default_value_t = 20.0)]
         seconds: f64,
+        /// When done, tell daq to quit (ends its session).
+        #[arg(long)]
+        quit_daq: bool,
+    },
+    /// The replay check: send recorded demonstrations' actions through the runner and
+    /// daq's command path against the simulator, each on its own seed, and count how
+    /// many the simulator judges successful again (no learning involved).
+    ///
+    /// Start the replay session first, with the demonstrations' seed, material and
+    /// ranges: `daq record --sim --no-expert --seed S --out OUT --session replay`. Each
+    /// demonstration becomes one episode of it; the runner answers every camera frame
+    /// with the demonstration's recorded actions (what `host build` stores) from that
+    /// time on, so its ensembling, interpolation and safety gate run as in a rollout.
+    /// Prints one JSON line per replay, then `N/M replays succeeded`.
+    Replay {
+        /// Demonstrations: MCAP files or folders of them (a `daq record` session folder).
+        #[arg(long, required = true, num_args = 1..)]
+        recording: Vec<PathBuf>,
+        /// The replay session's folder, `<out>/<session>` (holds control.sock, rings.json).
+        #[arg(long)]
+        session_dir: PathBuf,
+        /// For demonstrations recorded before daq wrote their seed: the `--seed` of the
+        /// session that recorded them (episode k was seeded S + k).
+        #[arg(long)]
+        demo_seed: Option<u64>,
+        /// Seconds to run past each demonstration's length (the last action is held).
+        #[arg(long, default_value_t = 1.0)]
+        margin: f64,
+        /// Chunk length of the replay's answers (the temporal ensembler's window).
+        #[arg(long, default_value_t = 100)]
+        chunk: usize,
+        /// Folder of daq's rings.
+        #[arg(long, default_value = "/dev/shm")]
+        ring_dir: PathBuf,
+        /// Execute whole chunks open-loop instead of temporal ensembling.
+        #[arg(long)]
+        chunks: bool,
+        /// Temporal ensembling coefficient.
+        #[arg(long, default_value_t = 0.01)]
+        k: f64,
+        /// servo_jp rate, Hz.
+        #[arg(long, default_value_t = 100.0)]
+        command_hz: f64,
+        /// Hold when |F| exceeds this, N.
+        #[arg(long, default_value_t = 5.0)]
+        force_limit: f64,
+        /// SCHED_FIFO priority of the control thread (0 = normal scheduler).
+        #[arg(long, default_value_t = 50)]
+        rt_priority: i32,
         /// When done, tell daq to quit (ends its session).
         #[arg(long)]
         quit_daq: bool,
@@ -231,6 +281,20 @@ fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
     Ok((policy, chunk, cfg))
 }
 
+/// The session name of a session folder, `<out>/<session>`.
+fn session_name(session_dir: &std::path::Path) -> Result<String> {
+    Ok(session_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .with_context(|| {
+            format!(
+                "--session-dir {}: give <out>/<session>",
+                session_dir.display()
+            )
+        })?
+        .to_owned())
+}
+
 fn parse_device(s: &str) -> Result<DeviceChoice> {
     Ok(match s {
         "auto" => DeviceChoice::Auto,
@@ -280,16 +344,7 @@ fn main() -> Result<()> {
             seconds,
             quit_daq,
         } => {
-            let session = session_dir
-                .file_name()
-                .and_then(|n| n.to_str())
-                .with_context(|| {
-                    format!(
-                        "--session-dir {}: give <out>/<session>",
-                        session_dir.display()
-                    )
-                })?
-                .to_owned();
+            let session = session_name(&session_dir)?;
             let (policy, chunk, cfg) = load_policy(a, &session)?;
             let opts = policy::rollout::RolloutOptions {
                 session_dir: session_dir.clone(),
@@ -307,6 +362,61 @@ fn main() -> Result<()> {
             eprintln!(
                 "policy rollout: {} rollouts, {ok} successful, {held} held by the safety gate, \
                  {misses} missed control deadlines",
+                results.len()
+            );
+            if quit_daq {
+                let ctl = policy::rollout::DaqControl::connect(
+                    &session_dir,
+                    std::time::Duration::from_secs(5),
+                )?;
+                eprintln!("daq: {}", ctl.send("quit")?);
+            }
+        }
+        Cmd::Replay {
+            recording,
+            session_dir,
+            demo_seed,
+            margin,
+            chunk,
+            ring_dir,
+            chunks,
+            k,
+            command_hz,
+            force_limit,
+            rt_priority,
+            quit_daq,
+        } => {
+            let session = session_name(&session_dir)?;
+            let demos = policy::replay::load_demos(&recording, demo_seed)?;
+            // The replay ignores the images: decode them small.
+            let mut cfg = policy::runner::default_config(&session, &ring_dir, (64, 48));
+            cfg.execution = if chunks {
+                Execution::Chunks
+            } else {
+                Execution::Ensemble { k }
+            };
+            cfg.command_hz = command_hz;
+            cfg.safety.force_limit_n = force_limit;
+            cfg.rt_priority = rt_priority;
+            let opts = policy::replay::ReplayOptions {
+                session_dir: session_dir.clone(),
+                margin_s: margin,
+                chunk,
+            };
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let results = policy::replay::replays(&demos, &cfg, &opts, &stop, |r| {
+                println!("{}", serde_json::to_string(r).unwrap_or_default());
+            })?;
+            let ok = results.iter().filter(|r| r.success).count();
+            let demo_ok = results
+                .iter()
+                .filter(|r| r.demo_label.as_deref() == Some("success"))
+                .count();
+            let held = results.iter().filter(|r| r.runner.held.is_some()).count();
+            println!("{ok}/{} replays succeeded", results.len());
+            eprintln!(
+                "policy replay: {ok}/{} replays succeeded ({demo_ok} of the demonstrations \
+                 were successful when recorded; {held} replays held by the safety gate)",
                 results.len()
             );
             if quit_daq {
