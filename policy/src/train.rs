@@ -54,7 +54,8 @@ pub fn split(n: usize, seed: u64) -> (Vec<usize>, Vec<usize>) {
     (idx, val)
 }
 
-fn picks(
+/// `n` (episode, start step) pairs drawn uniformly from `episodes`, as ACT samples.
+pub fn picks(
     ds: &ActDataset,
     episodes: &[usize],
     n: usize,
@@ -68,7 +69,9 @@ fn picks(
         .collect()
 }
 
-fn loss_of(act: &Act, b: &Batch, cfg: &ActConfig, train: bool) -> (tch::Tensor, tch::Tensor) {
+/// The training loss (L1 + w·KL, z from the posterior) and its L1 on `b`; `train`
+/// switches dropout on.
+pub fn loss_of(act: &Act, b: &Batch, cfg: &ActConfig, train: bool) -> (tch::Tensor, tch::Tensor) {
     let input = ActInput {
         images: &b.images,
         qpos: &b.qpos,
@@ -77,6 +80,32 @@ fn loss_of(act: &Act, b: &Batch, cfg: &ActConfig, train: bool) -> (tch::Tensor, 
     let out = act.forward(&input, Some((&b.actions, &b.is_pad)), train);
     let (total, l1, _) = act_loss(&out, &b.actions, &b.is_pad, cfg.kl_weight);
     (total, l1)
+}
+
+/// `policy train`'s optimiser: AdamW with the config's weight decay, `lr` for group 0
+/// and `lr_backbone` for the backbone's group 1 (see `Act::new`).
+pub fn optimizer(vs: &nn::VarStore, cfg: &ActConfig) -> Result<nn::Optimizer> {
+    let mut opt = nn::AdamW {
+        wd: cfg.weight_decay,
+        ..Default::default()
+    }
+    .build(vs, cfg.lr)?;
+    opt.set_lr_group(1, cfg.lr_backbone);
+    Ok(opt)
+}
+
+/// One training step on `batch` (dropout on, z sampled from the posterior, L1 + KL,
+/// backward, AdamW): returns (total loss, L1) before the update. What `train` runs per
+/// step, and what policy/benches/train_step.rs times.
+pub fn step(
+    act: &Act,
+    opt: &mut nn::Optimizer,
+    batch: &Batch,
+    cfg: &ActConfig,
+) -> (tch::Tensor, tch::Tensor) {
+    let (loss, l1) = loss_of(act, batch, cfg, true);
+    opt.backward_step(&loss);
+    (loss, l1)
 }
 
 /// Trains and writes checkpoints into `opts.out`; returns the final state.
@@ -168,12 +197,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     // Deterministic continuation: the sampler's stream depends on seed and step only.
     tch::manual_seed((opts.seed ^ state.step.wrapping_mul(0x9E37_79B9)) as i64);
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ state.step.wrapping_mul(0x9E37_79B9));
-    let mut opt = nn::AdamW {
-        wd: cfg.weight_decay,
-        ..Default::default()
-    }
-    .build(&vs, cfg.lr)?;
-    opt.set_lr_group(1, cfg.lr_backbone);
+    let mut opt = optimizer(&vs, cfg)?;
 
     // A fixed validation set, the same at every evaluation.
     let mut vrng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x7A11);
@@ -197,8 +221,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     while state.step < opts.steps {
         let p = picks(&ds, &train_eps, cfg.batch_size as usize, &mut rng);
         let batch = make_batch(&ds, &p, chunk, hw, &stats, opts.device)?;
-        let (loss, l1) = loss_of(&act, &batch, cfg, true);
-        opt.backward_step(&loss);
+        let (loss, l1) = step(&act, &mut opt, &batch, cfg);
         state.step += 1;
         acc.0 += loss.double_value(&[]);
         acc.1 += l1.double_value(&[]);

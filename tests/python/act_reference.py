@@ -4,8 +4,11 @@ ACT/DETR reference code rather than from the Rust, for parity checks and benchma
 
 It loads a forceact checkpoint folder (``config.toml`` + ``model.safetensors``, as
 ``policy::checkpoint::save`` writes them) *strictly*: every parameter name of the Rust
-VarStore must exist here with the same shape, and nothing else. Inference only:
-z = 0 (the prior mean), eval mode, no dropout, no gradients.
+VarStore must exist here with the same shape, and nothing else. Inference: z = 0 (the
+prior mean), eval mode, no dropout, no gradients. Training (``train-serve``, for the
+training-speed benchmark): as policy::train's step, z from the CVAE posterior
+(ACT's encoder over [CLS, qpos, action chunk], padded steps masked), dropout as DETR
+places it, L1 + KL loss, AdamW with the backbone in its own learning-rate group.
 
 Architecture (as ACT's ``detr_vae.py`` + DETR's ``transformer.py``, with forceact's
 documented changes):
@@ -32,12 +35,22 @@ Commands (tensors are read from / written to .safetensors files):
   serve CKPT INPUTS           benchmark server: reads lines from stdin; "N" runs N timed
                               calls on the inputs and answers one JSON line
                               {"ms": [...]}; "out PATH" writes the actions; "quit" exits
+  train-serve CKPT BATCH      training-step benchmark server: BATCH holds images, qpos,
+                              force, actions (B, chunk, 14) and is_pad (B, chunk, uint8);
+                              "N" runs N timed training steps (train mode: dropout, z
+                              from the CVAE posterior, L1 + KL, backward, AdamW) and
+                              answers {"ms": [...]}; "check S1 S2 ..." runs one step per
+                              seed in eval mode (no dropout) after torch.manual_seed(S)
+                              and answers {"losses": [[total, l1], ...]} (the loss before
+                              each update); "quit" exits
   names CKPT                  prints the parameter names and shapes (sorted)
 
 Options: --threads N (torch.set_num_threads, default: leave torch's), --attn
 manual|sdpa (manual: softmax(q k^T / sqrt(d)) v, the same operations as the Rust;
 sdpa: torch.nn.functional.scaled_dot_product_attention), --grad-mode
-inference|no_grad (torch.inference_mode, as ACT's evaluation, or torch.no_grad).
+inference|no_grad (torch.inference_mode, as ACT's evaluation, or torch.no_grad),
+--adamw default|foreach|fused (train-serve: torch.optim.AdamW's implementation; default
+is what it picks itself, the per-tensor loop on a CPU).
 """
 
 import argparse
@@ -76,6 +89,10 @@ TINY = dict(
     image_width=128,
     state_dim=14,
     force_dim=6,
+    lr=1e-4,
+    lr_backbone=1e-4,
+    weight_decay=1e-4,
+    batch_size=8,
 )
 
 
@@ -190,8 +207,9 @@ def position_embedding_sine(dim, h, w, device):
 class Attention(nn.Module):
     """Multi-head attention with separate q/k/v/out projections (batch-first)."""
 
-    def __init__(self, dim, heads, attn="manual"):
+    def __init__(self, dim, heads, attn="manual", dropout=0.0):
         super().__init__()
+        self.dropout = dropout
         self.q = nn.Linear(dim, dim)
         self.k = nn.Linear(dim, dim)
         self.v = nn.Linear(dim, dim)
@@ -199,17 +217,23 @@ class Attention(nn.Module):
         self.heads = heads
         self.attn = attn
 
-    def forward(self, q, k, v):
+    def forward(self, q, k, v, key_pad=None):
+        """key_pad: (B, Lk) bool, True = ignore that key (training's CVAE encoder)."""
         b, lq, d = q.shape
         lk = k.shape[1]
         h, hd = self.heads, d // self.heads
         q = self.q(q).view(b, lq, h, hd).transpose(1, 2)
         k = self.k(k).view(b, lk, h, hd).transpose(1, 2)
         v = self.v(v).view(b, lk, h, hd).transpose(1, 2)
+        p = self.dropout if self.training else 0.0
         if self.attn == "sdpa":
-            y = F.scaled_dot_product_attention(q, k, v)
+            mask = None if key_pad is None else ~key_pad.view(b, 1, 1, lk)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
         else:
-            att = torch.softmax(q @ k.transpose(-2, -1) / math.sqrt(hd), dim=-1)
+            att = q @ k.transpose(-2, -1) / math.sqrt(hd)
+            if key_pad is not None:
+                att = att.masked_fill(key_pad.view(b, 1, 1, lk), float("-inf"))
+            att = F.dropout(torch.softmax(att, dim=-1), p, self.training)
             y = att @ v
         return self.out(y.transpose(1, 2).reshape(b, lq, d))
 
@@ -217,57 +241,67 @@ class Attention(nn.Module):
 class EncoderLayer(nn.Module):
     """DETR TransformerEncoderLayer.forward_post."""
 
-    def __init__(self, dim, heads, ff, attn):
+    def __init__(self, dim, heads, ff, attn, dropout=0.0):
         super().__init__()
-        self.self_attn = Attention(dim, heads, attn)
+        self.self_attn = Attention(dim, heads, attn, dropout)
         self.linear1 = nn.Linear(dim, ff)
         self.linear2 = nn.Linear(ff, dim)
         self.norm1 = nn.LayerNorm(dim)
         self.norm2 = nn.LayerNorm(dim)
+        # DETR's dropout, dropout1, dropout2 (identities in eval mode).
+        self.drop = nn.Dropout(dropout)
+        self.drop1 = nn.Dropout(dropout)
+        self.drop2 = nn.Dropout(dropout)
 
-    def forward(self, src, pos):
+    def forward(self, src, pos, key_pad=None):
         q = k = src + pos
-        src = self.norm1(src + self.self_attn(q, k, src))
-        src = self.norm2(src + self.linear2(torch.relu(self.linear1(src))))
+        src = self.norm1(src + self.drop1(self.self_attn(q, k, src, key_pad)))
+        src2 = self.linear2(self.drop(torch.relu(self.linear1(src))))
+        src = self.norm2(src + self.drop2(src2))
         return src
 
 
 class DecoderLayer(nn.Module):
     """DETR TransformerDecoderLayer.forward_post."""
 
-    def __init__(self, dim, heads, ff, attn):
+    def __init__(self, dim, heads, ff, attn, dropout=0.0):
         super().__init__()
-        self.self_attn = Attention(dim, heads, attn)
-        self.cross_attn = Attention(dim, heads, attn)
+        self.self_attn = Attention(dim, heads, attn, dropout)
+        self.cross_attn = Attention(dim, heads, attn, dropout)
         self.linear1 = nn.Linear(dim, ff)
         self.linear2 = nn.Linear(ff, dim)
         self.norm1 = nn.LayerNorm(dim)
         self.norm2 = nn.LayerNorm(dim)
         self.norm3 = nn.LayerNorm(dim)
+        self.drop = nn.Dropout(dropout)
+        self.drop1 = nn.Dropout(dropout)
+        self.drop2 = nn.Dropout(dropout)
+        self.drop3 = nn.Dropout(dropout)
 
     def forward(self, tgt, memory, pos, query_pos):
         q = k = tgt + query_pos
-        tgt = self.norm1(tgt + self.self_attn(q, k, tgt))
-        tgt = self.norm2(tgt + self.cross_attn(tgt + query_pos, memory + pos, memory))
-        tgt = self.norm3(tgt + self.linear2(torch.relu(self.linear1(tgt))))
+        tgt = self.norm1(tgt + self.drop1(self.self_attn(q, k, tgt)))
+        tgt = self.norm2(tgt + self.drop2(self.cross_attn(tgt + query_pos, memory + pos, memory)))
+        tgt2 = self.linear2(self.drop(torch.relu(self.linear1(tgt))))
+        tgt = self.norm3(tgt + self.drop3(tgt2))
         return tgt
 
 
 class Encoder(nn.Module):
-    def __init__(self, n, dim, heads, ff, attn):
+    def __init__(self, n, dim, heads, ff, attn, dropout=0.0):
         super().__init__()
-        self.layers = nn.ModuleList(EncoderLayer(dim, heads, ff, attn) for _ in range(n))
+        self.layers = nn.ModuleList(EncoderLayer(dim, heads, ff, attn, dropout) for _ in range(n))
 
-    def forward(self, src, pos):
+    def forward(self, src, pos, key_pad=None):
         for layer in self.layers:
-            src = layer(src, pos)
+            src = layer(src, pos, key_pad)
         return src
 
 
 class Decoder(nn.Module):
-    def __init__(self, n, dim, heads, ff, attn):
+    def __init__(self, n, dim, heads, ff, attn, dropout=0.0):
         super().__init__()
-        self.layers = nn.ModuleList(DecoderLayer(dim, heads, ff, attn) for _ in range(n))
+        self.layers = nn.ModuleList(DecoderLayer(dim, heads, ff, attn, dropout) for _ in range(n))
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, tgt, memory, pos, query_pos):
@@ -292,21 +326,45 @@ class Act(nn.Module):
         self.latent_out_proj = nn.Linear(ld, d)
         self.additional_pos_embed = nn.Parameter(torch.zeros(3 if self.use_force else 2, d))
         self.query_embed = nn.Parameter(torch.zeros(cfg["chunk_size"], d))
-        self.encoder = Encoder(cfg["enc_layers"], d, heads, ff, attn)
-        self.decoder = Decoder(cfg["dec_layers"], d, heads, ff, attn)
+        p = cfg["dropout"]
+        self.encoder = Encoder(cfg["enc_layers"], d, heads, ff, attn, p)
+        self.decoder = Decoder(cfg["dec_layers"], d, heads, ff, attn, p)
         self.action_head = nn.Linear(d, sd)
-        # CVAE encoder: loaded (strictly) but unused at inference (z = 0).
+        # CVAE encoder: loaded (strictly); unused at inference (z = 0), used by training.
         self.cls_embed = nn.Parameter(torch.zeros(1, 1, d))
         self.encoder_joint_proj = nn.Linear(sd, d)
         self.encoder_action_proj = nn.Linear(sd, d)
         self.latent_proj = nn.Linear(d, 2 * ld)
-        self.cvae_encoder = Encoder(cfg["cvae_enc_layers"], d, heads, ff, attn)
+        self.cvae_encoder = Encoder(cfg["cvae_enc_layers"], d, heads, ff, attn, p)
         self.register_buffer("img_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("img_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, images, qpos, force):
+    def posterior(self, qpos, actions, is_pad):
+        """ACT's CVAE encoder: [CLS, qpos, actions...] with the sinusoid table, padded
+        actions masked out of the keys; (mu, logvar) from the CLS output."""
+        b, k = actions.shape[:2]
+        d, ld = self.cfg["hidden_dim"], self.cfg["latent_dim"]
+        cls = self.cls_embed.expand(b, 1, d)
+        q = self.encoder_joint_proj(qpos).unsqueeze(1)
+        a = self.encoder_action_proj(actions)
+        x = torch.cat([cls, q, a], dim=1)
+        pos = sinusoid_table(k + 2, d).to(x.device)
+        pad = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=x.device), is_pad], dim=1)
+        out = self.cvae_encoder(x, pos, pad)
+        stats = self.latent_proj(out[:, 0])
+        return stats[:, :ld], stats[:, ld:]
+
+    def forward(self, images, qpos, force, actions=None, is_pad=None):
+        """Normalised actions (B, chunk, state_dim); with actions and is_pad (training)
+        z is sampled from the CVAE posterior and (actions, mu, logvar) returned."""
         b = qpos.shape[0]
         d = self.cfg["hidden_dim"]
+        mu = logvar = None
+        if actions is not None:
+            mu, logvar = self.posterior(qpos, actions, is_pad)
+            z = mu + (logvar * 0.5).exp() * torch.randn_like(mu)
+        else:
+            z = torch.zeros(b, self.cfg["latent_dim"], device=qpos.device)
         feats, poss = [], []
         for c in range(images.shape[1]):
             x = (images[:, c] - self.img_mean) / self.img_std
@@ -315,7 +373,6 @@ class Act(nn.Module):
             poss.append(position_embedding_sine(d, f.shape[2], f.shape[3], f.device))
         src = torch.cat(feats, dim=3).flatten(2).permute(0, 2, 1)  # (B, N, D)
         pos = torch.cat(poss, dim=3).flatten(2).permute(0, 2, 1)  # (1, N, D)
-        z = torch.zeros(b, self.cfg["latent_dim"], device=qpos.device)
         extra = [self.latent_out_proj(z), self.input_proj_robot_state(qpos)]
         if self.use_force:
             extra.append(self.input_proj_force(force))
@@ -325,7 +382,86 @@ class Act(nn.Module):
         query_pos = self.query_embed.unsqueeze(0)
         tgt = torch.zeros(b, self.cfg["chunk_size"], d, device=qpos.device)
         hs = self.decoder(tgt, memory, pos, query_pos)
+        if actions is not None:
+            return self.action_head(hs), mu, logvar
         return self.action_head(hs)
+
+
+def sinusoid_table(n, dim):
+    """ACT's get_sinusoid_encoding_table(n, dim): (1, n, dim), computed in float64."""
+    pos = torch.arange(n, dtype=torch.float64)[:, None]
+    j = torch.arange(dim, dtype=torch.float64)[None, :]
+    angle = pos / torch.pow(10000.0, 2 * torch.div(j, 2, rounding_mode="floor") / dim)
+    table = torch.where(j.long() % 2 == 0, angle.sin(), angle.cos())
+    return table.float().unsqueeze(0)
+
+
+def act_loss(pred, mu, logvar, actions, is_pad, kl_weight):
+    """ACT's loss: L1 with padded steps zeroed (mean over all elements) + kl_weight x
+    KL(posterior || N(0, I)) summed over latent dims, averaged over the batch."""
+    keep = (~is_pad).unsqueeze(-1).float()
+    l1 = ((pred - actions).abs() * keep).mean()
+    kl = ((logvar.exp() + mu * mu - logvar - 1) * 0.5).sum(1).mean()
+    return l1 + kl * kl_weight, l1
+
+
+def make_optimizer(model, cfg, impl="default"):
+    """ACT's AdamW (betas 0.9/0.999, eps 1e-8, the config's weight decay on every
+    trainable tensor), the backbone in its own group with lr_backbone."""
+    backbone = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+    kw = {"foreach": True} if impl == "foreach" else {"fused": True} if impl == "fused" else {}
+    return torch.optim.AdamW(
+        [{"params": rest, "lr": cfg["lr"]}, {"params": backbone, "lr": cfg["lr_backbone"]}],
+        lr=cfg["lr"],
+        betas=(0.9, 0.999),
+        eps=1e-8,
+        weight_decay=cfg["weight_decay"],
+        **kw,
+    )
+
+
+def train_serve(a):
+    """The training-step server (see the module doc, train-serve)."""
+    model = load_checkpoint(a.ckpt, a.attn)
+    cfg = model.cfg
+    t = load_file(a.inputs)
+    images, qpos, force = t["images"].float(), t["qpos"].float(), t["force"].float()
+    actions, is_pad = t["actions"].float(), t["is_pad"].bool()
+    opt = make_optimizer(model, cfg, a.adamw)
+
+    def step(train=True):
+        model.train(train)
+        pred, mu, logvar = model(images, qpos, force, actions, is_pad)
+        loss, l1 = act_loss(pred, mu, logvar, actions, is_pad, cfg["kl_weight"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return loss.item(), l1.item()
+
+    print(json.dumps({"ready": True, "threads": torch.get_num_threads(), "torch": torch.__version__}), flush=True)
+    for line in sys.stdin:
+        cmd = line.split()
+        if not cmd:
+            continue
+        if cmd[0] == "quit":
+            break
+        if cmd[0] == "check":
+            # Deterministic steps (dropout off; the posterior sample drawn after
+            # torch.manual_seed(seed), its only random draw) for the parity check.
+            losses = []
+            for seed in cmd[1:]:
+                torch.manual_seed(int(seed))
+                losses.append(step(train=False))
+            print(json.dumps({"losses": losses}), flush=True)
+            continue
+        ms = []
+        for _ in range(int(cmd[0])):
+            t0 = time.perf_counter()
+            step()
+            ms.append((time.perf_counter() - t0) * 1e3)
+        print(json.dumps({"ms": ms}), flush=True)
+    return 0
 
 
 def load_checkpoint(folder, attn="manual"):
@@ -342,16 +478,19 @@ def load_checkpoint(folder, attn="manual"):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("command", choices=["predict", "serve", "names"])
+    ap.add_argument("command", choices=["predict", "serve", "train-serve", "names"])
     ap.add_argument("ckpt")
     ap.add_argument("inputs", nargs="?")
     ap.add_argument("out", nargs="?")
     ap.add_argument("--threads", type=int)
     ap.add_argument("--attn", choices=["manual", "sdpa"], default="manual")
     ap.add_argument("--grad-mode", choices=["inference", "no_grad"], default="inference")
+    ap.add_argument("--adamw", choices=["default", "foreach", "fused"], default="default")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
+    if a.command == "train-serve":
+        return train_serve(a)
     model = load_checkpoint(a.ckpt, a.attn)
     if a.command == "names":
         for k, v in sorted(model.state_dict().items()):
