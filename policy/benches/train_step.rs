@@ -291,6 +291,7 @@ fn unit_stats() -> NormStats {
         qpos: ms(14),
         action: ms(14),
         force: ms(6),
+        action_frame: policy::stats::ActionFrame::Absolute,
     }
 }
 
@@ -417,7 +418,10 @@ fn bench_config(spec: &str, o: &Opts) -> Vec<Run> {
     write_dataset(&data_dir, &cfg, 4, 150);
     let cameras = vec!["left".to_string(), "right".to_string()];
     let ds = ActDataset::open(&data_dir, &cameras).expect("open the bench dataset");
-    let stats = ds.stats();
+    let stats = ds.stats(
+        policy::stats::ActionFrame::Absolute,
+        cfg.chunk_size as usize,
+    );
     let episodes: Vec<usize> = (0..ds.episodes.len()).collect();
 
     let mut runs = Vec::new();

@@ -2,6 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::stats::ActionFrame;
+
 /// Normalisation after each convolution of the ResNet18 backbone.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -47,6 +49,11 @@ pub struct ActConfig {
     pub cvae_enc_layers: i64,
     pub latent_dim: i64,
     pub chunk_size: i64,
+    /// What the chunk's rows are: `absolute` joint goals (ACT, the paper) or `relative`
+    /// to the joints the chunk is predicted from. Recorded in the checkpoint's
+    /// statistics, which the runner reads. A config without the key means absolute.
+    #[serde(default)]
+    pub action_frame: ActionFrame,
     pub dropout: f64,
     pub kl_weight: f64,
     /// ResNet18 channel width of the first stage (64 is torchvision's; the tiny preset
@@ -84,6 +91,7 @@ impl ActConfig {
             cvae_enc_layers: 4,
             latent_dim: 32,
             chunk_size: 100,
+            action_frame: ActionFrame::Absolute,
             dropout: 0.1,
             kl_weight: 10.0,
             backbone_width: 64,

@@ -3,7 +3,7 @@
 //! the action chunk from there, zero-padded with a mask past the episode's end; and
 //! the trivial predictor every loss is judged against (copy the current joints).
 
-use crate::stats::{MeanStd, NormStats};
+use crate::stats::{ActionFrame, MeanStd, NormStats};
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
@@ -166,18 +166,36 @@ impl ActDataset {
         })
     }
 
-    /// Statistics over every episode and step (ACT computes them over all episodes).
-    pub fn stats(&self) -> NormStats {
+    /// Statistics over every episode and step (ACT computes them over all episodes);
+    /// relative actions over every (step, chunk offset) pair a training chunk holds.
+    pub fn stats(&self, frame: ActionFrame, chunk: usize) -> NormStats {
         let cat = |f: fn(&Episode) -> &Vec<f32>| -> Vec<f32> {
             self.episodes
                 .iter()
                 .flat_map(|e| f(e).iter().copied())
                 .collect()
         };
+        let action = match frame {
+            ActionFrame::Absolute => MeanStd::of(&cat(|e| &e.action), STATE),
+            ActionFrame::Relative => MeanStd::of_values(STATE, || {
+                self.episodes.iter().flat_map(move |e| {
+                    (0..e.len).flat_map(move |t| {
+                        let q = &e.qpos[t * STATE..][..STATE];
+                        (t..e.len.min(t + chunk)).flat_map(move |u| {
+                            e.action[u * STATE..][..STATE]
+                                .iter()
+                                .zip(q)
+                                .map(|(a, q)| a - q)
+                        })
+                    })
+                })
+            }),
+        };
         NormStats {
             qpos: MeanStd::of(&cat(|e| &e.qpos), STATE),
-            action: MeanStd::of(&cat(|e| &e.action), STATE),
+            action,
             force: MeanStd::of(&cat(|e| &e.force), FORCE),
+            action_frame: frame,
         }
     }
 }
@@ -218,7 +236,8 @@ pub fn make_batch(
             cams = cams.upsample_bilinear2d([hw.0, hw.1], false, None, None);
         }
         images.push(cams);
-        let mut q = ep.qpos[t * STATE..][..STATE].to_vec();
+        let q_raw = &ep.qpos[t * STATE..][..STATE];
+        let mut q = q_raw.to_vec();
         stats.qpos.normalize(&mut q);
         qpos.extend(q);
         let mut f = ep.force[t * FORCE..][..FORCE].to_vec();
@@ -230,9 +249,11 @@ pub fn make_batch(
             if k < n {
                 row.copy_from_slice(&ep.action[(t + k) * STATE..][..STATE]);
                 is_pad[b * chunk + k] = false;
+                stats.action_in(row, q_raw);
+            } else {
+                // Padded rows are normalised zeros, as ACT (masked out of the loss).
+                stats.action.normalize(row);
             }
-            // Padded rows are normalised zeros, as ACT (masked out of the loss).
-            stats.action.normalize(row);
         }
     }
     let b = picks.len() as i64;
@@ -266,11 +287,12 @@ pub fn copy_current_l1(
     let mut sum = 0.0f64;
     for &(e, t) in picks {
         let ep = &ds.episodes[e];
-        let mut hold = ep.qpos[t * STATE..][..STATE].to_vec();
-        stats.action.normalize(&mut hold);
+        let q = &ep.qpos[t * STATE..][..STATE];
+        let mut hold = q.to_vec();
+        stats.action_in(&mut hold, q);
         for k in 0..(ep.len - t).min(chunk) {
             let mut a = ep.action[(t + k) * STATE..][..STATE].to_vec();
-            stats.action.normalize(&mut a);
+            stats.action_in(&mut a, q);
             sum += hold
                 .iter()
                 .zip(&a)

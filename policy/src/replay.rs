@@ -196,6 +196,7 @@ impl<'a> ReplayPolicy<'a> {
                 qpos: id(QPOS_DIM),
                 action: id(QPOS_DIM),
                 force: id(6),
+                action_frame: crate::stats::ActionFrame::Absolute,
             },
         }
     }

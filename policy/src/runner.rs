@@ -509,7 +509,7 @@ fn query(
         .to_kind(Kind::Float);
     let mut a: Vec<f32> = out.flatten(0, -1).try_into()?;
     for row in a.chunks_exact_mut(14) {
-        stats.action.denormalize(row);
+        stats.action_out(row, &inp.qpos);
     }
     Ok(a.iter().map(|v| *v as f64).collect())
 }

@@ -14,19 +14,23 @@ pub struct MeanStd {
 impl MeanStd {
     /// Statistics of `rows` (each `dim` long, concatenated).
     pub fn of(rows: &[f32], dim: usize) -> Self {
-        let n = rows.len() / dim;
+        Self::of_values(dim, || rows.iter().copied())
+    }
+
+    /// As [`MeanStd::of`] over the rows `values()` yields (concatenated), in two passes
+    /// so that derived rows (offsets over every chunk) need not be held.
+    pub fn of_values<I: Iterator<Item = f32>>(dim: usize, values: impl Fn() -> I) -> Self {
         let mut mean = vec![0f64; dim];
-        for r in rows.chunks_exact(dim) {
-            for (m, v) in mean.iter_mut().zip(r) {
-                *m += *v as f64;
-            }
+        let mut n_values = 0usize;
+        for (i, v) in values().enumerate() {
+            mean[i % dim] += v as f64;
+            n_values += 1;
         }
+        let n = n_values / dim;
         mean.iter_mut().for_each(|m| *m /= n.max(1) as f64);
         let mut var = vec![0f64; dim];
-        for r in rows.chunks_exact(dim) {
-            for ((s, v), m) in var.iter_mut().zip(r).zip(&mean) {
-                *s += (*v as f64 - m).powi(2);
-            }
+        for (i, v) in values().enumerate() {
+            var[i % dim] += (v as f64 - mean[i % dim]).powi(2);
         }
         let std = var
             .iter()
@@ -51,12 +55,49 @@ impl MeanStd {
     }
 }
 
+/// What an action row of the model's chunk is before normalisation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionFrame {
+    /// The joint goal itself (ACT, the paper).
+    #[default]
+    Absolute,
+    /// The joint goal minus the joints of the observation the chunk was predicted from.
+    /// Normalised by the statistics of these offsets, a slow motion (the expert's
+    /// 2–4 mm/s descent onto the flap) is several standard deviations of signal; as
+    /// absolute goals it is a few hundredths of one, below what a small model resolves.
+    Relative,
+}
+
 /// Everything the model's inputs and outputs are normalised with.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NormStats {
     pub qpos: MeanStd,
+    /// Of the action rows in `action_frame`.
     pub action: MeanStd,
     pub force: MeanStd,
+    /// Missing in statistics written before it existed: absolute, which they were.
+    #[serde(default)]
+    pub action_frame: ActionFrame,
+}
+
+impl NormStats {
+    /// A joint goal (`row`, raw) into the model's normalised action space, for a chunk
+    /// predicted from the joints `qpos` (raw).
+    pub fn action_in(&self, row: &mut [f32], qpos: &[f32]) {
+        if self.action_frame == ActionFrame::Relative {
+            row.iter_mut().zip(qpos).for_each(|(a, q)| *a -= q);
+        }
+        self.action.normalize(row);
+    }
+
+    /// The inverse of [`NormStats::action_in`]: a model output row back to a joint goal.
+    pub fn action_out(&self, row: &mut [f32], qpos: &[f32]) {
+        self.action.denormalize(row);
+        if self.action_frame == ActionFrame::Relative {
+            row.iter_mut().zip(qpos).for_each(|(a, q)| *a += q);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -76,5 +117,35 @@ mod tests {
         assert_eq!(v, [1.0, 0.0]);
         s.denormalize(&mut v);
         assert_eq!(v, [3.0, 5.0]);
+    }
+
+    #[test]
+    fn relative_actions_are_offsets_from_the_observed_joints() {
+        let ms = |mean: f32, std: f32| MeanStd {
+            mean: vec![mean; 2],
+            std: vec![std; 2],
+        };
+        let mut s = NormStats {
+            qpos: ms(0.0, 1.0),
+            action: ms(1.0, 2.0),
+            force: ms(0.0, 1.0),
+            action_frame: ActionFrame::Absolute,
+        };
+        let q = [10.0, 20.0];
+        let mut a = [13.0, 19.0];
+        s.action_in(&mut a, &q);
+        assert_eq!(a, [6.0, 9.0]);
+        s.action_out(&mut a, &q);
+        assert_eq!(a, [13.0, 19.0]);
+        s.action_frame = ActionFrame::Relative;
+        s.action_in(&mut a, &q);
+        // (13 - 10 - 1) / 2, (19 - 20 - 1) / 2
+        assert_eq!(a, [1.0, -1.0]);
+        s.action_out(&mut a, &q);
+        assert_eq!(a, [13.0, 19.0]);
+        // Statistics written before the field existed read as absolute.
+        let old = r#"{"qpos":{"mean":[0],"std":[1]},"action":{"mean":[0],"std":[1]},"force":{"mean":[0],"std":[1]}}"#;
+        let s: NormStats = serde_json::from_str(old).unwrap();
+        assert_eq!(s.action_frame, ActionFrame::Absolute);
     }
 }

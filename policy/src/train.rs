@@ -184,7 +184,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
                 .with_context(|| format!("removing the earlier run's {}", stale.display()))?;
         }
         (
-            ds.stats(),
+            ds.stats(cfg.action_frame, cfg.chunk_size as usize),
             TrainState {
                 step: 0,
                 seed: opts.seed,

@@ -88,6 +88,7 @@ fn unit_stats() -> NormStats {
         qpos: ms(14),
         action: ms(14),
         force: ms(6),
+        action_frame: policy::stats::ActionFrame::Absolute,
     }
 }
 

@@ -146,6 +146,7 @@ fn policy(action_mean_insertion: f64, poison: bool) -> NativePolicy {
             qpos: ms([HOME, HOME].concat()),
             action: ms(mean),
             force: ms(vec![0.0; 6]),
+            action_frame: policy::stats::ActionFrame::Absolute,
         },
         vs,
     }

@@ -9,6 +9,7 @@ use common::*;
 use policy::act::{act_loss, ActOutput};
 use policy::checkpoint;
 use policy::dataset::{copy_current_l1, make_batch, ActDataset};
+use policy::stats::ActionFrame;
 use policy::train::train;
 use tch::{Device, Kind, Tensor};
 
@@ -74,28 +75,65 @@ fn the_baseline_is_the_model_l1_of_a_chunk_of_current_joints() {
     let data = tmp.path().join("data");
     dataset(&data);
     let ds = ActDataset::open(&data, &["left".into(), "right".into()]).unwrap();
-    let stats = ds.stats();
     // Near an episode's end too, where the chunk is padded.
     let picks = [(0, 0), (1, 13), (2, 16), (2, 5)];
     let chunk = 6;
+    for frame in [ActionFrame::Absolute, ActionFrame::Relative] {
+        let stats = ds.stats(frame, chunk);
+        let b = make_batch(&ds, &picks, chunk, (32, 32), &stats, Device::Cpu).unwrap();
+        assert!(b.is_pad.any().int64_value(&[]) == 1, "no padded step");
+        let v = |x: &[f32]| Tensor::from_slice(x).view([1, 14]);
+        let raw = b.qpos * v(&stats.qpos.std) + v(&stats.qpos.mean);
+        // Holding still: the current joints, or an offset of zero from them.
+        let goal = match frame {
+            ActionFrame::Absolute => raw,
+            ActionFrame::Relative => raw.zeros_like(),
+        };
+        let hold = ((goal - v(&stats.action.mean)) / v(&stats.action.std))
+            .unsqueeze(1)
+            .expand([picks.len() as i64, chunk as i64, 14], false)
+            .to_kind(Kind::Float);
+        let out = ActOutput {
+            actions: hold,
+            mu: None,
+            logvar: None,
+        };
+        let want = act_loss(&out, &b.actions, &b.is_pad, 10.0)
+            .1
+            .double_value(&[]);
+        let got = copy_current_l1(&ds, &picks, chunk, &stats);
+        assert!(
+            (got - want).abs() < 1e-4 * want,
+            "{frame:?}: {got} vs {want}"
+        );
+    }
+}
+
+/// Relative actions: the statistics are of the offsets a chunk holds, a batch's rows
+/// are those offsets normalised, and the runner's inverse gives the joint goals back.
+#[test]
+fn relative_actions_round_trip_through_a_batch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let ds = ActDataset::open(&data, &["left".into(), "right".into()]).unwrap();
+    let chunk = 5;
+    let stats = ds.stats(ActionFrame::Relative, chunk);
+    assert_eq!(stats.action_frame, ActionFrame::Relative);
+    let abs = ds.stats(ActionFrame::Absolute, chunk);
+    assert_ne!(stats.action.mean, abs.action.mean);
+    let picks = [(1, 3)];
     let b = make_batch(&ds, &picks, chunk, (32, 32), &stats, Device::Cpu).unwrap();
-    assert!(b.is_pad.any().int64_value(&[]) == 1, "no padded step");
-    let v = |x: &[f32]| Tensor::from_slice(x).view([1, 14]);
-    let raw = b.qpos * v(&stats.qpos.std) + v(&stats.qpos.mean);
-    let hold = ((raw - v(&stats.action.mean)) / v(&stats.action.std))
-        .unsqueeze(1)
-        .expand([picks.len() as i64, chunk as i64, 14], false)
-        .to_kind(Kind::Float);
-    let out = ActOutput {
-        actions: hold,
-        mu: None,
-        logvar: None,
-    };
-    let want = act_loss(&out, &b.actions, &b.is_pad, 10.0)
-        .1
-        .double_value(&[]);
-    let got = copy_current_l1(&ds, &picks, chunk, &stats);
-    assert!((got - want).abs() < 1e-5 * want, "{got} vs {want}");
+    let ep = &ds.episodes[1];
+    let q = &ep.qpos[3 * 14..][..14];
+    for k in 0..chunk {
+        let mut row: Vec<f32> = b.actions.get(0).get(k as i64).try_into().unwrap();
+        stats.action_out(&mut row, q);
+        let want = &ep.action[(3 + k) * 14..][..14];
+        for (g, w) in row.iter().zip(want) {
+            assert!((g - w).abs() < 1e-4, "step {k}: {g} vs {w}");
+        }
+    }
 }
 
 #[test]

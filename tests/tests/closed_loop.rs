@@ -68,6 +68,7 @@ fn model(start: [f64; 7], start2: [f64; 7]) -> NativePolicy {
             qpos: ms(&[start, start2].concat()),
             action: ms(&goal),
             force: ms(&[0.0; 6]),
+            action_frame: policy::stats::ActionFrame::Absolute,
         },
         vs,
     }
