@@ -31,7 +31,7 @@
 use policy::checkpoint::{self, TrainState};
 use policy::config::ActConfig;
 use policy::model::{ChunkPolicy, NativePolicy};
-use policy::stats::{MeanStd, NormStats};
+use policy::stats::NormStats;
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
@@ -190,19 +190,6 @@ impl PyServer {
     }
 }
 
-fn unit_stats() -> NormStats {
-    let ms = |n: usize| MeanStd {
-        mean: vec![0.0; n],
-        std: vec![1.0; n],
-    };
-    NormStats {
-        qpos: ms(14),
-        action: ms(14),
-        force: ms(6),
-        action_frame: policy::stats::ActionFrame::Absolute,
-    }
-}
-
 struct Result {
     preset: String,
     iters: usize,
@@ -239,7 +226,7 @@ fn bench_preset(name: &str, iters: usize, warmup: usize, o: &Opts) -> Result {
             cameras: vec!["left".into(), "right".into()],
             history: vec![],
         };
-        checkpoint::save(&ckpt, &vs, &cfg, &unit_stats(), &state).unwrap();
+        checkpoint::save(&ckpt, &vs, &cfg, &NormStats::identity(14, 6), &state).unwrap();
     }
     let l = checkpoint::load(&ckpt, Device::Cpu).unwrap();
     let policy = NativePolicy {

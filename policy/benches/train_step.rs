@@ -49,7 +49,7 @@ use policy::act::Act;
 use policy::checkpoint::{self, TrainState};
 use policy::config::ActConfig;
 use policy::dataset::{make_batch, ActDataset, Batch};
-use policy::stats::{MeanStd, NormStats};
+use policy::stats::NormStats;
 use policy::train;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -282,19 +282,6 @@ impl PyServer {
     }
 }
 
-fn unit_stats() -> NormStats {
-    let ms = |n: usize| MeanStd {
-        mean: vec![0.0; n],
-        std: vec![1.0; n],
-    };
-    NormStats {
-        qpos: ms(14),
-        action: ms(14),
-        force: ms(6),
-        action_frame: policy::stats::ActionFrame::Absolute,
-    }
-}
-
 /// A batch of the dataset's shapes: (B, 2, 3, H, W) images in [0, 1], qpos, force and
 /// actions of unit scale (normalised), and sample b's chunk padded in its last b steps
 /// (at most half the chunk), as near an episode's end.
@@ -444,7 +431,8 @@ fn bench_config(spec: &str, o: &Opts) -> Vec<Run> {
             cameras: cameras.clone(),
             history: vec![],
         };
-        checkpoint::save(&ckpt, &vs, &cfg, &unit_stats(), &state).expect("save checkpoint");
+        checkpoint::save(&ckpt, &vs, &cfg, &NormStats::identity(14, 6), &state)
+            .expect("save checkpoint");
         let mut opt = train::optimizer(&vs, &cfg).expect("optimizer");
         eprintln!("  {threads} thread(s), {params} trainable parameters");
         let mut py = PyServer::start(&ckpt, &batch_file, threads, o);

@@ -82,6 +82,21 @@ pub struct NormStats {
 }
 
 impl NormStats {
+    /// Statistics that leave every value as it is (mean 0, std 1; absolute actions): for
+    /// checkpoints of random models in tests and benchmarks.
+    pub fn identity(state_dim: usize, force_dim: usize) -> Self {
+        let ms = |n: usize| MeanStd {
+            mean: vec![0.0; n],
+            std: vec![1.0; n],
+        };
+        NormStats {
+            qpos: ms(state_dim),
+            action: ms(state_dim),
+            force: ms(force_dim),
+            action_frame: ActionFrame::Absolute,
+        }
+    }
+
     /// A joint goal (`row`, raw) into the model's normalised action space, for a chunk
     /// predicted from the joints `qpos` (raw).
     pub fn action_in(&self, row: &mut [f32], qpos: &[f32]) {

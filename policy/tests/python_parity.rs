@@ -15,7 +15,7 @@
 use policy::checkpoint::{self, TrainState};
 use policy::config::{ActConfig, BackboneNorm};
 use policy::model::{ChunkPolicy, NativePolicy};
-use policy::stats::{MeanStd, NormStats};
+use policy::stats::NormStats;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use tch::{nn, Device, Kind, Tensor};
@@ -79,19 +79,6 @@ fn randomise(vs: &nn::VarStore, seed: i64) {
     });
 }
 
-fn unit_stats() -> NormStats {
-    let ms = |n: usize| MeanStd {
-        mean: vec![0.0; n],
-        std: vec![1.0; n],
-    };
-    NormStats {
-        qpos: ms(14),
-        action: ms(14),
-        force: ms(6),
-        action_frame: policy::stats::ActionFrame::Absolute,
-    }
-}
-
 /// Saves a random ACT of `cfg` as a checkpoint in `dir`.
 fn random_checkpoint(dir: &Path, cfg: &ActConfig, seed: i64) {
     let vs = nn::VarStore::new(Device::Cpu);
@@ -104,7 +91,7 @@ fn random_checkpoint(dir: &Path, cfg: &ActConfig, seed: i64) {
         cameras: vec!["left".into(), "right".into()],
         history: vec![],
     };
-    checkpoint::save(dir, &vs, cfg, &unit_stats(), &state).unwrap();
+    checkpoint::save(dir, &vs, cfg, &NormStats::identity(14, 6), &state).unwrap();
 }
 
 fn python(args: &[&std::ffi::OsStr]) {
