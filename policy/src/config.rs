@@ -117,7 +117,10 @@ impl ActConfig {
             dec_layers: 2,
             cvae_enc_layers: 2,
             latent_dim: 16,
-            chunk_size: 20,
+            // The paper's chunk: a 3.3 s chunk spans the expert's unobservable pauses
+            // (0.2-0.8 s), where chunk 20 stalled at them on rung 2 of the ladder (0/10
+            // lifted vs 5/5 at 100; docs/experiment/ladder.md).
+            chunk_size: 100,
             backbone_width: 16,
             image_height: 96,
             image_width: 128,
