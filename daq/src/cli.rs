@@ -8,7 +8,7 @@ use crate::session::{self, SessionOptions};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use schemas::sim_api::{EpisodeSpec, Material, Ranges};
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::{Arc, Mutex};
@@ -38,8 +38,15 @@ enum Cmd {
         rig: PathBuf,
     },
     /// Rewrite the readable part of an unfinished MCAP (crash, kill, full disk) as a
-    /// complete one.
-    Recover { input: PathBuf, output: PathBuf },
+    /// complete one. Exit status as `host recover`: 0 nothing lost, 3 recovered with
+    /// losses, 1 nothing readable or an error.
+    Recover {
+        input: PathBuf,
+        output: PathBuf,
+        /// Replace OUTPUT if it exists (refused otherwise: it may be a recording).
+        #[arg(long)]
+        force: bool,
+    },
 }
 
 #[derive(clap::Args, Debug)]
@@ -233,9 +240,14 @@ fn describe_ranges(r: &Ranges) -> String {
 
 /// `daq` entry point: a one-line error and exit code 1 on failure.
 pub fn main() -> ExitCode {
+    // Recordings, logs and session folders belong to the owner and the lab's group,
+    // whatever umask the shell had (at 000 another user could drive a session): files
+    // 0640, folders 0750; the control socket and the rings are 0600 on their own.
+    // SAFETY: umask(2) only swaps the process's file-mode mask.
+    unsafe { libc::umask(0o027) };
     let cli = Cli::parse();
     match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             // One line: the cause chain joined.
             let mut msg = e.to_string();
@@ -246,38 +258,83 @@ pub fn main() -> ExitCode {
                     msg.push_str(&s);
                 }
             }
-            eprintln!("daq: error: {}", msg.replace('\n', " "));
+            crate::logging::stderr_line(&format!("daq: error: {}", msg.replace('\n', " ")));
             ExitCode::FAILURE
         }
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
         Cmd::Check { rig } => {
             let (cfg, _) = RigConfig::load(&rig)?;
-            print!("{}", toml::to_string_pretty(&cfg)?);
-            eprintln!("daq: {} is a valid rig file", rig.display());
-            Ok(())
+            write!(std::io::stdout(), "{}", toml::to_string_pretty(&cfg)?)?;
+            crate::logging::stderr_line(&format!("daq: {} is a valid rig file", rig.display()));
+            Ok(ExitCode::SUCCESS)
         }
-        Cmd::Recover { input, output } => {
-            let r =
-                crate::recorder::recover::recover(&input, &output).map_err(anyhow::Error::msg)?;
-            println!(
-                "{} messages, {} metadata records -> {}{}",
-                r.messages,
-                r.metadata,
-                output.display(),
-                if r.lossy {
-                    " (the input was unfinished: its open chunk is lost)"
-                } else {
-                    ""
-                }
-            );
-            Ok(())
-        }
-        Cmd::Record(a) => record(*a),
+        Cmd::Recover {
+            input,
+            output,
+            force,
+        } => match recover_cmd(&input, &output, force) {
+            Ok(code) => Ok(code),
+            // As `host recover`: 2 for an error, 3 for a recovery with losses.
+            Err(e) => {
+                crate::logging::stderr_line(&format!("daq: error: {e:#}"));
+                Ok(ExitCode::from(2))
+            }
+        },
+        Cmd::Record(a) => record(*a).map(|()| ExitCode::SUCCESS),
     }
+}
+
+/// `daq recover INPUT OUTPUT [--force]`: 0 nothing lost, 3 recovered with losses.
+fn recover_cmd(input: &Path, output: &Path, force: bool) -> anyhow::Result<ExitCode> {
+    if output == input {
+        anyhow::bail!("the output would overwrite the input {}", input.display());
+    }
+    if output.exists() && !force {
+        anyhow::bail!(
+            "{} exists; give another output, or --force to replace it",
+            output.display()
+        );
+    }
+    let r = match crate::recorder::recover::recover(input, output) {
+        Ok(r) => r,
+        Err(e) => {
+            // Nothing half-written is left where the user asked for a recording.
+            let _ = std::fs::remove_file(output);
+            anyhow::bail!(e);
+        }
+    };
+    if r.messages == 0 && r.metadata == 0 {
+        let _ = std::fs::remove_file(output);
+        anyhow::bail!(
+            "{}: nothing readable (no message and no metadata record){}; nothing written",
+            input.display(),
+            r.distrusted
+                .as_ref()
+                .map(|w| format!(" ({w})"))
+                .unwrap_or_default()
+        );
+    }
+    writeln!(
+        std::io::stdout(),
+        "{} messages, {} metadata records -> {}{}",
+        r.messages,
+        r.metadata,
+        output.display(),
+        match (&r.distrusted, r.lossy) {
+            (Some(why), _) => format!(" (read up to a damaged record: {why})"),
+            (None, true) => " (the input was unfinished: its open chunk is lost)".into(),
+            (None, false) => String::new(),
+        }
+    )?;
+    Ok(if r.lossy {
+        ExitCode::from(3)
+    } else {
+        ExitCode::SUCCESS
+    })
 }
 
 fn sim_rig_config() -> RigConfig {
@@ -317,6 +374,12 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         cfg.session.output_dir = o.clone();
     }
     if let Some(m) = a.min_free_mib {
+        if m > crate::config::MAX_MIN_FREE_MIB {
+            anyhow::bail!(
+                "--min-free-mib {m} must be at most {}",
+                crate::config::MAX_MIN_FREE_MIB
+            );
+        }
         cfg.recorder.min_free_mib = m;
     }
     if let Some(r) = &a.ring_dir {
@@ -344,7 +407,7 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     };
     let dir = cfg.session.output_dir.join(&session);
     let tui = !a.no_tui && std::io::stdout().is_terminal() && std::io::stdin().is_terminal();
-    init_logging(tui, &dir)?;
+    crate::logging::init(tui, &dir)?;
 
     let operator = a.operator.clone().unwrap_or(cfg.session.operator.clone());
     let tissue = a.tissue.clone().unwrap_or(cfg.session.tissue.clone());
@@ -416,29 +479,6 @@ fn start_simulated(
         "this daq was built without the simulated rig; build it with the `sim` feature \
          (on by default) to use --sim"
     )
-}
-
-fn init_logging(tui: bool, dir: &Path) -> anyhow::Result<()> {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    if tui {
-        // The terminal belongs to the monitor: log into the session folder.
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create the session folder {}", dir.display()))?;
-        let f = std::fs::File::create(dir.join("daq.log"))
-            .with_context(|| format!("cannot create {}/daq.log", dir.display()))?;
-        tracing_subscriber::fmt()
-            .with_env_filter(filter)
-            .with_ansi(false)
-            .with_writer(Mutex::new(f))
-            .init();
-    } else {
-        tracing_subscriber::fmt()
-            .with_env_filter(filter)
-            .with_writer(std::io::stderr)
-            .init();
-    }
-    Ok(())
 }
 
 /// `YYYYMMDD-HHMMSS` (UTC) of a Unix time in ns.

@@ -67,7 +67,8 @@ pub struct RigConfig {
 pub struct SessionConfig {
     /// Root folder of the recordings; a session is `<output_dir>/<session>/`.
     pub output_dir: PathBuf,
-    /// Folder of the shared-memory rings.
+    /// Folder of the shared-memory rings (default `/dev/shm/forceact-<uid>`); it must be
+    /// a folder of this user that no one else can write.
     pub ring_dir: PathBuf,
     pub operator: String,
     pub tissue: String,
@@ -80,7 +81,7 @@ impl Default for SessionConfig {
     fn default() -> Self {
         SessionConfig {
             output_dir: PathBuf::from("recordings"),
-            ring_dir: PathBuf::from(crate::ring::DEFAULT_DIR),
+            ring_dir: crate::ring::default_dir(),
             operator: String::new(),
             tissue: String::new(),
             rt_priority: 40,
@@ -189,6 +190,9 @@ pub struct RdtSection {
     pub http: String,
     /// `realtime` (one record per datagram) or `buffered`.
     pub mode: StreamMode,
+    /// Accept RDT only from the sensor's port in `sensor`; off (default), the first
+    /// port the sensor's IP sends from is pinned until it has been silent for 0.5 s.
+    pub check_source_port: bool,
 }
 
 impl Default for RdtSection {
@@ -198,6 +202,7 @@ impl Default for RdtSection {
             local: "0.0.0.0:0".into(),
             http: String::new(),
             mode: StreamMode::RealTime,
+            check_source_port: false,
         }
     }
 }
@@ -295,6 +300,8 @@ pub struct RawAtiSection {
     pub http: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub mode: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub check_source_port: Option<bool>,
     // can
     #[serde(skip_serializing_if = "Option::is_none")]
     pub interface: Option<String>,
@@ -357,7 +364,8 @@ impl TryFrom<RawAtiSection> for AtiSection {
             ("port", r.port.is_some(), &["serial"]),
             ("baud", r.baud.is_some(), &["serial"]),
         ];
-        let more: [(&str, bool, &[&str]); 2] = [
+        let more: [(&str, bool, &[&str]); 3] = [
+            ("check_source_port", r.check_source_port.is_some(), &["rdt"]),
             ("sample_average", r.sample_average.is_some(), &["serial"]),
             (
                 "stall_timeout_ms",
@@ -397,6 +405,7 @@ impl TryFrom<RawAtiSection> for AtiSection {
                     local: r.local.unwrap_or(d.local),
                     http: r.http.unwrap_or(d.http),
                     mode,
+                    check_source_port: r.check_source_port.unwrap_or(d.check_source_port),
                 })
             }
             "can" => {
@@ -458,6 +467,7 @@ impl From<AtiSection> for RawAtiSection {
                 r.sensor = Some(t.sensor);
                 r.local = Some(t.local);
                 r.http = Some(t.http);
+                r.check_source_port = Some(t.check_source_port);
                 r.mode = Some(
                     match t.mode {
                         StreamMode::RealTime => "realtime",
@@ -539,6 +549,7 @@ impl AtiSection {
                     c.calibration = Some(cal);
                 }
                 c.mode = t.mode;
+                c.check_source_port = t.check_source_port;
                 c.bias = BiasMode::Host { samples };
                 TransportConfig::Rdt(c)
             }
@@ -758,6 +769,18 @@ impl RigConfig {
             path: path.to_owned(),
             msg,
         };
+        // An existing ring folder must be private now; a missing one is made so.
+        let rd = &self.session.ring_dir;
+        if rd.exists() {
+            crate::ring::check_private_dir(rd).map_err(|why| {
+                invalid(format!(
+                    "session.ring_dir = {:?}: {why}; remove the key (the default {:?} is \
+                     private) or name a folder only you can write",
+                    rd.display().to_string(),
+                    crate::ring::default_dir().display().to_string()
+                ))
+            })?;
+        }
         if !(0..=99).contains(&self.session.rt_priority) {
             return Err(invalid(format!(
                 "session.rt_priority = {} must be 0 (the normal scheduler) to 99",
@@ -774,13 +797,23 @@ impl RigConfig {
             }
             check_capacity("ati.ring_capacity", a.ring_capacity).map_err(invalid)?;
         }
-        let mut arms = Vec::new();
+        let mut arms: Vec<PsmResolved> = Vec::new();
         for (i, p) in self.psm.iter().enumerate() {
             let r = self.resolve_psm(p, i, path)?;
-            if arms.contains(&r.arm) {
+            if arms.iter().any(|a| a.arm == r.arm) {
                 return Err(invalid(format!("{} appears twice in [[psm]]", p.arm)));
             }
-            arms.push(r.arm);
+            // Two arms on one UDP port would read each other's telemetry.
+            if let Some(a) = arms.iter().find(|a| same_port(a.local, r.local)) {
+                return Err(invalid(format!(
+                    "psm[{i}].local = {:?}: {:?} already listens on port {}; give each arm \
+                     its own port",
+                    p.local,
+                    a.arm,
+                    r.local.port()
+                )));
+            }
+            arms.push(r);
             check_capacity("psm.ring_capacity", p.ring_capacity).map_err(invalid)?;
             if p.rate_hz.is_nan() || p.rate_hz <= 0.0 {
                 return Err(invalid(format!("psm.rate_hz = {} must be > 0", p.rate_hz)));
@@ -814,8 +847,63 @@ impl RigConfig {
                 }
             }
             check_capacity("camera.slots", c.slots).map_err(invalid)?;
+            if !(c.fps.is_finite() && c.fps > 0.0 && c.fps <= 240.0) {
+                return Err(invalid(format!(
+                    "camera.fps = {} must be in (0, 240]",
+                    c.fps
+                )));
+            }
+            for (k, v) in [("camera.width", c.width), ("camera.height", c.height)] {
+                if !(16..=8192).contains(&v) {
+                    return Err(invalid(format!("{k} = {v} must be 16 to 8192 pixels")));
+                }
+            }
+            // A slot smaller than a frame drops every frame; 64 KiB holds a 640x480
+            // MJPEG frame at ordinary quality.
+            if !(64..=65_536).contains(&c.max_frame_kib) {
+                return Err(invalid(format!(
+                    "camera.max_frame_kib = {} must be 64 to 65536 (a frame larger than \
+                     this is dropped)",
+                    c.max_frame_kib
+                )));
+            }
+            let pool = 2 * c.slots as u128 * c.max_frame_kib as u128 * 1024;
+            if pool > MAX_SHARED_BYTES {
+                return Err(invalid(format!(
+                    "camera.slots x camera.max_frame_kib = {} MiB for the two eyes, more \
+                     than the {} MiB daq maps; lower one of them",
+                    pool >> 20,
+                    MAX_SHARED_BYTES >> 20
+                )));
+            }
         }
         check_capacity("commands.ring_capacity", self.commands.ring_capacity).map_err(invalid)?;
+        let r = &self.recorder;
+        if r.compression_level > 22 {
+            return Err(invalid(format!(
+                "recorder.compression_level = {} must be 0 (zstd's default) to 22",
+                r.compression_level
+            )));
+        }
+        if r.compression_threads > 64 {
+            return Err(invalid(format!(
+                "recorder.compression_threads = {} must be 0 to 64",
+                r.compression_threads
+            )));
+        }
+        if !(1..=1 << 20).contains(&r.chunk_size_kib) {
+            return Err(invalid(format!(
+                "recorder.chunk_size_kib = {} must be 1 to 1048576 (1 GiB)",
+                r.chunk_size_kib
+            )));
+        }
+        // In bytes it must not wrap: 2^44 MiB would wrap to 0 and disable the check.
+        if r.min_free_mib > MAX_MIN_FREE_MIB {
+            return Err(invalid(format!(
+                "recorder.min_free_mib = {} must be at most {MAX_MIN_FREE_MIB} (1 EiB)",
+                r.min_free_mib
+            )));
+        }
         if self.recorder.compression != "zstd" && self.recorder.compression != "none" {
             return Err(invalid(format!(
                 "recorder.compression = {:?} must be \"zstd\" or \"none\"",
@@ -891,11 +979,27 @@ pub fn parse_http_url(url: &str) -> Result<(SocketAddr, String), String> {
     Ok((addr, path.to_owned()))
 }
 
+/// The most slots a ring may have: 2^20 is 150 s of F/T at 7 kHz; more would map
+/// gigabytes of shared memory (2^40 aborted at allocation).
+pub const MAX_RING_CAPACITY: usize = 1 << 20;
+/// The most a camera's frame pools may map, both eyes together.
+const MAX_SHARED_BYTES: u128 = 4 << 30;
+/// `recorder.min_free_mib`'s largest value, so that it times 2^20 fits a u64.
+pub const MAX_MIN_FREE_MIB: u64 = 1 << 40;
+
 fn check_capacity(key: &str, c: usize) -> Result<(), String> {
-    if c < 2 || !c.is_power_of_two() {
-        return Err(format!("{key} = {c} must be a power of two, at least 2"));
+    if !(2..=MAX_RING_CAPACITY).contains(&c) || !c.is_power_of_two() {
+        return Err(format!(
+            "{key} = {c} must be a power of two, 2 to {MAX_RING_CAPACITY}"
+        ));
     }
     Ok(())
+}
+
+/// Whether two listening addresses would share a UDP port (same port, and the same
+/// IP or either one the wildcard).
+fn same_port(a: SocketAddr, b: SocketAddr) -> bool {
+    a.port() == b.port() && (a.ip() == b.ip() || a.ip().is_unspecified() || b.ip().is_unspecified())
 }
 
 fn parse_addr(
@@ -1086,6 +1190,61 @@ mod tests {
         assert!(m.contains("ati.force_units"), "{m}");
         let m = e("[ati]\ntransport = \"can\"\ninterface = \"can0\"\nmatrix = [[1.0,0.0,0.0,0.0,0.0,0.0],[0.0,1.0,0.0,0.0,0.0,0.0],[0.0,0.0,1.0,0.0,0.0,0.0],[0.0,0.0,0.0,1.0,0.0,0.0],[0.0,0.0,0.0,0.0,1.0,0.0],[0.0,0.0,0.0,0.0,0.0,1.0]]\n");
         assert!(m.contains("ati.counts_per_force"), "{m}");
+    }
+
+    #[test]
+    fn values_that_cannot_work_are_refused_by_key() {
+        let e = |text: &str| match RigConfig::parse(text, Path::new("r.toml")) {
+            Ok(_) => panic!("accepted: {text}"),
+            Err(e) => e.to_string(),
+        };
+        let cam = "[camera]\ndriver = \"v4l2\"\nleft = \"/dev/video0\"\nright = \"/dev/video1\"\n";
+        for (text, key) in [
+            (
+                "[commands]\nring_capacity = 1099511627776\n",
+                "commands.ring_capacity",
+            ),
+            (
+                "[recorder]\nmin_free_mib = 17592186044416\n",
+                "recorder.min_free_mib",
+            ),
+            (
+                "[recorder]\nchunk_size_kib = 0\n",
+                "recorder.chunk_size_kib",
+            ),
+            (
+                "[recorder]\ncompression_level = 30\n",
+                "recorder.compression_level",
+            ),
+            (&format!("{cam}max_frame_kib = 8\n"), "camera.max_frame_kib"),
+            (&format!("{cam}fps = nan\n"), "camera.fps"),
+            (&format!("{cam}fps = -30.0\n"), "camera.fps"),
+            (&format!("{cam}width = 0\n"), "camera.width"),
+            (
+                &format!("{cam}slots = 1048576\nmax_frame_kib = 4096\n"),
+                "camera.slots",
+            ),
+            (
+                "[ati]\nsensor = \"1.2.3.4:49152\"\ncounts_per_force = 0.0\n",
+                "ati.counts_per_force",
+            ),
+            (
+                "[[psm]]\narm = \"PSM1\"\nlocal = \"0.0.0.0:48051\"\nstreamer_ip = \"1.2.3.4\"\n\
+                 [[psm]]\narm = \"PSM2\"\nlocal = \"127.0.0.1:48051\"\nstreamer_ip = \"1.2.3.4\"\n",
+                "psm[1].local",
+            ),
+        ] {
+            let m = e(text);
+            assert!(m.contains(key), "{key}: {m}");
+        }
+        // The defaults and the edges of the ranges still pass.
+        RigConfig::parse(
+            &format!(
+                "{cam}max_frame_kib = 64\nfps = 240.0\n[recorder]\nmin_free_mib = 1099511627776\n"
+            ),
+            Path::new("r.toml"),
+        )
+        .unwrap();
     }
 
     #[test]

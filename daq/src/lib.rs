@@ -15,6 +15,8 @@ pub mod drivers;
 #[cfg(not(loom))]
 pub mod live;
 #[cfg(not(loom))]
+pub mod logging;
+#[cfg(not(loom))]
 pub mod monitor;
 #[cfg(not(loom))]
 pub mod recorder;

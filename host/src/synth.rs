@@ -49,6 +49,9 @@ pub struct SynthSpec {
     pub chunk_size: u64,
     /// Streams not written (to test validation).
     pub omit: Vec<Topic>,
+    /// Streams that stop this many seconds after the start (a camera or arm lost
+    /// mid-episode, to test validation); the others go on to the end.
+    pub stop_at_s: Vec<(Topic, f64)>,
     /// Images with a deterministic texture (camera-like JPEG sizes, for benchmarks)
     /// instead of one solid colour.
     pub textured: bool,
@@ -80,6 +83,7 @@ impl Default for SynthSpec {
             forces: None,
             chunk_size: 64 * 1024,
             omit: Vec::new(),
+            stop_at_s: Vec::new(),
             textured: false,
             raw_encoding: None,
         }
@@ -231,14 +235,27 @@ impl SynthSpec {
                 }
             }
         }
-        SynthTimes {
+        let mut t = SynthTimes {
             ft: grid(0, self.ft_period_ns),
             psm1: grid(self.psm1_offset_ns, self.joint_period_ns),
             psm2: grid(self.psm2_offset_ns, self.joint_period_ns),
             left,
             right,
             stop_ns: end,
+        };
+        for &(topic, s) in &self.stop_at_s {
+            let cut = self.t0_ns + (s * 1e9) as u64;
+            let v = match topic {
+                Topic::AtiWrench => &mut t.ft,
+                Topic::Psm1MeasuredJs => &mut t.psm1,
+                Topic::Psm2MeasuredJs => &mut t.psm2,
+                Topic::CameraLeftCompressed | Topic::CameraLeftRaw => &mut t.left,
+                Topic::CameraRightCompressed | Topic::CameraRightRaw => &mut t.right,
+                _ => continue,
+            };
+            v.retain(|x| *x < cut);
         }
+        t
     }
 }
 
@@ -529,6 +546,7 @@ pub fn write_session(
         software_version: "host-synth".into(),
         created_ns: specs.first().map_or(0, |s| s.t0_ns),
         episodes,
+        log_lines_dropped: 0,
     };
     std::fs::write(
         dir.join(rec::SESSION_INDEX),

@@ -126,6 +126,9 @@ pub struct SessionIndex {
     /// Wall-clock nanoseconds at session start.
     pub created_ns: u64,
     pub episodes: Vec<EpisodeEntry>,
+    /// Log writes daq lost so far (stderr or daq.log unwritable); the recording goes on.
+    #[serde(default)]
+    pub log_lines_dropped: u64,
 }
 
 #[cfg(test)]

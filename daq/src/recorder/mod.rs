@@ -779,7 +779,7 @@ impl Worker {
             return;
         }
         if let Some(free) = stats::disk_free(&self.out_dir) {
-            if free < self.cfg.min_free_mib << 20 {
+            if free < self.cfg.min_free_mib.saturating_mul(1 << 20) {
                 tracing::error!(
                     "only {} MiB free in {}: episode {} ends now (kept); free space (or \
                      point session.output_dir elsewhere) and start a new episode",

@@ -55,6 +55,14 @@ impl Scan {
 /// Reads every message and metadata record up to the first unreadable record.
 pub fn scan(bytes: &[u8]) -> Scan {
     let mut out = Scan::default();
+    // Nothing past a chunk that lies about its size reaches the decoder.
+    let whole = bytes;
+    let (trusted, distrust) = schemas::mcap_bounds::trusted_len(whole);
+    let bytes = &whole[..trusted];
+    if let Some(why) = distrust {
+        out.truncated = true;
+        out.stop_reason = Some(why);
+    }
     // Top-level records: metadata (outside chunks), and whether the end is intact.
     match mcap::read::LinearReader::new_with_options(bytes, Options::IgnoreEndMagic.into()) {
         Ok(reader) => {
@@ -77,7 +85,7 @@ pub fn scan(bytes: &[u8]) -> Scan {
             return out;
         }
     }
-    if !bytes.ends_with(mcap::MAGIC) {
+    if !whole.ends_with(mcap::MAGIC) {
         out.truncated = true;
     }
     if let Ok(stream) = mcap::MessageStream::new_with_options(bytes, Options::IgnoreEndMagic.into())
@@ -108,13 +116,18 @@ pub struct Recovered {
     pub metadata: usize,
     /// The input was unfinished (some data at its end was dropped).
     pub lossy: bool,
+    /// Why reading stopped before the end of the input, when a chunk lied about its size.
+    pub distrusted: Option<String>,
 }
 
 /// Rewrites the readable part of `input` as a complete MCAP at `output` (same
 /// profile, channels, schemas and metadata; zstd chunks).
 pub fn recover(input: &Path, output: &Path) -> Result<Recovered, String> {
-    let bytes = std::fs::read(input).map_err(|e| format!("reading {}: {e}", input.display()))?;
-    let scan_meta = scan_metadata_only(&bytes);
+    let whole = std::fs::read(input).map_err(|e| format!("reading {}: {e}", input.display()))?;
+    // Nothing past a chunk that lies about its size reaches the decoder.
+    let (trusted, distrust) = schemas::mcap_bounds::trusted_len(&whole);
+    let bytes = &whole[..trusted];
+    let scan_meta = scan_metadata_only(bytes);
     let file =
         std::fs::File::create(output).map_err(|e| format!("creating {}: {e}", output.display()))?;
     let mut w = mcap::WriteOptions::new()
@@ -123,8 +136,8 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, String> {
         .create(std::io::BufWriter::new(file))
         .map_err(|e| e.to_string())?;
     let mut n = 0u64;
-    let mut lossy = !bytes.ends_with(mcap::MAGIC);
-    match mcap::MessageStream::new_with_options(&bytes, Options::IgnoreEndMagic.into()) {
+    let mut lossy = !whole.ends_with(mcap::MAGIC) || distrust.is_some();
+    match mcap::MessageStream::new_with_options(bytes, Options::IgnoreEndMagic.into()) {
         Ok(stream) => {
             for m in stream {
                 match m {
@@ -154,6 +167,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, String> {
         messages: n,
         metadata: scan_meta.len(),
         lossy,
+        distrusted: distrust,
     })
 }
 

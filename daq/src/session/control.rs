@@ -4,10 +4,13 @@
 
 use crate::live::CommandTx;
 use schemas::control::{parse_line, Command, Reply};
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::fd::AsRawFd;
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::Sender;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// A command and where its reply goes.
@@ -53,31 +56,131 @@ pub fn serve_socket(path: &Path, tx: CommandTx) -> std::io::Result<PathBuf> {
         }
         std::fs::remove_file(path)?;
     }
-    let l = UnixListener::bind(path)?;
+    // Only the owner drives a session: the socket is born 0600, whatever the umask, with
+    // no moment at which it has a wider mode.
+    // SAFETY: umask(2) only swaps the process's file-mode mask.
+    let old = unsafe { libc::umask(0o177) };
+    let bound = UnixListener::bind(path);
+    unsafe { libc::umask(old) };
+    let l = bound?;
+    let active = Arc::new(AtomicUsize::new(0));
     std::thread::Builder::new()
         .name("control-sock".into())
         .spawn(move || {
             for conn in l.incoming() {
-                let Ok(conn) = conn else { continue };
-                let tx = tx.clone();
-                let _ = std::thread::Builder::new()
+                let Ok(mut conn) = conn else { continue };
+                // The mode keeps others out; the peer's credentials say so again (root
+                // may always connect, as it may always read the rings).
+                if !peer_is_owner(&conn) {
+                    let _ = writeln!(conn, "error: this session belongs to another user");
+                    continue;
+                }
+                // Each connection is a thread: a bounded number of them.
+                if active.fetch_add(1, Ordering::SeqCst) >= MAX_CONNECTIONS {
+                    active.fetch_sub(1, Ordering::SeqCst);
+                    let _ = writeln!(
+                        conn,
+                        "error: {MAX_CONNECTIONS} control connections are open; close one"
+                    );
+                    continue;
+                }
+                let (tx, place) = (tx.clone(), active.clone());
+                let spawned = std::thread::Builder::new()
                     .name("control-conn".into())
-                    .spawn(move || {
-                        let Ok(mut w) = conn.try_clone() else { return };
-                        for line in BufReader::new(conn).lines() {
-                            let Ok(line) = line else { break };
-                            if line.trim().is_empty() {
-                                continue;
-                            }
-                            let reply = answer(&line, &tx);
-                            if writeln!(w, "{reply}").is_err() {
-                                break;
-                            }
-                        }
-                    });
+                    .spawn(move || serve_connection(conn, &tx, &place));
+                if spawned.is_err() {
+                    active.fetch_sub(1, Ordering::SeqCst);
+                }
             }
         })?;
     Ok(path.to_owned())
+}
+
+/// Longest request line accepted, bytes (a request is a word or a short JSON object).
+pub const MAX_LINE: usize = 4096;
+/// Control connections served at once; more are answered with an error and closed.
+pub const MAX_CONNECTIONS: usize = 16;
+
+/// One connection: a reply line per request line, until it closes or sends a line
+/// longer than [`MAX_LINE`] (refused without being held in memory).
+fn serve_connection(conn: UnixStream, tx: &CommandTx, active: &AtomicUsize) {
+    /// Frees the connection's place when dropped: declared after the streams, so it is
+    /// dropped before them and the place is free by the time the client sees EOF.
+    struct Place<'a>(&'a AtomicUsize);
+    impl Drop for Place<'_> {
+        fn drop(&mut self) {
+            self.0.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+    let w = conn.try_clone();
+    let mut r = BufReader::new(conn);
+    let _place = Place(active);
+    let Ok(mut w) = w else { return };
+    let mut buf = Vec::with_capacity(256);
+    loop {
+        buf.clear();
+        match (&mut r)
+            .take(MAX_LINE as u64 + 1)
+            .read_until(b'\n', &mut buf)
+        {
+            Ok(0) | Err(_) => return,
+            Ok(_) => {}
+        }
+        if buf.len() > MAX_LINE {
+            let _ = writeln!(w, "error: request longer than {MAX_LINE} bytes; closing");
+            return;
+        }
+        let reply = match std::str::from_utf8(&buf) {
+            Ok(line) if line.trim().is_empty() => continue,
+            Ok(line) => answer(line.trim_end_matches(['\n', '\r']), tx),
+            Err(_) => "error: the request is not UTF-8".to_owned(),
+        };
+        if writeln!(w, "{reply}").is_err() {
+            return;
+        }
+    }
+}
+
+/// Whether the connected process runs as this process's user (or as root).
+fn peer_is_owner(conn: &UnixStream) -> bool {
+    let mut cred = libc::ucred {
+        pid: 0,
+        uid: u32::MAX,
+        gid: u32::MAX,
+    };
+    let mut len = size_of::<libc::ucred>() as libc::socklen_t;
+    // SAFETY: a connected socket's fd and a ucred of the stated size to fill.
+    let r = unsafe {
+        libc::getsockopt(
+            conn.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_PEERCRED,
+            (&mut cred as *mut libc::ucred).cast(),
+            &mut len,
+        )
+    };
+    // SAFETY: geteuid(2) cannot fail.
+    r == 0 && (cred.uid == unsafe { libc::geteuid() } || cred.uid == 0)
+}
+
+/// Turns SIGTERM, SIGINT and SIGHUP (`systemctl stop`, Ctrl-C without the monitor, a
+/// lost terminal) into `quit`: the open episode is closed as `stop` closes it, its index
+/// entry written, the rings and the socket removed, and daq exits 0. A signal while
+/// quitting asks again, which changes nothing.
+pub fn serve_signals(tx: CommandTx) -> std::io::Result<()> {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let mut signals = signal_hook::iterator::Signals::new([SIGTERM, SIGINT, SIGHUP])?;
+    std::thread::Builder::new()
+        .name("control-signals".into())
+        .spawn(move || {
+            for sig in signals.forever() {
+                tracing::warn!("signal {sig}: closing the session as `quit` does");
+                if tx.send((Command::Quit, None)).is_err() {
+                    break;
+                }
+            }
+        })?;
+    Ok(())
 }
 
 /// Reads commands from stdin, replies on stdout; returns at end of input (which does

@@ -46,6 +46,7 @@ mod tests {
             software_version: "v".into(),
             created_ns: 1,
             episodes: Vec::new(),
+            log_lines_dropped: 0,
         };
         write_atomic(&dir, &idx).unwrap();
         write_atomic(&dir, &idx).unwrap();

@@ -33,6 +33,7 @@ use schemas::sim_api::{EpisodeSpec, Outcome};
 use schemas::{EpisodeEvent, EpisodeEventKind};
 use std::collections::BTreeMap;
 use std::io::Write;
+use std::os::unix::fs::PermissionsExt;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
@@ -103,6 +104,10 @@ pub fn run(
             dir.display()
         );
     }
+    // A folder made earlier (by the monitor's log, or by hand) gets the mode daq gives
+    // its own: the owner's and the group's, nobody else's.
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o750))
+        .with_context(|| format!("cannot restrict the session folder {}", dir.display()))?;
     let wall = WallOffset::measure();
     let mut idx = SessionIndex {
         session: opts.session.clone(),
@@ -111,6 +116,7 @@ pub fn run(
         software_version: software_version(),
         created_ns: wall_now_ns(),
         episodes: Vec::new(),
+        log_lines_dropped: crate::logging::dropped_lines(),
     };
     index::write_atomic(&dir, &idx).with_context(|| format!("writing {}", dir.display()))?;
     std::fs::write(
@@ -141,6 +147,7 @@ pub fn run(
     if opts.stdin_commands {
         control::serve_stdin(tx.clone());
     }
+    control::serve_signals(tx.clone()).context("cannot install the signal handlers")?;
     let done = Arc::new(AtomicBool::new(false));
     let tui = if opts.tui {
         let (l, t, d) = (live.clone(), tx.clone(), done.clone());
@@ -411,6 +418,7 @@ impl Controller<'_> {
         };
         e.label = l;
         let ep = e.episode;
+        self.idx.log_lines_dropped = crate::logging::dropped_lines();
         if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
             return Reply::error(format!("cannot rewrite session.json: {err}"));
         }
@@ -518,7 +526,7 @@ impl Controller<'_> {
 
     fn start(&mut self) -> Reply {
         if let Some(free) = crate::recorder::stats::disk_free(&self.opts.dir) {
-            if free < self.cfg.recorder.min_free_mib << 20 {
+            if free < self.cfg.recorder.min_free_mib.saturating_mul(1 << 20) {
                 return Reply::error(format!(
                     "only {} MiB free in {} (recorder.min_free_mib = {}); free space \
                      or record elsewhere (--out)",
@@ -693,6 +701,7 @@ impl Controller<'_> {
                 if discard { "discarded" } else { label.as_str() }
             )),
         }
+        self.idx.log_lines_dropped = crate::logging::dropped_lines();
         if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
             let m = format!(
                 "cannot rewrite {}/session.json: {err}{}; the previous index and every \

@@ -1,0 +1,145 @@
+//! The control socket bounds what a client can make daq hold: a request line longer
+//! than 4 KiB is refused and its connection closed without the line being kept
+//! (a 512 MB line cost 1 GB before), and at most 16 connections are served at once
+//! (2,000 idle ones made 2,016 threads).
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const DAQ: &str = env!("CARGO_BIN_EXE_daq");
+
+struct TempDir(PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+struct Reap(Child);
+
+impl Drop for Reap {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn connect(sock: &Path) -> UnixStream {
+    let s = UnixStream::connect(sock).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    s
+}
+
+fn ask_on(s: &mut UnixStream, line: &str) -> String {
+    writeln!(s, "{line}").unwrap();
+    let mut r = String::new();
+    BufReader::new(s.try_clone().unwrap())
+        .read_line(&mut r)
+        .unwrap();
+    r.trim().to_owned()
+}
+
+/// Resident memory of `pid`, KiB.
+fn rss_kib(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap()
+}
+
+/// Threads of `pid`.
+fn threads(pid: u32) -> usize {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .count()
+}
+
+#[test]
+fn long_lines_and_many_connections_are_bounded() {
+    let out = TempDir(std::env::temp_dir().join(format!("fa-ctl-{}", std::process::id())));
+    let _ = std::fs::remove_dir_all(&out.0);
+    let session = format!("t{}-ctl", std::process::id());
+    let mut daq = Reap(
+        Command::new(DAQ)
+            .args(["record", "--sim", "--no-expert", "--no-tui"])
+            .args(["--session", &session, "--out", out.0.to_str().unwrap()])
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let pid = daq.0.id();
+    let sock = out.0.join(&session).join("control.sock");
+    let end = Instant::now() + Duration::from_secs(30);
+    while !sock.exists() {
+        assert!(daq.0.try_wait().unwrap().is_none(), "daq exited early");
+        assert!(Instant::now() < end, "no control socket");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut first = connect(&sock);
+    assert!(ask_on(&mut first, "status").contains("\"state\":\"idle\""));
+    let rss0 = rss_kib(pid);
+
+    // 64 MiB without a newline: refused at 4 KiB, the connection closed.
+    let mut long = connect(&sock);
+    let chunk = vec![b'x'; 1 << 20];
+    for _ in 0..64 {
+        if long.write_all(&chunk).is_err() {
+            break; // daq closed it: the rest is not read at all
+        }
+    }
+    let mut reply = String::new();
+    let _ = long.read_to_string(&mut reply);
+    assert!(
+        reply.starts_with("error: request longer than 4096 bytes"),
+        "{reply:?}"
+    );
+    let rss1 = rss_kib(pid);
+    assert!(rss1 < rss0 + 16 * 1024, "RSS {rss0} -> {rss1} KiB");
+
+    // 16 connections at once (the first one included); the 17th is refused at once.
+    let base = threads(pid);
+    let mut open: Vec<UnixStream> = (0..15).map(|_| connect(&sock)).collect();
+    for s in &mut open {
+        assert!(ask_on(s, "status").contains("\"state\""));
+    }
+    let mut extra = connect(&sock);
+    let mut refused = String::new();
+    extra.read_to_string(&mut refused).unwrap();
+    assert!(
+        refused.contains("16 control connections are open"),
+        "{refused:?}"
+    );
+    assert!(threads(pid) <= base + 15, "{} threads", threads(pid));
+    // One closed, a new one is served.
+    drop(open.pop());
+    let end = Instant::now() + Duration::from_secs(10);
+    let mut again = loop {
+        let mut s = connect(&sock);
+        writeln!(s, "status").unwrap();
+        let mut r = String::new();
+        BufReader::new(s.try_clone().unwrap())
+            .read_line(&mut r)
+            .unwrap();
+        if r.contains("\"state\"") {
+            break s;
+        }
+        // The closed connection's thread may not have ended yet.
+        assert!(
+            Instant::now() < end,
+            "no connection served after one closed: {r}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(ask_on(&mut again, "quit"), "ok quitting");
+    drop(open);
+    drop(first);
+    assert!(daq.0.wait().unwrap().success());
+}
