@@ -319,7 +319,9 @@ fn ati_garbage_flood_and_foreign_sender() {
     let drv = AtiRdt::start(ati_config(&sim), ring).unwrap();
     let local = drv.local_addr();
 
-    // Our own flood from the sensor's IP: 20 000 datagrams of 0..1499 random bytes.
+    // Our own flood from the sensor's IP but another port: 20 000 datagrams of 0..1499
+    // random bytes. The sensor's port is pinned, so they are foreign, never parsed (the
+    // simulator's garbage, from the sensor's port, goes through the parser).
     let flood = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut x: u64 = 0x2545_f491_4f6c_dd1d;
     let mut buf = [0u8; 1500];
@@ -354,12 +356,13 @@ fn ati_garbage_flood_and_foreign_sender() {
     assert!(drv.is_running());
     let s = drv.stop().unwrap();
     println!("ATI garbage flood: {s:?}");
-    assert_eq!(s.foreign, 100);
+    // The 100 from 127.0.0.2 and what of the flood the socket buffer held.
+    assert!((100..=20_100).contains(&s.foreign), "foreign {}", s.foreign);
     assert!(
         v.iter().all(|w| w.force[0] != 777.777777),
         "a foreign record got in"
     );
-    assert!(s.malformed > 1000, "malformed {}", s.malformed);
+    assert!(s.malformed > 500, "malformed {}", s.malformed);
     // Random 36-byte garbage is judged by its sequence number, never counted as loss.
     assert_eq!(s.lost, 0);
     let _ = sim.stats();

@@ -24,7 +24,7 @@
 //!   (§1.7) into a reused stack buffer and sends it to the streamer, then pushes the
 //!   command unchanged into the "commands sent" ring.
 
-use super::net::{bind_udp, is_timeout};
+use super::net::{bind_udp, is_timeout, PeerPin};
 use super::{nanos, DriverError};
 use crate::ring::{Producer, Reader};
 use schemas::clock::mono_now_ns;
@@ -201,6 +201,9 @@ pub struct PsmStats {
     pub unknown: AtomicU64,
     /// Datagrams from another address than the streamer (dropped).
     pub foreign: AtomicU64,
+    /// `{}` sent to win the telemetry back after a silence (the streamer sends to
+    /// whoever spoke last, so one stray datagram to it diverts the stream).
+    pub reclaims: AtomicU64,
     pub recv_errors: AtomicU64,
     /// Estimated `t_mono_ns − device_time_ns` (minimum over the window).
     pub clock_offset_ns: AtomicI64,
@@ -241,6 +244,7 @@ pub struct PsmStatsSnapshot {
     pub wrong_shape: u64,
     pub unknown: u64,
     pub foreign: u64,
+    pub reclaims: u64,
     pub recv_errors: u64,
     pub clock_offset_ns: i64,
     pub streamer_port: u32,
@@ -272,6 +276,7 @@ impl PsmStats {
             wrong_shape: g(&self.wrong_shape),
             unknown: g(&self.unknown),
             foreign: g(&self.foreign),
+            reclaims: g(&self.reclaims),
             recv_errors: g(&self.recv_errors),
             clock_offset_ns: self.clock_offset_ns.load(Ordering::Relaxed),
             streamer_port: self.streamer_port.load(Ordering::Relaxed),
@@ -719,17 +724,21 @@ fn telemetry_loop(
     let mut next_report = mono_now_ns() + 1_000_000_000;
     let mut reported = stats.snapshot();
     let mut silent_logged = false;
+    // The streamer's port is pinned at its first datagram; another port of its IP is
+    // taken only after `stale_after` of silence (the dVRK restarted), so a local
+    // process cannot feed telemetry or draw the commands to itself.
+    let stale_ns = nanos(cfg.stale_after);
+    let mut pin = PeerPin::new(cfg.streamer_ip, cfg.streamer_port, cfg.stale_after);
+    let mut last_reclaim = 0u64;
+    let mut repins = 0;
     while !control.stop.load(Ordering::Relaxed) {
         let now = match sock.recv_from(&mut buf) {
             Ok((n, from)) => {
                 let t = mono_now_ns();
-                let port_ok = cfg.streamer_port.is_none_or(|p| p == from.port());
-                if from.ip() == cfg.streamer_ip && port_ok {
-                    if cfg.streamer_port.is_none() {
-                        stats
-                            .streamer_port
-                            .store(from.port() as u32, Ordering::Relaxed);
-                    }
+                if pin.accept(from, t) {
+                    stats
+                        .streamer_port
+                        .store(from.port() as u32, Ordering::Relaxed);
                     dec.datagram(&buf[..n], t, &mut rings);
                 } else {
                     inc(&stats.foreign, 1);
@@ -746,8 +755,25 @@ fn telemetry_loop(
         rings.measured.beat(now);
         rings.setpoint.beat(now);
         rings.state.beat(now);
+        // A streamer heard before and silent now may be sending to whoever wrote to it
+        // last (§1.3): `{}` (no command in it) makes this socket its destination again.
+        if let Some(peer) = pin.peer().filter(|_| pin.last_ns() > 0) {
+            if now.saturating_sub(pin.last_ns()) > stale_ns
+                && now.saturating_sub(last_reclaim) > stale_ns
+            {
+                last_reclaim = now;
+                if sock.send_to(b"{}", peer).is_ok() {
+                    inc(&stats.reclaims, 1);
+                }
+            }
+        }
         if now >= next_report {
             next_report = now + 1_000_000_000;
+            if pin.repins() > repins {
+                repins = pin.repins();
+                tracing::warn!(arm = cfg.arm.name(), from = ?pin.peer(),
+                    "dVRK: the streamer's port was silent; now receiving from this one");
+            }
             let s = stats.snapshot();
             report(&cfg, &reported, &s, now, &mut silent_logged);
             reported = s;

@@ -37,7 +37,7 @@ pub use super::{AtiError, AtiStats, AtiStatsSnapshot, Calibration, CalibrationSo
 
 use super::{inc, Control, Lifecycle};
 use crate::drivers::http;
-use crate::drivers::net::{bind_udp, is_timeout};
+use crate::drivers::net::{bind_udp, is_timeout, PeerPin};
 use crate::drivers::{nanos, DriverError};
 use crate::ring::Producer;
 use schemas::clock::mono_now_ns;
@@ -88,8 +88,9 @@ pub struct AtiConfig {
     /// Requested `SO_RCVBUF` (the socket must absorb bursts while the thread is not
     /// scheduled: 4 MiB holds ~80 s at 800 Hz).
     pub recv_buffer_bytes: usize,
-    /// Accept datagrams only from the sensor's exact port too (default: IP only, since
-    /// the notes do not say from which port the box sends).
+    /// Accept datagrams only from the sensor's exact port (default: the first port the
+    /// sensor's IP answers from is pinned, since the notes do not say from which port
+    /// the box sends; another port is taken only after `stall_timeout` of silence).
     pub check_source_port: bool,
 }
 
@@ -184,6 +185,11 @@ impl AtiRdt {
         let deadline = now + nanos(cfg.first_data_timeout);
         let retry = nanos(Duration::from_millis(100)).min(nanos(cfg.first_data_timeout));
         let mut next_send = now;
+        let mut pin = PeerPin::new(
+            cfg.sensor.ip(),
+            cfg.check_source_port.then_some(cfg.sensor.port()),
+            cfg.stall_timeout,
+        );
         loop {
             let now = mono_now_ns();
             if now >= deadline {
@@ -207,7 +213,7 @@ impl AtiRdt {
             match stream.sock.recv_from(&mut buf) {
                 Ok((n, from)) => {
                     let t = mono_now_ns();
-                    if accepts(&cfg, from) {
+                    if pin.accept(from, t) {
                         dec.datagram(&buf[..n], t, &mut out);
                         break;
                     }
@@ -229,7 +235,7 @@ impl AtiRdt {
             stats,
             Arc::new(Control::new(bias_samples)),
             calibration,
-            move |stats, control| run(cfg, stream, dec, out, control, stats, start_cmd),
+            move |stats, control| run(cfg, stream, pin, dec, out, control, stats, start_cmd),
         )?;
         Ok(AtiRdt {
             core,
@@ -279,10 +285,6 @@ impl AtiRdt {
     }
 }
 
-fn accepts(cfg: &AtiConfig, from: SocketAddr) -> bool {
-    from.ip() == cfg.sensor.ip() && (!cfg.check_source_port || from.port() == cfg.sensor.port())
-}
-
 fn read_calibration(cfg: &AtiConfig) -> Result<Calibration, AtiError> {
     let Some(http_addr) = cfg.http else {
         return cfg.calibration.clone().ok_or_else(|| AtiError::Config {
@@ -315,9 +317,11 @@ fn read_calibration(cfg: &AtiConfig) -> Result<Calibration, AtiError> {
 }
 
 /// The driver thread.
+#[allow(clippy::too_many_arguments)]
 fn run(
     cfg: AtiConfig,
     stream: Streaming,
+    mut pin: PeerPin,
     mut dec: RdtDecoder,
     mut out: Producer<WrenchSample>,
     control: Arc<Control>,
@@ -331,12 +335,13 @@ fn run(
     let mut next_report = last_data + 1_000_000_000;
     let mut reported = stats.snapshot();
     let mut stalled = false;
+    let mut repins = pin.repins();
     while !control.stopping() {
         // Hot path: recv → stamp → parse → push.
         let now = match stream.sock.recv_from(&mut buf) {
             Ok((n, from)) => {
                 let t = mono_now_ns();
-                if accepts(&cfg, from) {
+                if pin.accept(from, t) {
                     last_data = t;
                     dec.datagram(&buf[..n], t, &mut out);
                 } else {
@@ -380,6 +385,11 @@ fn run(
         // Once a second, off the hot path: log what changed.
         if now >= next_report {
             next_report = now + 1_000_000_000;
+            if pin.repins() > repins {
+                repins = pin.repins();
+                tracing::warn!(sensor = %cfg.sensor, from = ?pin.peer(),
+                    "ATI Net F/T: the pinned sender was silent; now receiving from this port");
+            }
             let s = stats.snapshot();
             report(
                 &cfg,
