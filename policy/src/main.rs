@@ -140,8 +140,8 @@ enum Cmd {
         /// Chunk length of the replay's answers (the temporal ensembler's window).
         #[arg(long, default_value_t = 100)]
         chunk: usize,
-        /// Folder of daq's rings.
-        #[arg(long, default_value = "/dev/shm")]
+        /// Folder of daq's rings (daq's session.ring_dir; default /dev/shm/forceact-<uid>).
+        #[arg(long, default_value_os_t = schemas::rings::default_dir())]
         ring_dir: PathBuf,
         /// Execute whole chunks open-loop instead of temporal ensembling.
         #[arg(long)]
@@ -211,8 +211,8 @@ struct PolicyArgs {
     /// Image size the policy expects, WxH (a checkpoint knows its own).
     #[arg(long, default_value = "640x480")]
     image: String,
-    /// Folder of daq's rings.
-    #[arg(long, default_value = "/dev/shm")]
+    /// Folder of daq's rings (daq's session.ring_dir; default /dev/shm/forceact-<uid>).
+    #[arg(long, default_value_os_t = schemas::rings::default_dir())]
     ring_dir: PathBuf,
     /// Execute whole chunks open-loop instead of temporal ensembling.
     #[arg(long)]

@@ -8,6 +8,18 @@
 use crate::samples::{Arm, Eye};
 use std::path::{Path, PathBuf};
 
+/// Where rings live unless a rig says otherwise: `/dev/shm/forceact-<uid>`, a folder of
+/// this user's that no one else may write. `/dev/shm` itself is writable by every local
+/// user, and ring names are predictable: another user could create a session's command
+/// ring before the runner (and have its commands sent to the arm) or lock a ring path
+/// so that daq cannot start. The same for every process of one user, so daq and the
+/// runner agree on it without being told.
+pub fn default_dir() -> PathBuf {
+    // SAFETY: geteuid(2) cannot fail and touches no memory.
+    let uid = unsafe { libc::geteuid() };
+    PathBuf::from(format!("/dev/shm/forceact-{uid}"))
+}
+
 /// What an arm publishes (one ring each).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ArmStream {

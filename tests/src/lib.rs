@@ -53,9 +53,9 @@ pub struct ReaderReport {
     pub next_seq: u64,
 }
 
-/// A unique ring path under /dev/shm for one test.
+/// A unique ring path in this user's ring folder (`/dev/shm/forceact-<uid>`) for one test.
 pub fn shm_path(test: &str) -> std::path::PathBuf {
-    std::path::Path::new(daq::ring::DEFAULT_DIR).join(format!(
+    daq::ring::default_dir().join(format!(
         "forceact-test-{test}-{}-{}",
         std::process::id(),
         schemas::clock::mono_now_ns()

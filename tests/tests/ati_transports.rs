@@ -142,9 +142,9 @@ impl Drop for Sim {
     }
 }
 
-/// Removes the rings a failed daq left under /dev/shm.
+/// Removes the rings a failed daq left in this user's ring folder.
 fn remove_rings(session: &str) {
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+    if let Ok(rd) = std::fs::read_dir(daq::ring::default_dir()) {
         for e in rd.flatten() {
             if e.file_name()
                 .to_string_lossy()

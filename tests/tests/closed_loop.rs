@@ -27,7 +27,7 @@ const DAQ: &str = env!("CARGO_BIN_EXE_forceact-daq");
 static ONE_RIG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn ring(session: &str, stream: &str) -> PathBuf {
-    Path::new("/dev/shm").join(format!("forceact.{session}.{stream}"))
+    daq::ring::default_dir().join(format!("forceact.{session}.{stream}"))
 }
 
 fn wait_reader(session: &str, stream: &str) -> Reader<JointSample> {
@@ -97,7 +97,7 @@ fn start_pose(session: &str) -> ([f64; 7], [f64; 7]) {
 /// The runner's config for these tests. A debug build renders and decodes the
 /// simulator's JPEGs slowly; the watchdogs are the safety tests' subject, not these.
 fn loop_config(session: &str) -> policy::runner::RunConfig {
-    let mut cfg = default_config(session, Path::new("/dev/shm"), (64, 48));
+    let mut cfg = default_config(session, &daq::ring::default_dir(), (64, 48));
     cfg.safety.stale_camera_ms = 2_000.0;
     cfg.safety.stale_joints_ms = 2_000.0;
     cfg.safety.stale_force_ms = 2_000.0;

@@ -40,9 +40,9 @@ impl Drop for TempDir {
     }
 }
 
-/// Removes the rings a killed daq left under /dev/shm.
+/// Removes the rings a killed daq left in this user's ring folder.
 fn remove_rings(session: &str) {
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+    if let Ok(rd) = std::fs::read_dir(daq::ring::default_dir()) {
         for e in rd.flatten() {
             if e.file_name()
                 .to_string_lossy()
@@ -677,7 +677,7 @@ fn injected_packet_loss_shows_in_the_recording() {
     assert!(rings["rings"]["wrench"]
         .as_str()
         .unwrap()
-        .starts_with("/dev/shm/forceact."));
+        .starts_with(&format!("{}/forceact.", daq::ring::default_dir().display())));
     assert_eq!(
         post(
             &control,

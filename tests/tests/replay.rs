@@ -52,7 +52,7 @@ fn quit(session_dir: &Path, daq: &mut Reap) {
 }
 
 fn relaxed(session: &str) -> policy::runner::RunConfig {
-    let mut cfg = policy::runner::default_config(session, Path::new("/dev/shm"), (64, 48));
+    let mut cfg = policy::runner::default_config(session, &daq::ring::default_dir(), (64, 48));
     cfg.safety.stale_camera_ms = 2_000.0;
     cfg.safety.stale_joints_ms = 2_000.0;
     cfg.safety.stale_force_ms = 2_000.0;

@@ -42,4 +42,8 @@ pub enum RingError {
     Geometry { path: PathBuf, why: String },
     #[error("invalid ring parameters: {0}")]
     Parameters(String),
+    #[error("ring folder {path}: {why}; rings must live in a folder only their user can write (the default, /dev/shm/forceact-<uid>, is made so)")]
+    UnsafeDir { path: PathBuf, why: String },
+    #[error("ring {path}: {why}; only rings of this user (or root) are attached, so no other local user can feed or command through one")]
+    NotOwned { path: PathBuf, why: String },
 }

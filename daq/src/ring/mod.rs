@@ -20,7 +20,7 @@ mod sync;
 pub use error::RingError;
 pub use frames::{FrameProducer, FrameReader, ReceivedFrame};
 #[cfg(not(loom))]
-pub use shm::{ShmAccess, DEFAULT_DIR};
+pub use shm::{check_private_dir, default_dir, ensure_private_dir, ShmAccess};
 
 use self::core::{Core, Cursor};
 use layout::{load_bytes, slot_words, store_bytes, Geometry, RingKind};
@@ -98,7 +98,7 @@ impl<T: Sample> Producer<T> {
         Ok(Self::from_region(region, geo))
     }
 
-    /// A ring in a shared-memory file at `path` (normally under [`DEFAULT_DIR`]),
+    /// A ring in a shared-memory file at `path` (normally under [`default_dir`]),
     /// readable by other processes through [`Reader::open`]. A file left by a producer
     /// that died is replaced; one whose producer still runs is refused.
     #[cfg(not(loom))]

@@ -1,5 +1,6 @@
-//! Ring files under `/dev/shm`: created by the producer with owner-only write access,
-//! opened read-only by readers, and checked against what the reader expects.
+//! Ring files under `/dev/shm/forceact-<uid>`: created by the producer with owner-only
+//! write access in a folder only its user can write, opened read-only by readers, who
+//! check the file's owner and mode, then its header against what they expect.
 
 use super::error::RingError;
 use super::layout::*;
@@ -7,7 +8,7 @@ use super::region::Region;
 use super::sync::Ordering;
 use std::fs::{File, OpenOptions, Permissions};
 use std::os::fd::AsRawFd;
-use std::os::unix::fs::{MetadataExt, OpenOptionsExt, PermissionsExt};
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 
 /// Who may read a ring file. Only the producer ever writes it.
@@ -27,8 +28,50 @@ impl ShmAccess {
     }
 }
 
-/// Default folder for ring files.
-pub const DEFAULT_DIR: &str = "/dev/shm";
+pub use schemas::rings::default_dir;
+
+fn euid() -> u32 {
+    // SAFETY: geteuid(2) cannot fail and touches no memory.
+    unsafe { libc::geteuid() }
+}
+
+/// Makes `dir` (mode 0700) if it is missing, and checks that it is a real folder of
+/// this user that no one else can write: else another user could plant or lock files
+/// under the predictable ring names.
+pub fn ensure_private_dir(dir: &Path) -> Result<(), RingError> {
+    let unsafe_dir = |why: String| RingError::UnsafeDir {
+        path: dir.to_owned(),
+        why,
+    };
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(unsafe_dir(format!("cannot create it: {e}"))),
+    }
+    check_private_dir(dir).map_err(unsafe_dir)
+}
+
+/// Why an existing `dir` is no place for rings, if it is not (see [`ensure_private_dir`]).
+pub fn check_private_dir(dir: &Path) -> Result<(), String> {
+    let m = std::fs::symlink_metadata(dir).map_err(|e| e.to_string())?;
+    if !m.file_type().is_dir() {
+        return Err("not a folder (a symbolic link or a file)".into());
+    }
+    if m.uid() != euid() {
+        return Err(format!(
+            "owned by uid {}, not by this user (uid {})",
+            m.uid(),
+            euid()
+        ));
+    }
+    if m.mode() & 0o022 != 0 {
+        return Err(format!(
+            "mode {:o}: other users can create files in it",
+            m.mode() & 0o7777
+        ));
+    }
+    Ok(())
+}
 
 /// Tries to take the producer's exclusive lock; false if another process holds it.
 fn try_lock(file: &File) -> std::io::Result<bool> {
@@ -54,6 +97,9 @@ pub(crate) fn create(path: &Path, geo: &Geometry, access: ShmAccess) -> Result<R
         path: path.to_owned(),
         source,
     };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        ensure_private_dir(dir)?;
+    }
     if let Ok(old) = File::open(path) {
         if !try_lock(&old).map_err(create_err)? {
             let pid = pid_of(&old).unwrap_or(0);
@@ -137,17 +183,40 @@ pub(crate) struct Expect {
 
 /// Opens a ring file read-only and checks its header against `expect`.
 pub(crate) fn open(path: &Path, expect: &Expect) -> Result<(Region, Geometry), RingError> {
-    let file = File::open(path).map_err(|source| RingError::Open {
-        path: path.to_owned(),
-        source,
-    })?;
-    let len = file
-        .metadata()
+    // Not through a symbolic link: the file itself is checked below.
+    let file = OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW)
+        .open(path)
         .map_err(|source| RingError::Open {
             path: path.to_owned(),
             source,
-        })?
-        .len();
+        })?;
+    let meta = file.metadata().map_err(|source| RingError::Open {
+        path: path.to_owned(),
+        source,
+    })?;
+    let not_owned = |why: String| RingError::NotOwned {
+        path: path.to_owned(),
+        why,
+    };
+    if meta.uid() != euid() && meta.uid() != 0 {
+        return Err(not_owned(format!(
+            "owned by uid {}, not by this user (uid {})",
+            meta.uid(),
+            euid()
+        )));
+    }
+    if meta.mode() & 0o022 != 0 {
+        return Err(not_owned(format!(
+            "mode {:o}: other users could write it",
+            meta.mode() & 0o7777
+        )));
+    }
+    if !meta.file_type().is_file() {
+        return Err(not_owned("not a regular file".into()));
+    }
+    let len = meta.len();
     let not_a_ring = |why: String| RingError::NotARing {
         path: path.to_owned(),
         why,
