@@ -101,6 +101,9 @@ pub struct Expect {
     pub min_paired: f64,
     /// Unlabelled episodes are errors (not warnings).
     pub require_label: bool,
+    /// How late a required stream may begin after the episode's start, and how early
+    /// it may end before its stop, s.
+    pub coverage_slack_s: f64,
 }
 
 impl Default for Expect {
@@ -114,6 +117,7 @@ impl Default for Expect {
             stereo_tolerance_ns: 10_000_000,
             min_paired: 0.95,
             require_label: false,
+            coverage_slack_s: 0.5,
         }
     }
 }
@@ -160,6 +164,8 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
         ));
     }
     check_streams(&mut f, &s, ex);
+    f.errors
+        .extend(coverage_errors(&s, &st, ex.coverage_slack_s));
     check_channels(&mut f, &s);
     check_metadata(&mut f, &s);
     check_label(&mut f, &s, &st, ex, index_label);
@@ -234,6 +240,58 @@ fn check_streams(f: &mut Findings, s: &Scan, ex: &Expect) {
         }
     }
 }
+
+/// Every required stream covers the episode, from its start event (else the file's
+/// first message) to its stop event (else the last message): a camera that stopped at
+/// 4 s of an 18 s episode has a good rate over its own span and must not pass.
+/// `host build` refuses an episode with any of these errors.
+pub fn coverage_errors(s: &Scan, st: &read::Streams, slack_s: f64) -> Vec<String> {
+    let mut errors = Vec::new();
+    let event = |w: &str| st.events.iter().find(|e| e.1 == w).map(|e| e.0);
+    let stop_event = st.events.iter().rev().find(|e| e.1 == "stop").map(|e| e.0);
+    let (Some(start), Some(stop)) = (event("start").or(s.start_ns), stop_event.or(s.end_ns)) else {
+        return errors;
+    };
+    if stop <= start {
+        return errors;
+    }
+    let slack = (slack_s * 1e9) as u64;
+    let span_s = (stop - start) as f64 * 1e-9;
+    for topics in REQUIRED {
+        // A missing stream is check_streams' error.
+        let Some(c) = topics
+            .iter()
+            .find_map(|t| s.channel(*t))
+            .filter(|c| c.count > 0)
+        else {
+            continue;
+        };
+        let (Some(first), Some(last)) = (c.first_ns, c.last_ns) else {
+            continue;
+        };
+        let (late, early) = (first.saturating_sub(start), stop.saturating_sub(last));
+        if late > slack || early > slack {
+            errors.push(format!(
+                "{}: covers {:.2}-{:.2} s of the {span_s:.2} s episode (allowed: {:.2} s \
+                 late or early); the stream began late or stopped",
+                c.topic,
+                late as f64 * 1e-9,
+                (last.min(stop).saturating_sub(start)) as f64 * 1e-9,
+                slack_s
+            ));
+        }
+    }
+    errors
+}
+
+/// The streams a training episode needs (either camera encoding).
+const REQUIRED: [&[Topic]; 5] = [
+    &[Topic::AtiWrench],
+    &[Topic::Psm1MeasuredJs],
+    &[Topic::Psm2MeasuredJs],
+    &[Topic::CameraLeftCompressed, Topic::CameraLeftRaw],
+    &[Topic::CameraRightCompressed, Topic::CameraRightRaw],
+];
 
 /// No channel goes back in time, stamps its messages off their log time, or holds
 /// messages that do not decode.

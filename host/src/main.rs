@@ -51,6 +51,9 @@ enum Cmd {
         output: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+        /// Replace the output if it exists (refused otherwise: it may be a recording).
+        #[arg(long)]
+        force: bool,
     },
     /// Build training sets (ACT HDF5 and/or LeRobot v2.1) from recordings.
     Build(BuildArgs),
@@ -191,7 +194,8 @@ fn run() -> Result<ExitCode> {
             input,
             output,
             json,
-        } => recover(input, output, json),
+            force,
+        } => recover(input, output, json, force),
         Cmd::Build(args) => build(args),
         Cmd::Synth {
             out,
@@ -262,10 +266,16 @@ fn validate(a: &ValidateArgs) -> Result<ExitCode> {
     })
 }
 
-fn recover(input: PathBuf, output: Option<PathBuf>, json: bool) -> Result<ExitCode> {
+fn recover(input: PathBuf, output: Option<PathBuf>, json: bool, force: bool) -> Result<ExitCode> {
     let output = output.unwrap_or_else(|| input.with_extension("recovered.mcap"));
     if output == input {
         bail!("output would overwrite the input");
+    }
+    if output.exists() && !force {
+        bail!(
+            "{} exists; give another --output, or --force to replace it",
+            output.display()
+        );
     }
     let rep = host::recover::recover_file(&input, &output)?;
     if json {

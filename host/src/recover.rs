@@ -98,6 +98,10 @@ pub fn recover_bytes<W: Write + Seek>(buf: &[u8], w: W) -> Result<RecoverReport>
         input_bytes: buf.len() as u64,
         ..RecoverReport::default()
     };
+    // A chunk that lies about its decompressed size ends the walk, as a cut would.
+    let (trusted, distrust) = schemas::mcap_bounds::trusted_len(buf);
+    let whole = buf;
+    let buf = &whole[..trusted];
     let mut profile = String::new();
     // Peek at the header for the profile (first record after the magic).
     if let Some((0x01, body, _)) = frame(buf, 8) {
@@ -160,6 +164,10 @@ pub fn recover_bytes<W: Write + Seek>(buf: &[u8], w: W) -> Result<RecoverReport>
         pos = next;
     }
     rep.bytes_lost = (buf.len() - pos.min(buf.len())) as u64;
+    if let Some(why) = distrust {
+        rep.stopped = Some(why);
+        rep.bytes_lost = (whole.len() - pos.min(whole.len())) as u64;
+    }
     if rep.was_finished {
         rep.bytes_lost = 0;
     }

@@ -10,6 +10,7 @@ use host::build::{build, BuildOpts, Format};
 use host::synth::{self, SynthSpec};
 use schemas::preprocess::{observations_batch, observations_streamed, FtWindow, PreprocessConfig};
 use schemas::recording::Label;
+use schemas::Topic;
 
 fn spec(ep: u32, label: Label) -> SynthSpec {
     SynthSpec {
@@ -441,4 +442,29 @@ fn raw_camera_frames_convert() {
             }
         }
     }
+}
+
+#[test]
+fn an_episode_whose_camera_stopped_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("ep.mcap");
+    // The left camera stops at 1 s of 4 s: before, 120 "success" frames were written.
+    synth::write_episode(
+        &file,
+        &SynthSpec {
+            duration_s: 4.0,
+            stop_at_s: vec![(Topic::CameraLeftCompressed, 1.0)],
+            ..spec(0, Label::Success)
+        },
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let s = build(&opts(vec![file], &out, FtWindow::Seconds(0.05))).unwrap();
+    assert_eq!((s.converted, s.failed), (0, 1), "{:?}", s.outcomes);
+    let e = s.outcomes[0].error.clone().unwrap();
+    assert!(
+        e.contains("/camera/left/image/compressed: covers 0.02-0.99 s of the 4.00 s episode")
+            && e.contains("not converted"),
+        "{e}"
+    );
 }

@@ -160,4 +160,22 @@ fn cli_reports_and_exits_3_when_lossy() {
         .unwrap();
     let j: serde_json::Value = serde_json::from_slice(&v.stdout).unwrap();
     assert_eq!(j["finished"], true);
+    // Run again: the recovered file is not replaced without --force.
+    let before = std::fs::read(&rec).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_host"))
+        .args(["recover", f.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{text}");
+    assert!(
+        text.contains("exists") && text.contains("--force"),
+        "{text}"
+    );
+    assert_eq!(std::fs::read(&rec).unwrap(), before);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_host"))
+        .args(["recover", "--force", f.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(3));
 }

@@ -211,3 +211,51 @@ fn label_disagreeing_with_session_json_fails() {
     );
     assert!(out.contains("s_ep0009.mcap, which does not exist"), "{out}");
 }
+
+#[test]
+fn streams_that_stop_early_fail_validation() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Each stopped at 1.0 s of a 4 s episode: over its own span its rate is perfect.
+    for (name, topic) in [
+        ("camera", Topic::CameraLeftCompressed),
+        ("psm2", Topic::Psm2MeasuredJs),
+        ("ft", Topic::AtiWrench),
+    ] {
+        let f = d.join(format!("{name}.mcap"));
+        synth::write_episode(
+            &f,
+            &SynthSpec {
+                duration_s: 4.0,
+                stop_at_s: vec![(topic, 1.0)],
+                ..SynthSpec::default()
+            },
+        )
+        .unwrap();
+        let (code, out) = host(&["validate", p(&f)]);
+        assert_eq!(code, 1, "{name}: {out}");
+        // From its first sample (within 21 ms of the start) to 1 s, of 4 s.
+        let covers = format!("{}: covers 0.0", topic.name());
+        assert!(
+            out.contains(&covers) && out.contains(" s of the 4.00 s episode"),
+            "{name}: {out}"
+        );
+        assert!(
+            out.contains("-0.99 s") || out.contains("-1.00 s"),
+            "{name}: {out}"
+        );
+    }
+    // Stopping within the slack (0.5 s) still passes.
+    let f = d.join("late.mcap");
+    synth::write_episode(
+        &f,
+        &SynthSpec {
+            duration_s: 4.0,
+            stop_at_s: vec![(Topic::Psm2MeasuredJs, 3.7)],
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let (code, out) = host(&["validate", p(&f)]);
+    assert_eq!(code, 0, "{out}");
+}

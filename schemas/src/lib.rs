@@ -11,6 +11,7 @@ pub mod control;
 pub mod convert;
 #[cfg(feature = "frames")]
 pub mod frames;
+pub mod mcap_bounds;
 pub mod msgs;
 pub mod preprocess;
 #[cfg(feature = "read")]

@@ -176,8 +176,10 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
         return s;
     }
     let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
+    // Nothing past a chunk that lies about its size reaches the decoder.
+    let (trusted, distrust) = crate::mcap_bounds::trusted_len(buf);
     let reader = match mcap::read::LinearReader::new_with_options(
-        buf,
+        &buf[..trusted],
         mcap::read::Options::IgnoreEndMagic.into(),
     ) {
         Ok(r) => r,
@@ -225,6 +227,9 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
             }
             r => on_record(&mut s, &mut schemas, &mut dec, r),
         }
+    }
+    if let Some(why) = distrust {
+        s.error.get_or_insert(why);
     }
     finish_stats(&mut s);
     s

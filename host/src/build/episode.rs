@@ -57,7 +57,25 @@ pub(super) struct Prepared {
 /// Reads and aligns the recording at `path`; its image size is `opts.resize` or the
 /// first left frame's.
 pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
-    let (_scan, streams) = read::load(path, false)?;
+    let (scan, streams) = read::load(path, false)?;
+    // A stream that stopped (or began late) would become frames with stale joints or
+    // images: such an episode is refused, as `host validate` reports it.
+    let gaps = crate::check::coverage_errors(
+        &scan,
+        &streams,
+        crate::check::Expect::default().coverage_slack_s,
+    );
+    if let Some(first) = gaps.first() {
+        bail!(
+            "{}: {first}{}; not converted (`host validate` lists every stream)",
+            path.display(),
+            if gaps.len() > 1 {
+                format!(" (and {} more)", gaps.len() - 1)
+            } else {
+                String::new()
+            }
+        );
+    }
     for (what, n) in [
         ("F/T (/ati/wrench)", streams.input.wrench.len()),
         ("PSM1 joints", streams.input.psm1.len()),
