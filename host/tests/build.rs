@@ -468,3 +468,17 @@ fn an_episode_whose_camera_stopped_is_refused() {
         "{e}"
     );
 }
+
+#[test]
+fn a_damaged_session_json_does_not_stop_the_build() {
+    let dir = tempfile::tempdir().unwrap();
+    let sess = session(dir.path());
+    std::fs::write(sess.join("session.json"), b"{\"session\": \"s1\", \"episo").unwrap();
+    let out = dir.path().join("out");
+    let mut o = opts(vec![dir.path().to_owned()], &out, FtWindow::Seconds(0.05));
+    o.success_only = true;
+    let s = build(&o).unwrap();
+    // Labels from the files' own metadata: episodes 0 and 2 are the successes.
+    assert_eq!((s.converted, s.failed), (2, 0), "{:?}", s.outcomes);
+    assert_eq!(s.skipped_by_filter, 2);
+}

@@ -467,6 +467,9 @@ pub struct Found {
     pub session: String,
     /// Label from session.json, when there is one.
     pub index_label: Option<rec::Label>,
+    /// Why the folder's session.json could not be read, when it could not: its files
+    /// are still found (their labels then come from the files), and the caller says so.
+    pub index_error: Option<String>,
 }
 
 /// Expands files and folders (session folders with `session.json`, or any folder of
@@ -485,6 +488,7 @@ pub fn discover(inputs: &[PathBuf]) -> Result<Vec<Found>, ReadError> {
                     .map(|n| n.to_string_lossy().into_owned())
                     .unwrap_or_default(),
                 index_label: None,
+                index_error: None,
             });
         } else {
             return Err(ReadError::Missing { path: p.clone() });
@@ -508,7 +512,12 @@ fn session_index(dir: &Path) -> Result<Option<rec::SessionIndex>, ReadError> {
 }
 
 fn walk(dir: &Path, out: &mut Vec<Found>) -> Result<(), ReadError> {
-    let index = session_index(dir)?;
+    // One damaged session.json must not hide every other recording of the inputs.
+    let (index, index_error) = match session_index(dir) {
+        Ok(i) => (i, None),
+        Err(e @ ReadError::SessionIndex { .. }) => (None, Some(e.to_string())),
+        Err(e) => return Err(e),
+    };
     let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|source| ReadError::Io {
             path: dir.to_owned(),
@@ -541,6 +550,7 @@ fn walk(dir: &Path, out: &mut Vec<Found>) -> Result<(), ReadError> {
                 path: e,
                 session: session.clone(),
                 index_label,
+                index_error: index_error.clone(),
             });
         }
     }

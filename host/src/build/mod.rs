@@ -103,6 +103,12 @@ pub fn build(opts: &BuildOpts) -> Result<BuildSummary> {
 /// filtered, sorted list), and how many the filters dropped.
 fn select(opts: &BuildOpts) -> Result<(Vec<(usize, Found)>, usize)> {
     let found = read::discover(&opts.inputs)?;
+    let mut told = std::collections::BTreeSet::new();
+    for f in &found {
+        if let Some(e) = f.index_error.as_ref().filter(|e| told.insert((*e).clone())) {
+            eprintln!("host build: warning: {e}; its episodes' labels are taken from the files");
+        }
+    }
     // Filters (labels may need the file's metadata).
     let keep: Vec<Option<Found>> = found
         .par_iter()
