@@ -191,7 +191,8 @@ pub struct PsmStats {
     pub jaw_missing: AtomicU64,
     /// Arm messages whose jaw had another `Timestamp`.
     pub jaw_mismatch: AtomicU64,
-    /// Arm messages whose `Timestamp` did not advance.
+    /// Complete arm messages with the `Timestamp` of the last one pushed: the same
+    /// measurement again (a duplicated datagram), counted and not pushed.
     pub stale: AtomicU64,
     /// Datagrams that were not a JSON envelope, or a known key with a bad payload.
     pub malformed: AtomicU64,
@@ -430,10 +431,14 @@ impl PsmDecoder {
             Telemetry::JawSetpointJs(m) => self.jaw(m, false),
             Telemetry::MeasuredJs(m) => {
                 if let Some(j) = self.arm(&m, t_ns, JointKind::Measured) {
-                    if m.timestamp == self.last_measured_ts {
-                        inc(&s.stale, 1);
+                    // A duplicate would be stored as an extra sample (the ring and the
+                    // recording would run 8.7 % fast under duplication): dropped.
+                    if j.valid == 1 && m.timestamp == self.last_measured_ts {
+                        return inc(&s.stale, 1);
                     }
-                    self.last_measured_ts = m.timestamp;
+                    if j.valid == 1 {
+                        self.last_measured_ts = m.timestamp;
+                    }
                     if m.valid && m.timestamp > 0.0 {
                         let off = self.offset.observe(t_ns, m.timestamp);
                         s.clock_offset_ns.store(off, Ordering::Relaxed);
@@ -1013,6 +1018,9 @@ mod tests {
         assert_eq!(b.valid, 1);
         assert_eq!(b.device_time_s, 1834.5531427);
         assert_eq!(b.t_mono_ns, 2_000_000_000_100);
+        // The same complete measurement again (a duplicated datagram): not pushed.
+        d.datagram(MEASURED.as_bytes(), 2_000_000_000_200, &mut r);
+        assert!(m.try_next().is_none(), "a duplicate reached the ring");
         d.datagram(STATE.as_bytes(), 3, &mut r);
         let s = st.try_next().unwrap().sample;
         assert_eq!(
