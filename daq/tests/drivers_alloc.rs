@@ -54,6 +54,9 @@ const TELEMETRY: [&str; 5] = [
     "{\"setpoint_js\":{\"AutomaticTimestamp\":false,\"Effort\":null,\"Name\":[\"yaw\",\"pitch\",\"insertion\",\"roll\",\"wrist_pitch\",\"wrist_yaw\"],\"Position\":[0.1,-0.2,0.12,0.01,0.04,-0.05],\"Timestamp\":1834.5531427,\"Valid\":true,\"Velocity\":[0.0,0.0,0.0,0.0,0.0,0.0]}}\n",
 ];
 
+// The next period's measured_js (the Timestamp advanced), alternated with TELEMETRY's.
+const MEASURED_NEXT: &str = "{\"measured_js\":{\"AutomaticTimestamp\":false,\"Effort\":[0.012,-0.34,1.9,0.002,0.004,-0.001],\"Name\":[\"yaw\",\"pitch\",\"insertion\",\"roll\",\"wrist_pitch\",\"wrist_yaw\"],\"Position\":[0.1021,-0.2113,0.1204,0.0132,0.0457,-0.0519],\"Timestamp\":1834.5631427,\"Valid\":true,\"Velocity\":[0.0004,-0.0011,0.0000,0.0021,0.0,-0.0006]}}\n";
+
 // Rejected without allocating: garbage, unknown keys, wrong shapes.
 const JUNK: [&[u8]; 5] = [
     b"\x01\x02garbage\xff",
@@ -105,8 +108,17 @@ fn hot_paths_do_not_allocate() {
     let mut seq = 0u32;
     for i in 0..10_000u64 {
         let t = 1_000_000_000 + i * 1_000_000;
-        for m in TELEMETRY {
+        for (k, m) in TELEMETRY.iter().enumerate() {
+            let m = if k == 2 && i % 2 == 1 {
+                MEASURED_NEXT
+            } else {
+                m
+            };
             dec.datagram(m.as_bytes(), t, &mut rings);
+            if k == 2 {
+                // The same datagram again (duplicated on the wire): dropped, counted.
+                dec.datagram(m.as_bytes(), t, &mut rings);
+            }
         }
         for j in JUNK {
             dec.datagram(j, t, &mut rings);
@@ -134,6 +146,7 @@ fn hot_paths_do_not_allocate() {
 
     let p = pstats.snapshot();
     assert_eq!((p.measured, p.setpoint, p.states), (10_000, 10_000, 10_000));
+    assert_eq!(p.stale, 10_000, "every duplicate dropped");
     assert_eq!(
         (p.malformed, p.unknown, p.wrong_shape),
         (20_000, 20_000, 10_000)

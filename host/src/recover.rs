@@ -34,6 +34,8 @@ pub struct RecoverReport {
     pub stopped: Option<String>,
     /// Messages whose channel was never defined (dropped).
     pub orphan_messages: u64,
+    /// Why each skipped chunk was not read, when it was judged before reading.
+    pub damage: Vec<String>,
 }
 
 impl RecoverReport {
@@ -67,6 +69,9 @@ impl RecoverReport {
                     .unwrap_or_default()
             );
         }
+        for d in &self.damage {
+            s += &format!("  {d}\n");
+        }
         s
     }
 }
@@ -98,10 +103,7 @@ pub fn recover_bytes<W: Write + Seek>(buf: &[u8], w: W) -> Result<RecoverReport>
         input_bytes: buf.len() as u64,
         ..RecoverReport::default()
     };
-    // A chunk that lies about its decompressed size ends the walk, as a cut would.
-    let (trusted, distrust) = schemas::mcap_bounds::trusted_len(buf);
-    let whole = buf;
-    let buf = &whole[..trusted];
+
     let mut profile = String::new();
     // Peek at the header for the profile (first record after the magic).
     if let Some((0x01, body, _)) = frame(buf, 8) {
@@ -145,6 +147,14 @@ pub fn recover_bytes<W: Write + Seek>(buf: &[u8], w: W) -> Result<RecoverReport>
             }
         };
         match rec {
+            // A chunk that lies about its size or holds damaged records is skipped
+            // whole, unread: the mcap library would reserve what it declares.
+            Record::Chunk { .. } if schemas::mcap_bounds::chunk_problem(body).is_some() => {
+                rep.chunks_damaged += 1;
+                if let Some(why) = schemas::mcap_bounds::chunk_problem(body) {
+                    rep.damage.push(format!("chunk at byte {pos}: {why}"));
+                }
+            }
             Record::Chunk { header, data } => {
                 // Decode the whole chunk first: a damaged chunk is skipped whole.
                 let inner: Result<Vec<Record>, _> =
@@ -164,10 +174,6 @@ pub fn recover_bytes<W: Write + Seek>(buf: &[u8], w: W) -> Result<RecoverReport>
         pos = next;
     }
     rep.bytes_lost = (buf.len() - pos.min(buf.len())) as u64;
-    if let Some(why) = distrust {
-        rep.stopped = Some(why);
-        rep.bytes_lost = (whole.len() - pos.min(whole.len())) as u64;
-    }
     if rep.was_finished {
         rep.bytes_lost = 0;
     }

@@ -2,11 +2,17 @@
 //! declares its decompressed size, and the decoder reserves that much. A 64 KB file
 //! declaring a 2 GiB chunk drove `host recover` to 23.6 GB; a 2 KB one cost 753 MB.
 //!
+//! The library also reserves the length a record declares before it knows whether the
+//! bytes are there: a record inside a chunk, or at the cut-off end of a file, claiming
+//! 2^40 bytes aborted the process at allocation (found by `daq/tests/fuzz_readers.rs`).
+//!
 //! [`trusted_len`] walks the top-level records by their framing (opcode u8, length u64
-//! LE; no decompression) and returns where the first chunk that declares more than
-//! [`MAX_CHUNK_BYTES`], or more than [`MAX_CHUNK_RATIO`] times its compressed size (plus
-//! 1 MiB), begins. Readers hand the library only the bytes before it, as if the file
-//! were cut there, and report why.
+//! LE) and, inside each chunk (decompressed into at most its declared, bounded size),
+//! the chunk's records; it returns where the first record that cannot be trusted begins:
+//! a chunk declaring more than [`MAX_CHUNK_BYTES`], or more than [`MAX_CHUNK_RATIO`] times
+//! its compressed size plus 1 MiB, or holding a record longer than what follows it; or a
+//! record running past the end of the file. Readers hand the library only the bytes
+//! before it, as if the file were cut there, and report why.
 
 /// The largest decompressed chunk a reader accepts, bytes (daq writes 1 MiB chunks;
 /// other writers use up to tens of MiB).
@@ -33,16 +39,30 @@ pub fn trusted_len(buf: &[u8]) -> (usize, Option<String>) {
             .checked_add(len)
             .filter(|e| *e <= buf.len() as u64)
         else {
-            break; // cut off: the library reports that itself
+            // Cut off (a crash's open chunk) or lying: the library would reserve the
+            // declared length before finding that the bytes are not there.
+            return (
+                pos,
+                Some(format!(
+                    "record at byte {pos} declares {len} bytes, {} are left (cut off)",
+                    buf.len() - pos.min(buf.len())
+                )),
+            );
         };
         if op == OP_CHUNK {
-            if let Some(reason) = chunk_oversized(&buf[body_start..end as usize]) {
+            if let Some(reason) = chunk_problem(&buf[body_start..end as usize]) {
                 return (pos, Some(format!("chunk at byte {pos}: {reason}")));
             }
         }
         pos = end as usize;
     }
     (buf.len(), None)
+}
+
+/// Why the chunk whose record body is `body` must not be handed to the mcap library,
+/// if it must not (a reader that walks records itself may skip it and go on).
+pub fn chunk_problem(body: &[u8]) -> Option<String> {
+    chunk_oversized(body).or_else(|| chunk_records_lie(body))
 }
 
 /// Why a chunk record's body must not be decompressed, if it must not.
@@ -71,6 +91,71 @@ fn chunk_oversized(body: &[u8]) -> Option<String> {
     })
 }
 
+/// Why a chunk's records must not be read, if they must not: its header or data do not
+/// fit its record, its zstd data does not decompress into its declared size, or one of
+/// its records declares more bytes than follow it. A compression other than zstd or
+/// none is left to the library, which refuses it cleanly.
+fn chunk_records_lie(body: &[u8]) -> Option<String> {
+    // A header that does not fit its record, or compressed bytes running past it, are
+    // lies too: the library would reserve what they declare.
+    let cut = || Some("its header or its compressed records run past the record".to_owned());
+    let u64_at = |o: usize| {
+        body.get(o..o.checked_add(8)?)
+            .and_then(|b| b.try_into().ok())
+            .map(u64::from_le_bytes)
+    };
+    let Some(uncompressed) = u64_at(16) else {
+        return cut();
+    };
+    let Some(clen) = body
+        .get(28..32)
+        .and_then(|b| b.try_into().ok())
+        .map(|b| u32::from_le_bytes(b) as usize)
+    else {
+        return cut();
+    };
+    let Some(compression) = body.get(32..32 + clen) else {
+        return cut();
+    };
+    let at = 32 + clen;
+    let Some(n) = u64_at(at) else {
+        return cut();
+    };
+    let Some(data) = usize::try_from(n)
+        .ok()
+        .and_then(|n| body.get(at + 8..(at + 8).checked_add(n)?))
+    else {
+        return cut();
+    };
+    let owned;
+    let records: &[u8] = match compression {
+        b"" => data,
+        // At most the declared size (bounded by chunk_oversized): a larger output fails.
+        // A damaged stream too: the library's streaming decoder would hand it the
+        // garbage it produced before failing, lengths and all.
+        b"zstd" => match zstd::bulk::decompress(data, uncompressed as usize) {
+            Ok(v) => {
+                owned = v;
+                &owned
+            }
+            Err(e) => return Some(format!("its zstd data does not decompress ({e})")),
+        },
+        _ => return None,
+    };
+    let mut pos = 0usize;
+    while let Some(head) = records.get(pos..pos + 9) {
+        let len = u64::from_le_bytes(head[1..9].try_into().ok()?);
+        let left = (records.len() - pos - 9) as u64;
+        if len > left {
+            return Some(format!(
+                "a record at byte {pos} of its records declares {len} bytes, {left} follow"
+            ));
+        }
+        pos += 9 + len as usize;
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -81,8 +166,8 @@ mod tests {
         body.extend(1u64.to_le_bytes());
         body.extend(uncompressed.to_le_bytes());
         body.extend(0u32.to_le_bytes());
-        body.extend(4u32.to_le_bytes());
-        body.extend(b"zstd");
+        // Uncompressed: the records (all-zero bytes frame as empty records) are walked.
+        body.extend(0u32.to_le_bytes());
         body.extend((data.len() as u64).to_le_bytes());
         body.extend(data);
         let mut rec = vec![OP_CHUNK];
@@ -115,6 +200,20 @@ mod tests {
         // Over the absolute cap even with a plausible ratio.
         let big = chunk(MAX_CHUNK_BYTES + 1, &vec![0u8; 1 << 20]);
         assert_eq!(trusted_len(&file(&[big])).0, 8);
+        // A record inside the chunk claiming more than follows it.
+        let mut inner = vec![0x05u8];
+        inner.extend((1u64 << 40).to_le_bytes());
+        inner.extend([0u8; 16]);
+        let (n, why) = trusted_len(&file(&[ok.clone(), chunk(25, &inner)]));
+        assert_eq!(n, 8 + ok.len());
+        assert!(why
+            .unwrap()
+            .contains("declares 1099511627776 bytes, 16 follow"));
+        // A file cut inside a record: trusted up to that record.
+        let f = file(&[ok.clone(), ok.clone()]);
+        let (n, why) = trusted_len(&f[..f.len() - 10]);
+        assert_eq!(n, 8 + ok.len());
+        assert!(why.unwrap().contains("cut off"));
     }
 
     #[test]
