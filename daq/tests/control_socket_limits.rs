@@ -3,30 +3,12 @@
 //! (a 512 MB line cost 1 GB before), and at most 16 connections are served at once
 //! (2,000 idle ones made 2,016 threads).
 
+mod common;
+
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::UnixStream;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::time::{Duration, Instant};
-
-const DAQ: &str = env!("CARGO_BIN_EXE_daq");
-
-struct TempDir(PathBuf);
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-struct Reap(Child);
-
-impl Drop for Reap {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 fn connect(sock: &Path) -> UnixStream {
     let s = UnixStream::connect(sock).unwrap();
@@ -61,28 +43,9 @@ fn threads(pid: u32) -> usize {
 
 #[test]
 fn long_lines_and_many_connections_are_bounded() {
-    let out = TempDir(std::env::temp_dir().join(format!("fa-ctl-{}", std::process::id())));
-    let _ = std::fs::remove_dir_all(&out.0);
-    let session = format!("t{}-ctl", std::process::id());
-    let mut daq = Reap(
-        Command::new(DAQ)
-            .args(["record", "--sim", "--no-expert", "--no-tui"])
-            .args(["--session", &session, "--out", out.0.to_str().unwrap()])
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let pid = daq.0.id();
-    let sock = out.0.join(&session).join("control.sock");
-    let end = Instant::now() + Duration::from_secs(30);
-    while !sock.exists() {
-        assert!(daq.0.try_wait().unwrap().is_none(), "daq exited early");
-        assert!(Instant::now() < end, "no control socket");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let mut sim = common::start_sim_session("ctl", |_| {});
+    let pid = sim.daq.0.id();
+    let sock = sim.sock.clone();
     let mut first = connect(&sock);
     assert!(ask_on(&mut first, "status").contains("\"state\":\"idle\""));
     let rss0 = rss_kib(pid);
@@ -141,5 +104,5 @@ fn long_lines_and_many_connections_are_bounded() {
     assert_eq!(ask_on(&mut again, "quit"), "ok quitting");
     drop(open);
     drop(first);
-    assert!(daq.0.wait().unwrap().success());
+    assert!(sim.daq.0.wait().unwrap().success());
 }

@@ -146,14 +146,19 @@ pub fn recover_bytes<W: Write + Seek>(buf: &[u8], w: W) -> Result<RecoverReport>
                 break;
             }
         };
+        let distrust = match rec {
+            Record::Chunk { .. } => schemas::mcap_bounds::chunk_problem(body),
+            _ => None,
+        };
         match rec {
             // A chunk that lies about its size or holds damaged records is skipped
             // whole, unread: the mcap library would reserve what it declares.
-            Record::Chunk { .. } if schemas::mcap_bounds::chunk_problem(body).is_some() => {
+            Record::Chunk { .. } if distrust.is_some() => {
                 rep.chunks_damaged += 1;
-                if let Some(why) = schemas::mcap_bounds::chunk_problem(body) {
-                    rep.damage.push(format!("chunk at byte {pos}: {why}"));
-                }
+                rep.damage.push(format!(
+                    "chunk at byte {pos}: {}",
+                    distrust.unwrap_or_default()
+                ));
             }
             Record::Chunk { header, data } => {
                 // Decode the whole chunk first: a damaged chunk is skipped whole.
