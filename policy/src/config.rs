@@ -69,6 +69,14 @@ pub struct ActConfig {
     /// Images are resized to this (height, width) before the model sees them.
     pub image_height: i64,
     pub image_width: i64,
+    /// Training-time random shift of every image by up to this many pixels (each side
+    /// padded by edge replication, then a random crop back to size; DrQ's and
+    /// Diffusion Policy's crop augmentation). One shift per sample, the same for every
+    /// camera, so the stereo disparity stays. 0 (the default, and what a config
+    /// without the key means) trains on the images as they are; never used at
+    /// inference.
+    #[serde(default)]
+    pub image_shift: i64,
     pub state_dim: i64,
     pub force_dim: i64,
     pub lr: f64,
@@ -98,6 +106,7 @@ impl ActConfig {
             backbone_norm: BackboneNorm::Group,
             image_height: 480,
             image_width: 640,
+            image_shift: 0,
             state_dim: 14,
             force_dim: 6,
             lr: 1e-5,
@@ -164,6 +173,13 @@ impl ActConfig {
         }
         if self.hidden_dim % 2 != 0 {
             return Err("hidden_dim must be even (2-D sine position embedding)".into());
+        }
+        if self.image_shift < 0 || self.image_shift * 4 > self.image_height.min(self.image_width) {
+            return Err(format!(
+                "image_shift must be 0..={} pixels (a quarter of the smaller image side), is {}",
+                self.image_height.min(self.image_width) / 4,
+                self.image_shift
+            ));
         }
         if self.image_height < 32 || self.image_width < 32 {
             return Err("images must be at least 32×32 (the backbone's stride)".into());

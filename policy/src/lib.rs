@@ -3,6 +3,7 @@
 //! that links libtorch.
 
 pub mod act;
+pub mod augment;
 pub mod checkpoint;
 pub mod config;
 pub mod dataset;

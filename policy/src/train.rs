@@ -220,7 +220,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
     let mut acc = (0.0, 0.0, 0u64);
     while state.step < opts.steps {
         let p = picks(&ds, &train_eps, cfg.batch_size as usize, &mut rng);
-        let batch = make_batch(&ds, &p, chunk, hw, &stats, opts.device)?;
+        let mut batch = make_batch(&ds, &p, chunk, hw, &stats, opts.device)?;
+        if cfg.image_shift > 0 {
+            batch.images = crate::augment::random_shift(&batch.images, cfg.image_shift, &mut rng);
+        }
         let (loss, l1) = step(&act, &mut opt, &batch, cfg);
         state.step += 1;
         acc.0 += loss.double_value(&[]);
