@@ -324,10 +324,13 @@ fn recover_cmd(input: &Path, output: &Path, force: bool) -> anyhow::Result<ExitC
         r.messages,
         r.metadata,
         output.display(),
-        match (&r.distrusted, r.lossy) {
-            (Some(why), _) => format!(" (read up to a damaged record: {why})"),
-            (None, true) => " (the input was unfinished: its open chunk is lost)".into(),
-            (None, false) => String::new(),
+        match (&r.distrusted, &r.unfinished, r.lossy) {
+            (Some(why), _, _) => format!(" (read up to a damaged record: {why})"),
+            (None, Some(why), _) => format!(
+                " (the input was unfinished: {why}; an open chunk, if there was one, is lost)"
+            ),
+            (None, None, true) => " (a record of the input did not read: the rest is lost)".into(),
+            (None, None, false) => String::new(),
         }
     )?;
     Ok(if r.lossy {

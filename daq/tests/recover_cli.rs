@@ -102,4 +102,22 @@ fn recover_refuses_to_destroy_and_reports_losses_in_its_status() {
     let fixed = std::fs::read(&out).unwrap();
     let n = mcap::MessageStream::new(&fixed).unwrap().count();
     assert!(n > 500 && n < 2_000, "{n} messages kept");
+
+    // Bytes appended after the footer: a linear read finds every message and a Data
+    // End, but the file is not whole (readers seeking from the end refuse it), so the
+    // status is 3, not "nothing lost", and the output is a file those readers accept.
+    let junk = d.0.join("junk.mcap");
+    let mut bytes = rec.clone();
+    bytes.extend(b"appended by a careless copy\n");
+    std::fs::write(&junk, &bytes).unwrap();
+    let out = d.0.join("junk-out.mcap");
+    let (code, text) = daq_recover(&junk, &out, false);
+    assert_eq!(code, 3, "{text}");
+    assert!(
+        text.contains("unfinished") && text.contains("closing magic"),
+        "{text}"
+    );
+    let fixed = std::fs::read(&out).unwrap();
+    assert!(mcap::Summary::read(&fixed).unwrap().is_some());
+    assert_eq!(mcap::MessageStream::new(&fixed).unwrap().count(), 2_000);
 }

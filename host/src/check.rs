@@ -153,8 +153,9 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
         }
     }
     if !s.finished {
-        f.errors
-            .push("unfinished: no summary or footer (run `host recover`)".into());
+        f.errors.push(
+            "unfinished: the file does not end in a valid footer (run `host recover`)".into(),
+        );
     }
     if s.profile != schemas::topics::PROFILE {
         f.warnings.push(format!(

@@ -133,8 +133,16 @@ pub fn recover_bytes<W: Write + Seek>(buf: &[u8], w: W) -> Result<RecoverReport>
             break;
         };
         if op == 0x0F || op == 0x02 {
-            rep.was_finished = true;
-            pos = buf.len();
+            // The data ends here; the summary after it is rebuilt, not copied. Bytes
+            // appended after the footer, or a cut summary, make the input unfinished
+            // (readers that seek from the end refuse it) though no message is lost.
+            match schemas::mcap_bounds::ending(buf) {
+                Ok(()) => {
+                    rep.was_finished = true;
+                    pos = buf.len();
+                }
+                Err(why) => rep.stopped = Some(format!("after the data end at byte {pos}: {why}")),
+            }
             break;
         }
         let rec = match mcap::parse_record(op, body) {

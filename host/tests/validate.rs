@@ -259,3 +259,56 @@ fn streams_that_stop_early_fail_validation() {
     let (code, out) = host(&["validate", p(&f)]);
     assert_eq!(code, 0, "{out}");
 }
+
+/// A linear read stops at the Data End record, so bytes appended after the footer, a
+/// summary cut short or a summary whose CRC does not match once passed as "finished";
+/// readers that seek to the footer from the end (the Python `mcap` library, the Rust
+/// crate's `Summary::read`) refuse such files. Each is unfinished to `validate`, and
+/// `recover` keeps every message and says the input was not whole (exit 3).
+#[test]
+fn files_that_do_not_end_in_a_valid_footer_are_unfinished() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let good = d.join("good.mcap");
+    synth::write_episode(&good, &SynthSpec::default()).unwrap();
+    let full = std::fs::read(&good).unwrap();
+    assert!(mcap::Summary::read(&full).unwrap().is_some());
+    let n = full.len();
+    // The footer's summary_start: the 8 bytes after its opcode and length.
+    let footer = n - 8 - 29;
+    let summary_start =
+        u64::from_le_bytes(full[footer + 9..footer + 17].try_into().unwrap()) as usize;
+    assert!(summary_start > 8 && summary_start < footer);
+
+    let mut junk = full.clone();
+    junk.extend(b"appended by a careless copy\n");
+    let cut = full[..n - 20].to_vec();
+    let mut crc = full.clone();
+    crc[summary_start + 12] ^= 0x40;
+    for (name, bytes, why) in [
+        ("junk", junk, "closing magic"),
+        ("cut", cut, "closing magic"),
+        ("crc", crc, "CRC"),
+    ] {
+        let f = d.join(format!("{name}.mcap"));
+        std::fs::write(&f, &bytes).unwrap();
+        let (code, out) = host(&["validate", p(&f)]);
+        assert_eq!(code, 1, "{name}: {out}");
+        assert!(
+            out.contains("unfinished") && out.contains(why),
+            "{name}: {out}"
+        );
+
+        let (code, out) = host(&["recover", p(&f)]);
+        assert_eq!(code, 3, "{name}: not whole, so not 'nothing lost': {out}");
+        let fixed = std::fs::read(d.join(format!("{name}.recovered.mcap"))).unwrap();
+        assert!(mcap::Summary::read(&fixed).unwrap().is_some(), "{name}");
+        assert_eq!(
+            mcap::MessageStream::new(&fixed).unwrap().count(),
+            mcap::MessageStream::new(&full).unwrap().count(),
+            "{name}: every message is after the data, none lost"
+        );
+    }
+    let (code, out) = host(&["validate", p(&good)]);
+    assert_eq!(code, 0, "{out}");
+}

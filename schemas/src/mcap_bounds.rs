@@ -156,6 +156,59 @@ fn chunk_records_lie(body: &[u8]) -> Option<String> {
     None
 }
 
+const OP_FOOTER: u8 = 0x02;
+/// A footer record: opcode, length 20, summary_start u64, summary_offset_start u64,
+/// summary_crc u32.
+const FOOTER_LEN: usize = 1 + 8 + 20;
+
+/// Whether `buf` ends as a finished MCAP does: a Footer record, then the closing magic,
+/// as the last bytes of the file, its offsets inside the file and its summary CRC (when
+/// not 0) matching. A linear reader stops at the Data End record and would call a file
+/// with bytes appended after its footer, or one cut inside its summary, finished; the
+/// readers that seek to the footer from the end (the Python `mcap` library, Foxglove)
+/// refuse both.
+pub fn ending(buf: &[u8]) -> Result<(), String> {
+    let n = buf.len();
+    if n < MAGIC_LEN + FOOTER_LEN + MAGIC_LEN || buf[n - MAGIC_LEN..] != buf[..MAGIC_LEN] {
+        return Err(
+            "the file does not end with the MCAP closing magic (cut off, or bytes \
+                    appended after its footer)"
+                .into(),
+        );
+    }
+    let at = n - MAGIC_LEN - FOOTER_LEN;
+    let f = &buf[at..n - MAGIC_LEN];
+    let u64_at = |i: usize| u64::from_le_bytes(f[i..i + 8].try_into().unwrap_or_default());
+    if f[0] != OP_FOOTER || u64_at(1) != 20 {
+        return Err(
+            "the closing magic is not preceded by a footer record (bytes appended \
+                    after the file's end, or a damaged footer)"
+                .into(),
+        );
+    }
+    let (summary_start, offsets_start) = (u64_at(9), u64_at(17));
+    let crc = u32::from_le_bytes(f[25..29].try_into().unwrap_or_default());
+    let inside = |o: u64| o == 0 || (MAGIC_LEN as u64..=at as u64).contains(&o);
+    if !inside(summary_start) || !inside(offsets_start) {
+        return Err(format!(
+            "the footer points outside the file (summary at {summary_start}, offsets at \
+             {offsets_start}; the footer is at {at})"
+        ));
+    }
+    if summary_start != 0 && crc != 0 {
+        // From the summary's start through the footer's summary_offset_start field.
+        let covered = &buf[summary_start as usize..at + 9 + 16];
+        let actual = crc32fast::hash(covered);
+        if actual != crc {
+            return Err(format!(
+                "the summary's CRC does not match (footer says {crc:#010x}, the bytes give \
+                 {actual:#010x})"
+            ));
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

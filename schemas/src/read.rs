@@ -222,7 +222,11 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
                 s.chunks += 1;
             }
             Record::DataEnd(_) | Record::Footer(_) => {
-                s.finished = true;
+                // Finished only if the footer and closing magic end the file.
+                match crate::mcap_bounds::ending(buf) {
+                    Ok(()) => s.finished = true,
+                    Err(why) => s.error = Some(why),
+                }
                 break;
             }
             r => on_record(&mut s, &mut schemas, &mut dec, r),

@@ -85,8 +85,11 @@ pub fn scan(bytes: &[u8]) -> Scan {
             return out;
         }
     }
-    if !whole.ends_with(mcap::MAGIC) {
+    // A footer and closing magic at the very end, or the file is not finished (cut,
+    // or bytes appended after its end).
+    if let Err(why) = schemas::mcap_bounds::ending(whole) {
         out.truncated = true;
+        out.stop_reason.get_or_insert(why);
     }
     if let Ok(stream) = mcap::MessageStream::new_with_options(bytes, Options::IgnoreEndMagic.into())
     {
@@ -118,6 +121,8 @@ pub struct Recovered {
     pub lossy: bool,
     /// Why reading stopped before the end of the input, when a chunk lied about its size.
     pub distrusted: Option<String>,
+    /// Why the input does not end as a finished file does (cut off, or bytes appended).
+    pub unfinished: Option<String>,
 }
 
 /// Rewrites the readable part of `input` as a complete MCAP at `output` (same
@@ -136,7 +141,8 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, String> {
         .create(std::io::BufWriter::new(file))
         .map_err(|e| e.to_string())?;
     let mut n = 0u64;
-    let mut lossy = !whole.ends_with(mcap::MAGIC) || distrust.is_some();
+    let unfinished = schemas::mcap_bounds::ending(&whole).err();
+    let mut lossy = unfinished.is_some() || distrust.is_some();
     match mcap::MessageStream::new_with_options(bytes, Options::IgnoreEndMagic.into()) {
         Ok(stream) => {
             for m in stream {
@@ -168,6 +174,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, String> {
         metadata: scan_meta.len(),
         lossy,
         distrusted: distrust,
+        unfinished,
     })
 }
 
