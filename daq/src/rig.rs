@@ -313,6 +313,7 @@ impl Rig {
             let r = cfg.resolve_psm(p, i, cfg_path)?;
             let mut pc = PsmConfig::new(r.arm, r.local, r.streamer_ip);
             pc.streamer_port = p.streamer_port;
+            pc.rate_hz = p.rate_hz;
             arms.push(ArmPlan {
                 cfg: pc,
                 forward: p.forward_commands,

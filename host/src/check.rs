@@ -104,6 +104,10 @@ pub struct Expect {
     /// How late a required stream may begin after the episode's start, and how early
     /// it may end before its stop, s.
     pub coverage_slack_s: f64,
+    /// Largest share of a stream's samples the device may have lost (daq's
+    /// `device_lost:<topic>` against what arrived) before the episode fails; any loss
+    /// at all is a warning.
+    pub max_device_loss: f64,
 }
 
 impl Default for Expect {
@@ -118,6 +122,7 @@ impl Default for Expect {
             min_paired: 0.95,
             require_label: false,
             coverage_slack_s: 0.5,
+            max_device_loss: 0.02,
         }
     }
 }
@@ -169,6 +174,7 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
         .extend(coverage_errors(&s, &st, ex.coverage_slack_s));
     check_channels(&mut f, &s);
     check_metadata(&mut f, &s);
+    check_device_loss(&mut f, &s, ex.max_device_loss);
     check_label(&mut f, &s, &st, ex, index_label);
     check_pairing(&mut f, &st, ex);
     f
@@ -336,6 +342,38 @@ fn check_metadata(f: &mut Findings, s: &Scan) {
                         .push(format!("{topic}: the recorder dropped {v} samples"));
                 }
             }
+        }
+    }
+}
+
+/// What daq counted as sent by a device and never received, against what arrived.
+fn check_device_loss(f: &mut Findings, s: &Scan, max_share: f64) {
+    let Some(m) = s.metadata.get(rec::META_EPISODE) else {
+        return;
+    };
+    for (k, v) in m {
+        let Some(topic) = k.strip_prefix("device_lost:") else {
+            continue;
+        };
+        let lost = v.parse::<u64>().unwrap_or(0);
+        if lost == 0 {
+            continue;
+        }
+        let got = s
+            .channels
+            .values()
+            .find(|c| c.topic == topic)
+            .map_or(0, |c| c.count);
+        let share = lost as f64 / (lost + got) as f64;
+        let line = format!(
+            "{topic}: the device lost {lost} samples ({:.2} % of what it sent)",
+            share * 100.0
+        );
+        if share > max_share {
+            f.errors
+                .push(format!("{line}, more than {:.1} %", max_share * 100.0));
+        } else {
+            f.warnings.push(line);
         }
     }
 }

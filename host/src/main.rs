@@ -104,6 +104,10 @@ struct ValidateArgs {
     /// Treat unlabelled episodes as errors.
     #[arg(long)]
     require_label: bool,
+    /// Fail an episode when a device lost more than this share of a stream, percent
+    /// (samples it sent that never reached daq: F/T sequence gaps, arm Timestamp gaps).
+    #[arg(long, default_value_t = 2.0, value_name = "PERCENT")]
+    max_device_loss: f64,
     /// Print findings as JSON.
     #[arg(long)]
     json: bool,
@@ -240,6 +244,7 @@ fn validate(a: &ValidateArgs) -> Result<ExitCode> {
         rate_tolerance: a.rate_tolerance,
         stereo_tolerance_ns: (a.stereo_tolerance_ms * 1e6) as u64,
         require_label: a.require_label,
+        max_device_loss: a.max_device_loss / 100.0,
         ..Expect::default()
     };
     let findings = host::check::validate_paths(&a.paths, &ex)?;

@@ -58,6 +58,9 @@ pub struct SynthSpec {
     /// Write raw `sensor_msgs/msg/Image` frames in this encoding (`rgb8`, `bgr8`,
     /// `yuv422_yuy2`) on the raw camera topics instead of JPEGs.
     pub raw_encoding: Option<String>,
+    /// `device_lost:<topic>` entries of the episode metadata (what daq writes when a
+    /// device's samples never arrived); the samples themselves are all written.
+    pub device_lost: Vec<(Topic, u64)>,
 }
 
 impl Default for SynthSpec {
@@ -86,6 +89,7 @@ impl Default for SynthSpec {
             stop_at_s: Vec::new(),
             textured: false,
             raw_encoding: None,
+            device_lost: Vec::new(),
         }
     }
 }
@@ -309,7 +313,14 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
             (rec::KEY_LABEL.into(), spec.label.as_str().into()),
             (rec::KEY_START_NS.into(), spec.t0_ns.to_string()),
             (rec::KEY_STOP_NS.into(), times.stop_ns.to_string()),
-        ]),
+        ])
+        .into_iter()
+        .chain(
+            spec.device_lost
+                .iter()
+                .map(|(t, n)| (format!("device_lost:{}", t.name()), n.to_string())),
+        )
+        .collect(),
     })?;
     out.mcap.finish()?;
     Ok(EpisodeEntry {
@@ -321,6 +332,11 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
         duration_s: (times.stop_ns - spec.t0_ns) as f64 * 1e-9,
         messages: out.counts,
         dropped: BTreeMap::new(),
+        device_lost: spec
+            .device_lost
+            .iter()
+            .map(|(t, n)| (t.name().to_owned(), *n))
+            .collect(),
         outcome: None,
     })
 }

@@ -312,3 +312,46 @@ fn files_that_do_not_end_in_a_valid_footer_are_unfinished() {
     let (code, out) = host(&["validate", p(&good)]);
     assert_eq!(code, 0, "{out}");
 }
+
+/// daq writes what a device sent and never delivered as `device_lost:<topic>`; a
+/// stream with 10 % lost failed nothing before. Now it fails above `--max-device-loss`
+/// (2 % by default) and is a warning below it.
+#[test]
+fn device_loss_above_the_limit_fails_and_below_it_warns() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // 2 s at 800 Hz is 1,600 F/T samples; at 100 Hz, 200 joint samples.
+    let heavy = d.join("heavy.mcap");
+    synth::write_episode(
+        &heavy,
+        &SynthSpec {
+            device_lost: vec![(Topic::AtiWrench, 178)],
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let (code, out) = host(&["validate", p(&heavy)]);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("/ati/wrench: the device lost 178 samples") && out.contains("more than 2.0 %"),
+        "{out}"
+    );
+    let (code, out) = host(&["validate", "--max-device-loss", "15", p(&heavy)]);
+    assert_eq!(code, 0, "a looser limit passes it: {out}");
+
+    let light = d.join("light.mcap");
+    synth::write_episode(
+        &light,
+        &SynthSpec {
+            device_lost: vec![(Topic::Psm1MeasuredJs, 2)],
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let (code, out) = host(&["validate", p(&light)]);
+    assert_eq!(code, 0, "{out}");
+    assert!(
+        out.contains("/psm1/measured_js: the device lost 2 samples"),
+        "{out}"
+    );
+}

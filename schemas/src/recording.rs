@@ -28,8 +28,9 @@ pub const META_RIG: &str = "forceact.rig";
 /// [`KEY_FORCE_UNITS`], [`KEY_TORQUE_UNITS`], [`KEY_CALIBRATION_SOURCE`].
 pub const META_CALIBRATION: &str = "forceact.calibration";
 /// MCAP metadata record written when the episode ends: [`KEY_LABEL`],
-/// [`KEY_START_NS`], [`KEY_STOP_NS`] (wall ns), and per-topic drop counts as
-/// `dropped:<topic>`.
+/// [`KEY_START_NS`], [`KEY_STOP_NS`] (wall ns), per-topic drop counts as
+/// `dropped:<topic>` (the recorder fell behind) and `device_lost:<topic>` (the device
+/// sent it, daq never received it).
 pub const META_EPISODE: &str = "forceact.episode";
 /// MCAP metadata record of an episode on a simulated rig: the world it was recorded in
 /// ([`crate::sim_api::EpisodeSpec`]). Keys: [`KEY_SEED`], [`KEY_MATERIAL`],
@@ -111,6 +112,10 @@ pub struct EpisodeEntry {
     /// Samples the recorder lost per topic name (it fell behind a ring).
     #[serde(default)]
     pub dropped: BTreeMap<String, u64>,
+    /// Samples the device sent that never reached daq, per topic name (sequence gaps of
+    /// the F/T, `Timestamp` gaps of the arms' `measured_js`).
+    #[serde(default)]
+    pub device_lost: BTreeMap<String, u64>,
     /// The simulated rig's judge at the stop: how far the attempt got.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outcome: Option<crate::sim_api::Outcome>,

@@ -686,6 +686,14 @@ fn injected_packet_loss_shows_in_the_recording() {
         ),
         200
     );
+    assert_eq!(
+        post(
+            &control,
+            "/faults",
+            r#"{"device":"psm1","loss":0.05,"seed":4}"#
+        ),
+        200
+    );
     std::thread::sleep(Duration::from_millis(300));
     assert!(ask(&sock, "start").starts_with("ok"));
     std::thread::sleep(Duration::from_secs(6));
@@ -727,5 +735,31 @@ fn injected_packet_loss_shows_in_the_recording() {
         device_lost.abs_diff(gaps) <= 3,
         "device_lost {device_lost} vs gaps {gaps}"
     );
+
+    // The arm: 5 % of the streamer's datagrams (arm and jaw alike) dropped. What was
+    // recorded plus what daq counts as lost (Timestamp gaps) is what the streamer sent
+    // at 100 Hz over the episode; session.json and the file's metadata agree.
+    let psm_got = scan.counts()["/psm1/measured_js"];
+    let psm_lost: u64 = scan.metadata(rec::META_EPISODE).unwrap()["device_lost:/psm1/measured_js"]
+        .parse()
+        .unwrap();
+    assert_eq!(e.device_lost["/psm1/measured_js"], psm_lost);
+    let sent = (e.duration_s * 100.0).round() as u64;
+    let share = psm_lost as f64 / (psm_got + psm_lost) as f64;
+    println!(
+        "psm1: {psm_got} recorded + {psm_lost} lost ({:.2} %) against {sent} sent in {:.2} s",
+        share * 100.0,
+        e.duration_s
+    );
+    assert!(
+        // Within 1 %: gaps at the episode's edges fall on one side or the other.
+        (psm_got + psm_lost).abs_diff(sent) <= sent / 100,
+        "{psm_got} + {psm_lost} vs {sent}"
+    );
+    assert!((0.02..0.09).contains(&share), "psm loss {share}");
+    // The other arm had no fault; a simulator starved of CPU (tests run beside each
+    // other) skips a tick now and then, which is a real gap in what it sent.
+    let clean_lost = e.device_lost["/psm2/measured_js"];
+    assert!(clean_lost <= sent / 100, "the clean arm lost {clean_lost}");
     remove_rings(&session);
 }

@@ -158,6 +158,9 @@ pub struct PsmConfig {
     pub offset_window: Duration,
     /// Telemetry silence after which a warning is logged.
     pub stale_after: Duration,
+    /// The streamer's `measured_js` rate (the rig file's `rate_hz`): its period is what
+    /// a gap in the device `Timestamp` is measured in.
+    pub rate_hz: f64,
 }
 
 impl PsmConfig {
@@ -173,6 +176,7 @@ impl PsmConfig {
             max_command_age: Some(Duration::from_millis(100)),
             offset_window: Duration::from_secs(10),
             stale_after: Duration::from_millis(200),
+            rate_hz: 100.0,
         }
     }
 }
@@ -194,6 +198,9 @@ pub struct PsmStats {
     /// Complete arm messages with the `Timestamp` of the last one pushed: the same
     /// measurement again (a duplicated datagram), counted and not pushed.
     pub stale: AtomicU64,
+    /// `measured_js` samples the streamer sent that never arrived, from its `Timestamp`
+    /// (see [`LossCounter`]), as the F/T driver counts RDT sequence gaps.
+    pub lost: AtomicU64,
     /// Datagrams that were not a JSON envelope, or a known key with a bad payload.
     pub malformed: AtomicU64,
     /// Joint vectors of the wrong length (e.g. 7 PID joints with no tool).
@@ -241,6 +248,7 @@ pub struct PsmStatsSnapshot {
     pub jaw_missing: u64,
     pub jaw_mismatch: u64,
     pub stale: u64,
+    pub lost: u64,
     pub malformed: u64,
     pub wrong_shape: u64,
     pub unknown: u64,
@@ -273,6 +281,7 @@ impl PsmStats {
             jaw_missing: g(&self.jaw_missing),
             jaw_mismatch: g(&self.jaw_mismatch),
             stale: g(&self.stale),
+            lost: g(&self.lost),
             malformed: g(&self.malformed),
             wrong_shape: g(&self.wrong_shape),
             unknown: g(&self.unknown),
@@ -377,8 +386,67 @@ pub struct PsmDecoder {
     jaw_measured: Jaw,
     jaw_setpoint: Jaw,
     last_measured_ts: f64,
+    loss: LossCounter,
     offset: OffsetEstimator,
     stats: Arc<PsmStats>,
+}
+
+/// Longest `Timestamp` gap counted as loss, s: beyond it the device clock jumped (a
+/// restarted dVRK) rather than samples going missing.
+const MAX_LOSS_GAP_S: f64 = 10.0;
+
+/// Samples missing from a stream with a nominal period, from its device timestamps.
+/// Each timestamp is put in the slot of the period grid nearest to it (the grid follows
+/// the device's clock, so a rate a little off nominal does not drift into loss); the
+/// slots skipped are lost. A sample late by more than half a period claims the next
+/// slot and looks like a gap, but then the following sample lands in the same slot:
+/// the skipped slots are committed only once the next sample confirms them.
+#[derive(Clone, Copy, Debug)]
+pub struct LossCounter {
+    period_s: f64,
+    /// The grid time of the last slot filled; NaN before the first sample.
+    slot_s: f64,
+    /// Slots skipped before the last sample, not yet confirmed.
+    pending: u64,
+}
+
+impl LossCounter {
+    pub fn new(rate_hz: f64) -> Self {
+        LossCounter {
+            period_s: if rate_hz.is_finite() && rate_hz > 0.0 {
+                1.0 / rate_hz
+            } else {
+                0.01
+            },
+            slot_s: f64::NAN,
+            pending: 0,
+        }
+    }
+
+    /// The next sample's device time; returns samples now known to be lost.
+    pub fn observe(&mut self, t_s: f64) -> u64 {
+        let p = self.period_s;
+        let ahead = t_s - self.slot_s;
+        // First sample, a restart, or a clock jump: the grid starts again here.
+        if !ahead.is_finite() || ahead > MAX_LOSS_GAP_S || ahead < -p {
+            self.slot_s = t_s;
+            self.pending = 0;
+            return 0;
+        }
+        let k = (ahead / p).round();
+        let mut lost = 0;
+        if k <= 0.0 {
+            // The slot already taken: the previous sample was late, one "gap" less.
+            self.pending = self.pending.saturating_sub(1);
+        } else {
+            lost = self.pending;
+            self.pending = k as u64 - 1;
+            self.slot_s += k * p;
+        }
+        // Follow the device clock slowly (its rate is not exactly nominal).
+        self.slot_s += 0.05 * (t_s - self.slot_s);
+        lost
+    }
 }
 
 fn fill(dst: &mut [f64; PSM_JOINTS], src: &Option<Values>, n: usize) -> bool {
@@ -410,9 +478,16 @@ impl PsmDecoder {
             jaw_measured: Jaw::default(),
             jaw_setpoint: Jaw::default(),
             last_measured_ts: f64::NAN,
+            loss: LossCounter::new(100.0),
             offset: OffsetEstimator::new(offset_window),
             stats,
         }
+    }
+
+    /// Loss is counted against this `measured_js` rate (100 Hz unless told).
+    pub fn with_rate_hz(mut self, hz: f64) -> Self {
+        self.loss = LossCounter::new(hz);
+        self
     }
 
     /// Handles one datagram from the streamer that arrived at `t_ns`. Never panics,
@@ -437,6 +512,10 @@ impl PsmDecoder {
                         return inc(&s.stale, 1);
                     }
                     if j.valid == 1 {
+                        let lost = self.loss.observe(m.timestamp);
+                        if lost > 0 {
+                            inc(&s.lost, lost);
+                        }
                         self.last_measured_ts = m.timestamp;
                     }
                     if m.valid && m.timestamp > 0.0 {
@@ -724,7 +803,7 @@ fn telemetry_loop(
     stats: Arc<PsmStats>,
     control: Arc<Control>,
 ) {
-    let mut dec = PsmDecoder::new(stats.clone(), cfg.offset_window);
+    let mut dec = PsmDecoder::new(stats.clone(), cfg.offset_window).with_rate_hz(cfg.rate_hz);
     let mut buf = [0u8; MAX_DATAGRAM];
     let mut next_report = mono_now_ns() + 1_000_000_000;
     let mut reported = stats.snapshot();
@@ -992,6 +1071,54 @@ mod tests {
                 String::from_utf8_lossy(buf)
             );
         }
+    }
+
+    #[test]
+    fn timestamp_gaps_count_as_device_loss() {
+        let stats = Arc::new(PsmStats::default());
+        let mut d = PsmDecoder::new(stats.clone(), Duration::from_secs(10)).with_rate_hz(100.0);
+        let mut r = rings();
+        let mut send = |tick: u64| {
+            let ts = 1834.5 + tick as f64 * 0.01;
+            let jaw = JAW.replace("1834.5531427", &ts.to_string());
+            let arm = MEASURED.replace("1834.5531427", &ts.to_string());
+            d.datagram(jaw.as_bytes(), tick, &mut r);
+            d.datagram(arm.as_bytes(), tick, &mut r);
+        };
+        // Ticks 0-9, then 3 missing (10-12), then 13-19, a duplicate of 19, 6 missing
+        // (20-25), then a restart 1000 s on (a clock jump, not loss).
+        for t in (0..10).chain(13..20) {
+            send(t);
+        }
+        send(19);
+        send(26);
+        send(27);
+        send(100_026);
+        send(100_027);
+        let s = stats.snapshot();
+        assert_eq!(s.lost, 3 + 6, "{s:?}");
+        assert_eq!(s.stale, 1, "the duplicate is stale, not lost: {s:?}");
+        assert_eq!(s.measured, 21, "{s:?}");
+    }
+
+    #[test]
+    fn late_samples_and_a_rate_off_nominal_are_not_loss() {
+        // 100 Hz nominal, the device at 100.5 Hz, every 7th sample 6 ms late (more than
+        // half a period), over 60 s; then every 10th sample missing for 10 s.
+        let mut c = LossCounter::new(100.0);
+        let p = 1.0 / 100.5;
+        let mut lost = 0;
+        for i in 0..6000u64 {
+            let late = if i % 7 == 3 { 0.006 } else { 0.0 };
+            lost += c.observe(i as f64 * p + late);
+        }
+        assert_eq!(lost, 0, "jitter and drift counted as loss");
+        for i in 6000..7000u64 {
+            if i % 10 != 5 {
+                lost += c.observe(i as f64 * p);
+            }
+        }
+        assert_eq!(lost, 100);
     }
 
     #[test]

@@ -173,6 +173,7 @@ impl Recorder {
                 state_msg: Default::default(),
                 last: JointSample::default(),
                 last_state: ArmStateSample::default(),
+                lost_at_start: 0,
             });
         }
         let thread = {
@@ -281,6 +282,8 @@ struct ArmIn {
     state_msg: schemas::msgs::forceact_msgs::ArmState,
     last: JointSample,
     last_state: ArmStateSample,
+    /// The driver's `lost` when the episode started.
+    lost_at_start: u64,
 }
 
 struct CamIn {
@@ -459,6 +462,9 @@ impl Worker {
         if let Some(wi) = &mut self.inputs.wrench {
             wi.lost_at_start = wi.stats.lost.load(Ordering::Relaxed);
         }
+        for a in &mut self.inputs.arms {
+            a.lost_at_start = a.stats.lost.load(Ordering::Relaxed);
+        }
         self.each_counter(|c| c.start_episode());
         self.ep = Some(Open {
             episode,
@@ -517,6 +523,14 @@ impl Worker {
             let lost = w.stats.lost.load(Ordering::Relaxed) - w.lost_at_start;
             device_lost.insert(w.c.name.clone(), lost);
             meta.insert("device_lost:/ati/wrench".into(), lost.to_string());
+        }
+        for a in &self.inputs.arms {
+            let lost = a.stats.lost.load(Ordering::Relaxed) - a.lost_at_start;
+            meta.insert(
+                format!("device_lost:{}", a.c_measured.name),
+                lost.to_string(),
+            );
+            device_lost.insert(a.c_measured.name.clone(), lost);
         }
         meta.extend(std::mem::take(&mut o.extra));
         let messages = o.w.message_counts();
@@ -600,7 +614,7 @@ impl Worker {
                 expected_hz: a.c_measured.expected_hz,
                 rate_hz: a.c_measured.rate_hz,
                 recorder_lost: a.c_measured.lost,
-                device_lost: 0,
+                device_lost: s.lost,
                 rejected: s.malformed + s.foreign + s.invalid + s.wrong_shape,
                 latest: format!(
                     "{state} q [{:+.2} {:+.2} {:+.3} {:+.2} {:+.2} {:+.2} | {:+.2}]",

@@ -677,6 +677,7 @@ impl Controller<'_> {
             duration_s: stop_mono_ns.saturating_sub(start_mono_ns) as f64 / 1e9,
             messages: messages.clone(),
             dropped: dropped.clone(),
+            device_lost: device_lost.clone(),
             outcome,
         };
         self.idx.episodes.push(entry);
