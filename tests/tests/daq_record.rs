@@ -763,3 +763,59 @@ fn injected_packet_loss_shows_in_the_recording() {
     assert!(clean_lost <= sent / 100, "the clean arm lost {clean_lost}");
     remove_rings(&session);
 }
+
+/// A network that swaps neighbouring F/T datagrams: every record that arrives is kept
+/// (9.1 % were thrown away when only in-order records were accepted), none is counted
+/// lost, and the file's wrench count is the sequence span.
+#[test]
+fn reordered_ft_datagrams_are_all_kept() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("reorder");
+    let session = session_name("reorder");
+    let mut child = sim_daq(&out.0, &session, &[]);
+    let dir = out.0.join(&session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    let rings: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("rings.json")).unwrap()).unwrap();
+    let control = rings["sim_control"].as_str().unwrap().to_owned();
+    assert_eq!(
+        post(
+            &control,
+            "/faults",
+            r#"{"device":"ati","reorder":0.1,"seed":5}"#
+        ),
+        200
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(ask(&sock, "start").starts_with("ok"));
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(ask(&sock, "stop").starts_with("ok"));
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(ask(&sock, "quit"), "ok quitting");
+    assert!(child.0.wait().unwrap().success());
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    let e = &idx.episodes[0];
+    let scan = recover::scan(&std::fs::read(dir.join(&e.file)).unwrap());
+    let st: Vec<AtiStatus> = scan
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/ati/status")
+        .map(|m| decode(&m.data))
+        .collect();
+    let (first, last) = (st[0].clone(), st.last().unwrap().clone());
+    let span = (last.rdt_sequence - first.rdt_sequence) as u64;
+    let got = scan.counts()["/ati/wrench"];
+    let dropped = last.out_of_order - first.out_of_order;
+    println!(
+        "10 % reordered: span {span}, {got} recorded, device_lost {}, out of order dropped \
+         {dropped}",
+        e.device_lost["/ati/wrench"]
+    );
+    // A record or two at the episode's edges falls on either side of it.
+    assert!(got.abs_diff(span) <= 3, "{got} recorded vs span {span}");
+    assert!(e.device_lost["/ati/wrench"] <= 2, "{:?}", e.device_lost);
+    assert_eq!(dropped, 0, "records that arrived were thrown away");
+    remove_rings(&session);
+}

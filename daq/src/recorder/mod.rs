@@ -718,6 +718,9 @@ impl Worker {
                     KeyValue::new("device_lost", s.lost),
                     KeyValue::new("duplicates", s.duplicates),
                     KeyValue::new("out_of_order", s.out_of_order),
+                    KeyValue::new("late", s.late),
+                    KeyValue::new("implausible", s.implausible),
+                    KeyValue::new("resyncs", s.resyncs),
                     KeyValue::new("malformed", s.malformed),
                     KeyValue::new("foreign", s.foreign),
                     KeyValue::new("restarts", s.restarts),
@@ -732,9 +735,13 @@ impl Worker {
                 &a.c_measured,
                 &a.hw,
                 vec![
+                    KeyValue::new("device_lost", s.lost),
+                    KeyValue::new("duplicates", s.stale),
                     KeyValue::new("invalid", s.invalid),
                     KeyValue::new("malformed", s.malformed),
+                    KeyValue::new("wrong_shape", s.wrong_shape),
                     KeyValue::new("foreign", s.foreign),
+                    KeyValue::new("reclaims", s.reclaims),
                     KeyValue::new("clock_offset_ns", s.clock_offset_ns),
                 ],
             );

@@ -50,8 +50,12 @@ pub struct AtiStats {
     pub lost: AtomicU64,
     /// RDT: records with the same `rdt_sequence` as the previous one (dropped).
     pub duplicates: AtomicU64,
-    /// RDT: records older than the last accepted one (dropped).
+    /// RDT: records older than the last accepted one that were not missing or are too
+    /// old to place (dropped).
     pub out_of_order: AtomicU64,
+    /// RDT: records that arrived after a later one, within the tracker's window, and
+    /// were kept (pushed in arrival order, stamped on arrival; no longer counted lost).
+    pub late: AtomicU64,
     /// RDT: records whose forward jump the sensor could not have produced (dropped).
     pub implausible: AtomicU64,
     /// RDT: times the tracker re-synchronised onto a new sequence.
@@ -110,6 +114,7 @@ pub struct AtiStatsSnapshot {
     pub lost: u64,
     pub duplicates: u64,
     pub out_of_order: u64,
+    pub late: u64,
     pub implausible: u64,
     pub resyncs: u64,
     pub malformed: u64,
@@ -144,6 +149,7 @@ impl AtiStats {
             lost: g(&self.lost),
             duplicates: g(&self.duplicates),
             out_of_order: g(&self.out_of_order),
+            late: g(&self.late),
             implausible: g(&self.implausible),
             resyncs: g(&self.resyncs),
             malformed: g(&self.malformed),

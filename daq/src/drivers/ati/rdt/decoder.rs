@@ -69,8 +69,16 @@ impl RdtDecoder {
         };
         let mut pushed = 0;
         for (i, r) in recs.enumerate() {
-            match self.tracker.check(r.rdt_sequence, t_ns) {
+            let verdict = self.tracker.check(r.rdt_sequence, t_ns);
+            match verdict {
                 SeqVerdict::Accept { lost } => inc(&s.lost, lost as u64),
+                SeqVerdict::Late => {
+                    // Counted lost when a later record came first; it is here after all.
+                    inc(&s.late, 1);
+                    let _ = s
+                        .lost
+                        .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |l| l.checked_sub(1));
+                }
                 SeqVerdict::Resync => inc(&s.resyncs, 1),
                 SeqVerdict::Duplicate => {
                     inc(&s.duplicates, 1);
@@ -118,8 +126,11 @@ impl RdtDecoder {
             if r.status != 0 {
                 inc(&s.status_nonzero, 1);
             }
-            s.last_rdt_sequence.store(r.rdt_sequence, Ordering::Relaxed);
-            s.last_ft_sequence.store(r.ft_sequence, Ordering::Relaxed);
+            // The newest record's numbers, not a late one's.
+            if verdict != SeqVerdict::Late {
+                s.last_rdt_sequence.store(r.rdt_sequence, Ordering::Relaxed);
+                s.last_ft_sequence.store(r.ft_sequence, Ordering::Relaxed);
+            }
         }
         if pushed > 0 {
             inc(&s.records, pushed as u64);
@@ -192,6 +203,34 @@ mod tests {
         let last = r.latest().unwrap();
         assert_eq!(last.force, [0.0; 3]);
         assert_eq!(stats.snapshot().bias[0], 1.5);
+    }
+
+    #[test]
+    fn a_record_arriving_after_a_later_one_is_kept_and_not_lost() {
+        let stats = Arc::new(AtiStats::default());
+        let mut dec = RdtDecoder::new(&Calibration::offline(1e6, 1e6), stats.clone(), 0).unwrap();
+        let mut p = Producer::<WrenchSample>::heap(64).unwrap();
+        let mut r = p.handle().reader(crate::ring::Start::Oldest);
+        let c = [0; 6];
+        // 1, 3, 2 (swapped neighbours), 4, then 3 again (a duplicate).
+        for (k, seq) in [1u32, 3, 2, 4, 3].into_iter().enumerate() {
+            dec.datagram(&rec(seq, c, 0), 10 + k as u64, &mut p);
+        }
+        let got: Vec<u32> =
+            std::iter::from_fn(|| r.try_next().map(|x| x.sample.rdt_sequence)).collect();
+        assert_eq!(got, [1, 3, 2, 4], "arrival order, every record once");
+        let s = stats.snapshot();
+        assert_eq!(
+            (
+                s.lost,
+                s.late,
+                s.out_of_order,
+                s.duplicates,
+                s.last_rdt_sequence
+            ),
+            (0, 1, 0, 1, 4),
+            "{s:?}"
+        );
     }
 
     #[test]
