@@ -401,8 +401,15 @@ fn inference_loop(
                 ("F/T", wrench.producer_status(mono_now_ns(), 2_000_000_000)),
                 ("camera", left.producer_status(mono_now_ns(), 2_000_000_000)),
             ] {
-                if matches!(status, ProducerStatus::Closed) {
-                    bail!("daq closed the {name} ring: the recording session ended");
+                match status {
+                    ProducerStatus::Closed => {
+                        bail!("daq closed the {name} ring: the recording session ended")
+                    }
+                    ProducerStatus::Truncated => bail!(
+                        "the {name} ring's file was truncated under this runner (by another \
+                         process of this user); nothing more can arrive through it"
+                    ),
+                    ProducerStatus::Live | ProducerStatus::Stalled { .. } => {}
                 }
             }
             std::thread::sleep(Duration::from_micros(500));

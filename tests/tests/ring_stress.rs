@@ -96,6 +96,7 @@ fn a_killed_producer_is_noticed_and_its_ring_can_be_taken_over() {
         match r.producer_status(schemas::clock::mono_now_ns(), stall_ns) {
             ProducerStatus::Stalled { silent_ns } => break silent_ns,
             ProducerStatus::Closed => panic!("a SIGKILLed producer cannot close its ring"),
+            ProducerStatus::Truncated => panic!("nobody truncated the ring"),
             ProducerStatus::Live => {
                 assert!(std::time::Instant::now() < deadline, "stall never noticed");
                 std::thread::yield_now();

@@ -11,6 +11,8 @@
 mod core;
 mod error;
 pub mod frames;
+#[cfg(not(loom))]
+mod guard;
 mod layout;
 mod region;
 #[cfg(not(loom))]
@@ -49,6 +51,9 @@ pub enum ProducerStatus {
     Closed,
     /// No heartbeat for this long: the producer hangs or died.
     Stalled { silent_ns: u64 },
+    /// The ring's file shrank under this mapping (someone truncated it); nothing more
+    /// will arrive through it. Attach again to a ring the producer makes anew.
+    Truncated,
 }
 
 fn check_capacity(capacity: usize) -> Result<u64, RingError> {
@@ -281,6 +286,9 @@ impl<T: Sample> Reader<T> {
 }
 
 fn producer_status(core: &Core, now_ns: u64, stall_after_ns: u64) -> ProducerStatus {
+    if core.region.truncated() {
+        return ProducerStatus::Truncated;
+    }
     if core.is_closed() {
         return ProducerStatus::Closed;
     }

@@ -10,6 +10,8 @@ enum Backing {
     Heap(Box<[AtomicU64]>),
     #[cfg(not(loom))]
     Shm {
+        /// Declared before `map`: unregistered before the mapping goes.
+        watch: Option<super::guard::Watch>,
         map: memmap2::MmapRaw,
         /// Kept open: on the producer side its `flock` marks the ring as owned.
         file: File,
@@ -33,8 +35,9 @@ impl Region {
     #[cfg(not(loom))]
     pub(crate) fn shm(map: memmap2::MmapRaw, file: File) -> Self {
         let len = map.len() / 8;
+        let watch = super::guard::Watch::new(map.as_ptr(), map.len());
         Region {
-            backing: Backing::Shm { map, file },
+            backing: Backing::Shm { watch, map, file },
             len,
         }
     }
@@ -44,6 +47,16 @@ impl Region {
         match &self.backing {
             Backing::Shm { file, .. } => Some(file),
             Backing::Heap(_) => None,
+        }
+    }
+
+    /// The file shrank under the mapping (see `guard`); it holds zeros now.
+    #[inline]
+    pub(crate) fn truncated(&self) -> bool {
+        match &self.backing {
+            Backing::Heap(_) => false,
+            #[cfg(not(loom))]
+            Backing::Shm { watch, .. } => watch.as_ref().is_some_and(|w| w.truncated()),
         }
     }
 

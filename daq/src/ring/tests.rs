@@ -350,4 +350,44 @@ mod shm_files {
         assert_eq!(buf, frame);
         assert_eq!(r.max_frame_bytes(), 4096);
     }
+
+    /// A ring file truncated under its mappings (another process of the owner, a stray
+    /// `truncate`): touching it would raise SIGBUS and kill the process. The reader reports
+    /// `Truncated` instead, and the producer's process goes on.
+    #[test]
+    fn a_ring_truncated_under_its_mappings_is_reported_not_fatal() {
+        let path = tmp_path("truncated");
+        let mut p = Producer::<Seq64>::create(&path, 1 << 10, ShmAccess::default()).unwrap();
+        for i in 0..10 {
+            p.push(&Seq64::new(i));
+        }
+        let mut r = Reader::<Seq64>::open(&path, Start::Oldest).unwrap();
+        assert_eq!(r.try_next().unwrap().sample, Seq64::new(0));
+        assert_eq!(r.producer_status(now_ns(), u64::MAX), ProducerStatus::Live);
+
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(0)
+            .unwrap();
+        // Each of these touches pages past the file's new end.
+        let rest: Vec<_> = std::iter::from_fn(|| r.try_next()).collect();
+        assert!(
+            rest.is_empty(),
+            "read {} samples from a truncated file",
+            rest.len()
+        );
+        assert_eq!(
+            r.producer_status(now_ns(), u64::MAX),
+            ProducerStatus::Truncated
+        );
+        for i in 10..2000 {
+            p.push(&Seq64::new(i));
+        }
+        // The producer's process lives on; its own in-process readers still work.
+        let mut own = p.handle().reader(Start::Oldest);
+        assert!(own.try_next().is_some_and(|x| x.sample.is_whole()));
+        assert_eq!(p.published(), 2000);
+    }
 }
