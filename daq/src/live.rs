@@ -67,9 +67,15 @@ impl Live {
             _ => format!("{} ({} done)", self.state.as_str(), self.episodes_done),
         };
         for st in &self.streams {
+            // Commands have no expected rate: they come as fast as the runner sends.
+            let expected = if st.expected_hz > 0.0 {
+                format!("/{:.0}", st.expected_hz)
+            } else {
+                String::new()
+            };
             s.push_str(&format!(
-                " | {} {:.1}/{:.0} Hz lost {}+{}",
-                st.name, st.rate_hz, st.expected_hz, st.recorder_lost, st.device_lost
+                " | {} {:.1}{expected} Hz lost {}+{}",
+                st.name, st.rate_hz, st.recorder_lost, st.device_lost
             ));
         }
         s.push_str(&format!(

@@ -133,8 +133,12 @@ fn draw(f: &mut ratatui::Frame, l: &Live) {
             };
             Row::new(vec![
                 Cell::from(s.name.clone()),
-                Cell::from(format!("{:7.1} / {:.0} Hz", s.rate_hz, s.expected_hz))
-                    .style(rate_style),
+                Cell::from(if s.expected_hz > 0.0 {
+                    format!("{:7.1} / {:.0} Hz", s.rate_hz, s.expected_hz)
+                } else {
+                    format!("{:7.1} Hz", s.rate_hz)
+                })
+                .style(rate_style),
                 Cell::from(format!("{}+{}", s.recorder_lost, s.device_lost)),
                 Cell::from(s.rejected.to_string()),
                 Cell::from(format!("{:.0} µs", s.jitter_us[1])),

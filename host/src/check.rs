@@ -334,6 +334,19 @@ fn check_metadata(f: &mut Findings, s: &Scan) {
         f.warnings
             .push(format!("no {} metadata record", rec::META_SESSION));
     }
+    match s.meta(rec::META_EPISODE, rec::KEY_ENDED_BY) {
+        None => {}
+        Some(e) => match rec::EndedBy::parse(e) {
+            Some(rec::EndedBy::Operator) => {}
+            Some(by) => f.warnings.push(format!(
+                "the recorder ended this episode itself ({}): it is cut short there",
+                by.as_str()
+            )),
+            None => f
+                .errors
+                .push(format!("ended_by {e:?} is not a known cause")),
+        },
+    }
     if let Some(m) = s.metadata.get(rec::META_EPISODE) {
         for (k, v) in m {
             if let Some(topic) = k.strip_prefix("dropped:") {

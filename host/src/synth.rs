@@ -61,6 +61,8 @@ pub struct SynthSpec {
     /// `device_lost:<topic>` entries of the episode metadata (what daq writes when a
     /// device's samples never arrived); the samples themselves are all written.
     pub device_lost: Vec<(Topic, u64)>,
+    /// What ended the episode (written as `ended_by`).
+    pub ended_by: rec::EndedBy,
 }
 
 impl Default for SynthSpec {
@@ -90,6 +92,7 @@ impl Default for SynthSpec {
             textured: false,
             raw_encoding: None,
             device_lost: Vec::new(),
+            ended_by: rec::EndedBy::Operator,
         }
     }
 }
@@ -313,6 +316,7 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
             (rec::KEY_LABEL.into(), spec.label.as_str().into()),
             (rec::KEY_START_NS.into(), spec.t0_ns.to_string()),
             (rec::KEY_STOP_NS.into(), times.stop_ns.to_string()),
+            (rec::KEY_ENDED_BY.into(), spec.ended_by.as_str().into()),
         ])
         .into_iter()
         .chain(
@@ -337,6 +341,7 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
             .iter()
             .map(|(t, n)| (t.name().to_owned(), *n))
             .collect(),
+        ended_by: spec.ended_by,
         outcome: None,
     })
 }

@@ -355,3 +355,24 @@ fn device_loss_above_the_limit_fails_and_below_it_warns() {
         "{out}"
     );
 }
+
+/// An episode the recorder ended itself (low disk) is named as cut short.
+#[test]
+fn an_episode_ended_by_low_disk_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("low.mcap");
+    synth::write_episode(
+        &f,
+        &SynthSpec {
+            ended_by: rec::EndedBy::LowDisk,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let (code, out) = host(&["validate", p(&f)]);
+    assert_eq!(code, 0, "{out}");
+    assert!(
+        out.contains("the recorder ended this episode itself (low_disk)"),
+        "{out}"
+    );
+}

@@ -54,6 +54,8 @@ pub const KEY_TORQUE_UNITS: &str = "torque_units";
 /// Value: `netftapi2.xml`, `rig file`, `can`, `serial`.
 pub const KEY_CALIBRATION_SOURCE: &str = "source";
 pub const KEY_LABEL: &str = "label";
+/// `forceact.episode` key: what ended the episode ([`EndedBy`]).
+pub const KEY_ENDED_BY: &str = "ended_by";
 pub const KEY_START_NS: &str = "start_ns";
 pub const KEY_STOP_NS: &str = "stop_ns";
 pub const KEY_SEED: &str = "seed";
@@ -73,6 +75,36 @@ pub enum Label {
     Unlabelled,
     /// Thrown away by the operator; the file is kept but marked so.
     Discarded,
+}
+
+/// What ended an episode. Only an operator's (or a script's) stop leaves a whole
+/// episode; the others cut it short where the recorder had to stop writing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndedBy {
+    /// `stop`, `discard`, a label, `quit`, a signal, or the end of `--duration`.
+    #[default]
+    Operator,
+    /// Free space fell under `recorder.min_free_mib`.
+    LowDisk,
+    /// The file could not be written (the disk filled, an I/O error).
+    WriteError,
+}
+
+impl EndedBy {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EndedBy::Operator => "operator",
+            EndedBy::LowDisk => "low_disk",
+            EndedBy::WriteError => "write_error",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<EndedBy> {
+        [EndedBy::Operator, EndedBy::LowDisk, EndedBy::WriteError]
+            .into_iter()
+            .find(|e| e.as_str() == s)
+    }
 }
 
 impl Label {
@@ -116,6 +148,9 @@ pub struct EpisodeEntry {
     /// the F/T, `Timestamp` gaps of the arms' `measured_js`).
     #[serde(default)]
     pub device_lost: BTreeMap<String, u64>,
+    /// What ended it: anything but the operator cut it short.
+    #[serde(default)]
+    pub ended_by: EndedBy,
     /// The simulated rig's judge at the stop: how far the attempt got.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outcome: Option<crate::sim_api::Outcome>,

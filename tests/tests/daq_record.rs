@@ -581,6 +581,69 @@ impl Drop for Mount {
     }
 }
 
+/// Free space under `--min-free-mib` ends the episode: kept, indexed, and marked as
+/// ended by low disk (it was left "unlabelled" with nothing saying why it was short).
+#[test]
+fn a_low_disk_stop_says_what_ended_the_episode() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("lowdisk");
+    // 2.5 MB, and a stop below 1 MiB free: the second or third 6 s episode ends early.
+    let ok = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=2500k", "tmpfs"])
+        .arg(&out.0)
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        println!("SKIPPED: cannot mount a small tmpfs here (needs root)");
+        return;
+    }
+    let _m = Mount(out.0.clone());
+    let session = session_name("lowdisk");
+    let o = daq(&[
+        "record",
+        "--sim",
+        "--no-expert",
+        "--no-camera",
+        "--episodes",
+        "3",
+        "--duration",
+        "6",
+        "--pause",
+        "0.2",
+        "--min-free-mib",
+        "1",
+        "--out",
+        out.0.to_str().unwrap(),
+        "--session",
+        &session,
+    ])
+    .output()
+    .unwrap();
+    let dir = out.0.join(&session);
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    let last = idx.episodes.last().expect("an episode was indexed");
+    println!(
+        "{} episodes; the last {:.2} s, ended by {:?}; daq exit {:?}",
+        idx.episodes.len(),
+        last.duration_s,
+        last.ended_by,
+        o.status.code()
+    );
+    assert_eq!(last.ended_by, rec::EndedBy::LowDisk, "{idx:?}");
+    assert!(last.duration_s < 5.9, "cut short: {} s", last.duration_s);
+    for e in &idx.episodes[..idx.episodes.len() - 1] {
+        assert_eq!(e.ended_by, rec::EndedBy::Operator);
+    }
+    let scan = recover::scan(&std::fs::read(dir.join(&last.file)).unwrap());
+    assert!(!scan.truncated, "the cut episode is a finished file");
+    assert_eq!(
+        scan.metadata(rec::META_EPISODE).unwrap()[rec::KEY_ENDED_BY],
+        "low_disk"
+    );
+}
+
 #[test]
 fn full_disk_ends_the_episode_and_keeps_the_earlier_ones() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());

@@ -83,8 +83,8 @@ pub enum Event {
         /// Device-reported losses during the episode (RDT sequence gaps), per stream.
         device_lost: BTreeMap<String, u64>,
         error: Option<String>,
-        /// The recorder ended the episode itself (write error, low disk).
-        forced: bool,
+        /// What ended it (the recorder itself on a write error or low disk).
+        ended_by: rec::EndedBy,
     },
 }
 
@@ -309,7 +309,7 @@ struct Open {
     stop: Option<(u64, rec::Label)>,
     /// More keys for the end record, given at the stop.
     extra: BTreeMap<String, String>,
-    forced: bool,
+    ended_by: rec::EndedBy,
 }
 
 struct Worker {
@@ -390,7 +390,7 @@ impl Worker {
             if let Some(o) = &mut self.ep {
                 let failed = o.w.failed.is_some();
                 if failed && o.stop.is_none() {
-                    o.forced = true;
+                    o.ended_by = rec::EndedBy::WriteError;
                     o.stop = Some((now, rec::Label::Unlabelled));
                 }
                 if o.stop.is_some_and(|(s, _)| now >= s + STOP_GRACE_NS) || failed {
@@ -472,7 +472,7 @@ impl Worker {
             start,
             stop: None,
             extra: BTreeMap::new(),
-            forced: false,
+            ended_by: rec::EndedBy::Operator,
         });
         Ok(())
     }
@@ -486,6 +486,7 @@ impl Worker {
         let mut meta = BTreeMap::from([
             (rec::KEY_EPISODE.to_owned(), o.episode.to_string()),
             (rec::KEY_LABEL.to_owned(), label.as_str().to_owned()),
+            (rec::KEY_ENDED_BY.to_owned(), o.ended_by.as_str().to_owned()),
             (
                 rec::KEY_START_NS.to_owned(),
                 self.wall.to_wall_ns(o.start).to_string(),
@@ -560,7 +561,7 @@ impl Worker {
             jitter_us: jitter,
             device_lost,
             error,
-            forced: o.forced,
+            ended_by: o.ended_by,
         });
     }
 
@@ -808,7 +809,7 @@ impl Worker {
                     self.out_dir.display(),
                     o.episode
                 );
-                o.forced = true;
+                o.ended_by = rec::EndedBy::LowDisk;
                 o.stop = Some((now, rec::Label::Unlabelled));
             }
         }

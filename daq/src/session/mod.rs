@@ -656,8 +656,9 @@ impl Controller<'_> {
             jitter_us,
             device_lost,
             error,
-            forced,
+            ended_by,
         } = e;
+        let forced = ended_by != rec::EndedBy::Operator;
         let (label, discard, outcome) = match std::mem::replace(&mut self.state, State::Idle) {
             State::Closing {
                 label,
@@ -678,6 +679,7 @@ impl Controller<'_> {
             messages: messages.clone(),
             dropped: dropped.clone(),
             device_lost: device_lost.clone(),
+            ended_by,
             outcome,
         };
         self.idx.episodes.push(entry);
@@ -686,6 +688,7 @@ impl Controller<'_> {
             "duration_s": stop_mono_ns.saturating_sub(start_mono_ns) as f64 / 1e9,
             "messages": messages, "dropped": dropped, "device_lost": device_lost,
             "jitter_us": jitter_us, "error": error, "forced": forced,
+            "ended_by": ended_by.as_str(),
         });
         if !self.opts.tui {
             let mut out = std::io::stdout().lock();
