@@ -191,8 +191,12 @@ pub struct RdtSection {
     /// `realtime` (one record per datagram) or `buffered`.
     pub mode: StreamMode,
     /// Accept RDT only from the sensor's port in `sensor`; off (default), the first
-    /// port the sensor's IP sends from is pinned until it has been silent for 0.5 s.
+    /// port the sensor's IP sends from is pinned until it has been silent for
+    /// `stall_timeout_ms`.
     pub check_source_port: bool,
+    /// Silence after which the stream is started again and another source port of the
+    /// sensor's IP may be pinned, ms.
+    pub stall_timeout_ms: u64,
 }
 
 impl Default for RdtSection {
@@ -203,6 +207,7 @@ impl Default for RdtSection {
             http: String::new(),
             mode: StreamMode::RealTime,
             check_source_port: false,
+            stall_timeout_ms: 500,
         }
     }
 }
@@ -370,7 +375,7 @@ impl TryFrom<RawAtiSection> for AtiSection {
             (
                 "stall_timeout_ms",
                 r.stall_timeout_ms.is_some(),
-                &["serial"],
+                &["rdt", "serial"],
             ),
         ];
         if !matches!(transport, "rdt" | "can" | "serial") {
@@ -406,6 +411,7 @@ impl TryFrom<RawAtiSection> for AtiSection {
                     http: r.http.unwrap_or(d.http),
                     mode,
                     check_source_port: r.check_source_port.unwrap_or(d.check_source_port),
+                    stall_timeout_ms: r.stall_timeout_ms.unwrap_or(d.stall_timeout_ms),
                 })
             }
             "can" => {
@@ -468,6 +474,7 @@ impl From<AtiSection> for RawAtiSection {
                 r.local = Some(t.local);
                 r.http = Some(t.http);
                 r.check_source_port = Some(t.check_source_port);
+                r.stall_timeout_ms = Some(t.stall_timeout_ms);
                 r.mode = Some(
                     match t.mode {
                         StreamMode::RealTime => "realtime",
@@ -550,6 +557,7 @@ impl AtiSection {
                 }
                 c.mode = t.mode;
                 c.check_source_port = t.check_source_port;
+                c.stall_timeout = Duration::from_millis(t.stall_timeout_ms);
                 c.bias = BiasMode::Host { samples };
                 TransportConfig::Rdt(c)
             }
@@ -652,8 +660,12 @@ pub struct PsmSection {
     pub streamer_ip: String,
     /// The streamer's source port when known (normally learned from telemetry).
     pub streamer_port: Option<u16>,
-    /// Telemetry period of the streamer, Hz (what the monitor expects).
+    /// Telemetry period of the streamer, Hz (what the monitor expects, and what a gap
+    /// in the dVRK `Timestamp` is counted against).
     pub rate_hz: f64,
+    /// Telemetry silence after which a warning is logged and the driver may take the
+    /// stream from another port of the streamer's IP (and sends `{}` to win it back), ms.
+    pub silence_ms: u64,
     /// Forward commands from the runner's command ring to this arm.
     pub forward_commands: bool,
     pub ring_capacity: usize,
@@ -667,6 +679,7 @@ impl Default for PsmSection {
             streamer_ip: String::new(),
             streamer_port: None,
             rate_hz: 100.0,
+            silence_ms: 200,
             forward_commands: true,
             ring_capacity: 1 << 12,
         }
@@ -796,6 +809,14 @@ impl RigConfig {
                 )));
             }
             check_capacity("ati.ring_capacity", a.ring_capacity).map_err(invalid)?;
+            if let AtiTransport::Rdt(t) = &a.transport {
+                if !(1..=60_000).contains(&t.stall_timeout_ms) {
+                    return Err(invalid(format!(
+                        "ati.stall_timeout_ms = {} must be 1 to 60000",
+                        t.stall_timeout_ms
+                    )));
+                }
+            }
         }
         let mut arms: Vec<PsmResolved> = Vec::new();
         for (i, p) in self.psm.iter().enumerate() {
@@ -817,6 +838,12 @@ impl RigConfig {
             check_capacity("psm.ring_capacity", p.ring_capacity).map_err(invalid)?;
             if p.rate_hz.is_nan() || p.rate_hz <= 0.0 {
                 return Err(invalid(format!("psm.rate_hz = {} must be > 0", p.rate_hz)));
+            }
+            if !(1..=60_000).contains(&p.silence_ms) {
+                return Err(invalid(format!(
+                    "psm.silence_ms = {} must be 1 to 60000",
+                    p.silence_ms
+                )));
             }
         }
         if let Some(c) = &self.camera {
@@ -1193,6 +1220,25 @@ mod tests {
     }
 
     #[test]
+    fn rdt_silence_before_a_repin_comes_from_the_rig_file() {
+        let cfg = RigConfig::parse(
+            "[ati]\nsensor = \"1.2.3.4:49152\"\nhttp = \"off\"\ncounts_per_force = 1e6\n\
+             counts_per_torque = 1e6\nstall_timeout_ms = 150\n",
+            Path::new("r.toml"),
+        )
+        .unwrap();
+        let a = cfg.ati.as_ref().unwrap();
+        match a.resolve(Path::new("r.toml")).unwrap() {
+            crate::drivers::ati::TransportConfig::Rdt(c) => {
+                assert_eq!(c.stall_timeout, Duration::from_millis(150))
+            }
+            _ => panic!("not rdt"),
+        }
+        let shown = toml::to_string(&cfg).unwrap();
+        assert!(shown.contains("stall_timeout_ms = 150"), "{shown}");
+    }
+
+    #[test]
     fn values_that_cannot_work_are_refused_by_key() {
         let e = |text: &str| match RigConfig::parse(text, Path::new("r.toml")) {
             Ok(_) => panic!("accepted: {text}"),
@@ -1232,6 +1278,15 @@ mod tests {
                 "[[psm]]\narm = \"PSM1\"\nlocal = \"0.0.0.0:48051\"\nstreamer_ip = \"1.2.3.4\"\n\
                  [[psm]]\narm = \"PSM2\"\nlocal = \"127.0.0.1:48051\"\nstreamer_ip = \"1.2.3.4\"\n",
                 "psm[1].local",
+            ),
+            (
+                "[ati]\nsensor = \"1.2.3.4:49152\"\nstall_timeout_ms = 0\n",
+                "ati.stall_timeout_ms",
+            ),
+            (
+                "[[psm]]\narm = \"PSM1\"\nlocal = \"0.0.0.0:48051\"\nstreamer_ip = \"1.2.3.4\"\n\
+                 silence_ms = 0\n",
+                "psm.silence_ms",
             ),
         ] {
             let m = e(text);

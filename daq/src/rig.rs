@@ -314,6 +314,7 @@ impl Rig {
             let mut pc = PsmConfig::new(r.arm, r.local, r.streamer_ip);
             pc.streamer_port = p.streamer_port;
             pc.rate_hz = p.rate_hz;
+            pc.stale_after = std::time::Duration::from_millis(p.silence_ms);
             arms.push(ArmPlan {
                 cfg: pc,
                 forward: p.forward_commands,
