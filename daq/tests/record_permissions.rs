@@ -40,3 +40,54 @@ fn a_session_started_at_umask_000_is_private_to_owner_and_group() {
     assert!(files >= 3, "session.json, rings.json and the episode");
     assert_eq!(mode(&dir.join("session.json")), 0o640);
 }
+
+/// Another local user cannot drive a session: the socket's mode stops them at
+/// `connect`, and if a lab loosens the modes (a shared folder, a chmod), the peer's
+/// credentials still do. Needs root (to run the client as `nobody`); skipped elsewhere.
+#[test]
+fn another_user_cannot_drive_the_session_even_through_a_loosened_socket() {
+    // SAFETY: geteuid(2) cannot fail.
+    if unsafe { libc::geteuid() } != 0 {
+        println!("SKIPPED: needs root to run a client as another user");
+        return;
+    }
+    let mut s = common::start_sim_session("perm-user", |_| {});
+    let (dir, sock) = (s.dir.clone(), s.sock.clone());
+    // A client as `nobody` (uid 65534): one request, prints the reply or the error.
+    let as_nobody = |line: &str| -> String {
+        let code = format!(
+            "import socket,sys\n\
+             s=socket.socket(socket.AF_UNIX)\n\
+             try:\n s.connect({:?}); s.sendall(b{:?}); print(s.makefile().readline().strip())\n\
+             except OSError as e:\n print('oserror', e.errno)\n",
+            sock.to_str().unwrap(),
+            format!("{line}\n")
+        );
+        let o = std::process::Command::new("python3")
+            .arg("-c")
+            .arg(code)
+            .uid(65534)
+            .gid(65534)
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&o.stdout).trim().to_owned() + &String::from_utf8_lossy(&o.stderr)
+    };
+    // As daq made them: the folder (0750) is closed to others.
+    let r = as_nobody("start");
+    assert!(
+        r.starts_with("oserror 13"),
+        "nobody reached the socket: {r}"
+    );
+    // Loosened by hand: folder 0755, socket 0666. The credentials refuse the request.
+    for p in [s.out.0.as_path(), dir.as_path()] {
+        std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+    std::fs::set_permissions(&sock, std::fs::Permissions::from_mode(0o666)).unwrap();
+    let r = as_nobody("start");
+    assert_eq!(r, "error: this session belongs to another user");
+    // Nothing was started; the owner still drives it.
+    assert!(ask(&sock, "start").starts_with("ok started episode 0"));
+    assert!(ask(&sock, "stop").starts_with("ok stopped episode 0"));
+    assert_eq!(ask(&sock, "quit"), "ok quitting");
+    assert!(s.daq.0.wait().unwrap().success());
+}
