@@ -221,17 +221,46 @@ fn serve_client(shared: &Shared, cam: &Cam, req: Request, mut s: TcpStream) {
         return;
     }
     let _ = s.set_write_timeout(Some(Duration::from_secs(2)));
+    // Each client draws the same faults for the same frames (one seed per device), so
+    // a stereo pair stays a pair.
+    let mut inj = Injector::new("camera");
+    let mut held: Option<(f64, Arc<Vec<u8>>)> = None;
     while let Some((seq, t, j)) = next_frame(shared, cam, last, eye) {
         last = seq;
-        let part = format!(
-            "--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\nX-Timestamp: {t:.6}\r\n\r\n",
-            j.len()
-        );
-        if s.write_all(part.as_bytes()).is_err()
-            || s.write_all(&j).is_err()
-            || s.write_all(b"\r\n").is_err()
-        {
-            return;
+        inj.refresh(&shared.faults, Instant::now());
+        let f = inj.part_faults();
+        if f.garbage {
+            let g = inj.garbage_bytes();
+            if write_part(&mut s, t, &g).is_err() {
+                return;
+            }
+        }
+        if f.reorder && held.is_none() {
+            held = Some((t, j));
+            continue;
+        }
+        let times = if f.duplicate { 2 } else { 1 };
+        for _ in 0..times {
+            if write_part(&mut s, t, &j).is_err() {
+                return;
+            }
+        }
+        if let Some((ht, hj)) = held.take() {
+            if write_part(&mut s, ht, &hj).is_err() {
+                return;
+            }
         }
     }
+}
+
+/// One multipart part: the boundary, its headers (the frame's time as `X-Timestamp`),
+/// the body.
+fn write_part(s: &mut TcpStream, t: f64, body: &[u8]) -> std::io::Result<()> {
+    let head = format!(
+        "--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {}\r\nX-Timestamp: {t:.6}\r\n\r\n",
+        body.len()
+    );
+    s.write_all(head.as_bytes())?;
+    s.write_all(body)?;
+    s.write_all(b"\r\n")
 }

@@ -55,6 +55,14 @@ impl FaultConfig {
     }
 }
 
+/// The faults drawn for one MJPEG part ([`Injector::part_faults`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PartFaults {
+    pub garbage: bool,
+    pub duplicate: bool,
+    pub reorder: bool,
+}
+
 /// Shared, live-updatable fault settings of all devices.
 #[derive(Debug, Default)]
 pub struct FaultBoard {
@@ -161,6 +169,24 @@ impl Injector {
             }
         }
         false
+    }
+
+    /// What happens to the next part of an MJPEG stream (camera): a garbage part before
+    /// it, the part sent twice, or held back and sent after the next one. Loss and
+    /// stalls act where frames are made, for both eyes at once.
+    pub fn part_faults(&mut self) -> PartFaults {
+        let p = |rng: &mut ChaCha8Rng, v: f64| v > 0.0 && rng.random_bool(v.clamp(0.0, 1.0));
+        PartFaults {
+            garbage: p(&mut self.rng, self.cfg.garbage),
+            duplicate: p(&mut self.rng, self.cfg.duplicate),
+            reorder: p(&mut self.rng, self.cfg.reorder),
+        }
+    }
+
+    /// Random bytes of 1-4 KiB, for a garbage part.
+    pub fn garbage_bytes(&mut self) -> Vec<u8> {
+        let n = self.rng.random_range(1024..4096usize);
+        (0..n).map(|_| self.rng.random()).collect()
     }
 
     /// Whether a frame (camera) should be dropped.

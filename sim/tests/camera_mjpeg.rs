@@ -154,6 +154,45 @@ fn single_jpeg_and_camera_stop_fault() {
     s.part().expect("frames again");
 }
 
+/// The camera's garbage, duplicate and reorder faults act on the MJPEG parts (they
+/// were ignored for the camera): garbage parts that do not decode, frames sent twice,
+/// frames sent after a later one; both eyes draw the same faults.
+#[test]
+fn camera_garbage_duplicate_and_reorder_faults_reach_the_stream() {
+    let (_sim, cam, control) = camera_sim();
+    let (st, _) = post(
+        control,
+        "/faults",
+        r#"{"device":"camera","garbage":0.3,"duplicate":0.3,"reorder":0.3,"seed":9}"#,
+    );
+    assert_eq!(st, 200);
+    let read = |path: &str| -> Vec<(f64, bool)> {
+        let mut m = Mjpeg::open(cam, path);
+        (0..40)
+            .map(|_| {
+                let (h, body) = m.part().expect("a part");
+                let t: f64 = h
+                    .iter()
+                    .find_map(|x| x.strip_prefix("X-Timestamp: "))
+                    .unwrap()
+                    .parse()
+                    .unwrap();
+                let jpeg = jpeg_decoder::Decoder::new(&body[..]).decode().is_ok();
+                (t, jpeg)
+            })
+            .collect()
+    };
+    let left = read("/left");
+    let garbage = left.iter().filter(|p| !p.1).count();
+    let frames: Vec<f64> = left.iter().filter(|p| p.1).map(|p| p.0).collect();
+    let dup = frames.windows(2).filter(|w| w[1] == w[0]).count();
+    let back = frames.windows(2).filter(|w| w[1] < w[0]).count();
+    println!("40 parts: {garbage} garbage, {dup} repeated, {back} out of order");
+    assert!(garbage > 0, "no garbage part");
+    assert!(dup > 0, "no duplicated frame");
+    assert!(back > 0, "no reordered frame");
+}
+
 fn count_target_red(r: &Renderer) -> usize {
     r.rgb
         .chunks_exact(3)
