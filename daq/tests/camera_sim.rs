@@ -307,3 +307,43 @@ fn a_stopped_camera_is_a_stall_and_the_driver_reconnects() {
     assert_eq!(s.malformed, 0);
     assert!(s.connects >= 2);
 }
+
+/// The simulator's camera faults (garbage parts, frames sent twice or after a later
+/// one): garbage is counted malformed, a repeated or late frame is counted stale and
+/// skipped, and the ring holds each frame once, in device-time order.
+#[test]
+fn garbage_duplicated_and_reordered_frames_are_counted_and_skipped() {
+    if std::env::var_os(CHILD_ENV).is_some() {
+        return;
+    }
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let sim = SimProcess::start("");
+    sim.faults(r#"{"device":"camera","garbage":0.2,"duplicate":0.2,"reorder":0.2,"seed":4}"#);
+    let p = FrameProducer::<FrameMeta>::heap(256, 512 * 1024).unwrap();
+    let mut r = p.reader(Start::Oldest);
+    let cam = mjpeg_http::start(config(Eye::Left, sim.addr("camera")), p).unwrap();
+    let st = cam.stats().clone();
+    let t = Instant::now();
+    while st.snapshot().frames < 60 {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "timed out: {:?}",
+            st.snapshot()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let s = cam.stop().unwrap();
+    let (mut buf, mut got) = (Vec::new(), Vec::new());
+    drain(&mut r, &mut buf, &mut got);
+    println!(
+        "{} frames, {} malformed, {} stale",
+        s.frames, s.malformed, s.stale
+    );
+    assert!(s.malformed > 0 && s.stale > 0, "{s:?}");
+    assert!(got.iter().all(|g| g.ok_jpeg));
+    let times: Vec<u64> = got.iter().map(|g| g.meta.device_time_ns).collect();
+    assert!(
+        times.windows(2).all(|w| w[1] > w[0]),
+        "frames out of device-time order or repeated"
+    );
+}

@@ -744,6 +744,9 @@ fn stream(
     let cap = buf.len();
     let stall_ns = super::super::nanos(cfg.stall_timeout);
     let mut t_read = mono_now_ns();
+    // The newest device time pushed on this connection (a restarted server may start
+    // its clock again, so it is not carried over).
+    let mut newest_device_ns = 0u64;
     inc(&stats.bytes, hi as u64);
     loop {
         loop {
@@ -764,8 +767,13 @@ fn stream(
                     device_time_ns,
                 } => {
                     let jpeg = &buf[lo + off..lo + off + len];
+                    // A frame sent again, or after a later one: the video stays in time
+                    // order and holds each frame once.
+                    let stale = device_time_ns != 0 && device_time_ns <= newest_device_ns;
                     match jpeg_size(jpeg) {
+                        Some(_) if stale => inc(&stats.stale, 1),
                         Some((w, h)) => {
+                            newest_device_ns = newest_device_ns.max(device_time_ns);
                             let meta = frame_meta(
                                 cfg.eye,
                                 *seq,

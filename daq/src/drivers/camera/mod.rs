@@ -72,6 +72,9 @@ pub struct CameraStats {
     pub malformed: AtomicU64,
     /// Frames larger than the frame pool's slots; skipped.
     pub oversized: AtomicU64,
+    /// Frames whose device time is not after the newest one pushed (sent twice, or
+    /// after a later frame); skipped.
+    pub stale: AtomicU64,
     /// Successful (re)connections or stream starts.
     pub connects: AtomicU64,
     /// Reconnections after a stream ended, stalled or failed.
@@ -95,6 +98,7 @@ pub struct CameraStatsSnapshot {
     pub bytes: u64,
     pub malformed: u64,
     pub oversized: u64,
+    pub stale: u64,
     pub connects: u64,
     pub reconnects: u64,
     pub connect_failures: u64,
@@ -113,6 +117,7 @@ impl CameraStats {
             bytes: g(&self.bytes),
             malformed: g(&self.malformed),
             oversized: g(&self.oversized),
+            stale: g(&self.stale),
             connects: g(&self.connects),
             reconnects: g(&self.reconnects),
             connect_failures: g(&self.connect_failures),
