@@ -165,6 +165,24 @@ fn telemetry_and_commands_stay_with_the_streamer_and_a_diverted_stream_is_won_ba
         let s = stats.snapshot();
         s.reclaims >= 1 && s.measured > m0 + 100
     });
+
+    // 3. A streamer that stopped answering is not sent `{}` every 0.2 s: the interval
+    // doubles after each unanswered one (0.2, 0.4, 0.8, 1.6 s: 4 in 3 s, not 15).
+    let faults = |stopped: bool| sim::faults::FaultConfig {
+        stopped,
+        ..Default::default()
+    };
+    assert!(sim.shared().faults.set("psm1", faults(true)));
+    let r0 = stats.snapshot().reclaims;
+    std::thread::sleep(Duration::from_millis(3100));
+    let sent = stats.snapshot().reclaims - r0;
+    println!("{sent} reclaims in 3.1 s of silence");
+    assert!((3..=6).contains(&sent), "{sent} reclaims in 3.1 s");
+    assert!(sim.shared().faults.set("psm1", faults(false)));
+    let m1 = stats.snapshot().measured;
+    wait_until("telemetry again", 10, || {
+        stats.snapshot().measured > m1 + 100
+    });
     drop(drv);
     drop(sim);
     let _ = std::fs::remove_dir_all(&dir);

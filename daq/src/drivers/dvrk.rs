@@ -814,6 +814,10 @@ fn telemetry_loop(
     let stale_ns = nanos(cfg.stale_after);
     let mut pin = PeerPin::new(cfg.streamer_ip, cfg.streamer_port, cfg.stale_after);
     let mut last_reclaim = 0u64;
+    // Doubles after each unanswered `{}` (a streamer that is gone is not hammered), back
+    // to the silence time once telemetry returns.
+    let mut reclaim_every = stale_ns;
+    let max_reclaim_every = stale_ns.max(5_000_000_000);
     let mut repins = 0;
     while !control.stop.load(Ordering::Relaxed) {
         let now = match sock.recv_from(&mut buf) {
@@ -842,9 +846,13 @@ fn telemetry_loop(
         // A streamer heard before and silent now may be sending to whoever wrote to it
         // last (§1.3): `{}` (no command in it) makes this socket its destination again.
         if let Some(peer) = pin.peer().filter(|_| pin.last_ns() > 0) {
-            if now.saturating_sub(pin.last_ns()) > stale_ns
-                && now.saturating_sub(last_reclaim) > stale_ns
-            {
+            if now.saturating_sub(pin.last_ns()) <= stale_ns {
+                reclaim_every = stale_ns;
+            } else if now.saturating_sub(last_reclaim) > reclaim_every {
+                if last_reclaim > pin.last_ns() {
+                    // The previous `{}` went unanswered.
+                    reclaim_every = (reclaim_every * 2).min(max_reclaim_every);
+                }
                 last_reclaim = now;
                 if sock.send_to(b"{}", peer).is_ok() {
                     inc(&stats.reclaims, 1);
