@@ -217,6 +217,10 @@ struct PolicyArgs {
     /// Execute whole chunks open-loop instead of temporal ensembling.
     #[arg(long)]
     chunks: bool,
+    /// With --chunks: execute only the first N rows of each chunk, then query again
+    /// (LeRobot's n_action_steps; 0 = the whole chunk).
+    #[arg(long, default_value_t = 0, requires = "chunks", value_name = "N")]
+    execute_steps: usize,
     /// Temporal ensembling coefficient (ACT: 0.01; oldest prediction weighted most).
     #[arg(long, default_value_t = 0.01)]
     k: f64,
@@ -283,7 +287,9 @@ fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
         };
     let mut cfg = policy::runner::default_config(session, &a.ring_dir, hw);
     cfg.execution = if a.chunks {
-        Execution::Chunks
+        Execution::Chunks {
+            steps: a.execute_steps,
+        }
     } else {
         Execution::Ensemble { k: a.k }
     };
@@ -403,7 +409,7 @@ fn main() -> Result<()> {
             // The replay ignores the images: decode them small.
             let mut cfg = policy::runner::default_config(&session, &ring_dir, (64, 48));
             cfg.execution = if chunks {
-                Execution::Chunks
+                Execution::Chunks { steps: 0 }
             } else {
                 Execution::Ensemble { k }
             };

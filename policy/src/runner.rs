@@ -48,8 +48,9 @@ pub mod streams {
 pub enum Execution {
     /// Query at every observation and blend (ACT's temporal ensembling, k).
     Ensemble { k: f64 },
-    /// Query every `chunk` observations and execute the chunk open-loop.
-    Chunks,
+    /// Execute the first `steps` rows of each chunk open-loop, then query again (0 or
+    /// more than the chunk: the whole chunk). LeRobot's ACT `n_action_steps`.
+    Chunks { steps: usize },
 }
 
 #[derive(Clone, Debug)]
@@ -525,6 +526,8 @@ fn query(
 /// executed step by step.
 struct Chunker {
     chunk: usize,
+    /// Rows of each open chunk executed before the next query.
+    execute: usize,
     ensembler: Option<TemporalEnsembler>,
     /// The newest chunk the policy answered.
     open: Vec<f64>,
@@ -536,9 +539,13 @@ impl Chunker {
     fn new(chunk: usize, execution: Execution) -> Chunker {
         Chunker {
             chunk,
+            execute: match execution {
+                Execution::Chunks { steps } if steps > 0 => steps.min(chunk),
+                _ => chunk,
+            },
             ensembler: match execution {
                 Execution::Ensemble { k } => Some(TemporalEnsembler::new(chunk, 2 * PSM_JOINTS, k)),
-                Execution::Chunks => None,
+                Execution::Chunks { .. } => None,
             },
             open: Vec::new(),
             step: 0,
@@ -549,7 +556,7 @@ impl Chunker {
     fn needs_query(&self) -> bool {
         match &self.ensembler {
             Some(_) => true,
-            None => self.step.is_multiple_of(self.chunk as u64),
+            None => self.step.is_multiple_of(self.execute as u64),
         }
     }
 
@@ -561,7 +568,7 @@ impl Chunker {
             // skips (ACT's t is the control step; here that is the frame index).
             Some(e) => e.step(frame, &self.open[..self.chunk * 14], &mut goal),
             None => {
-                let k = (self.step % self.chunk as u64) as usize;
+                let k = (self.step % self.execute as u64) as usize;
                 goal.copy_from_slice(&self.open[k * 14..(k + 1) * 14]);
             }
         }
@@ -827,5 +834,31 @@ pub fn default_config(session: &str, ring_dir: &Path, image_hw: (u32, u32)) -> R
         deadline_grace: 2,
         not_before_ns: 0,
         rt_priority: 0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunks_execute_their_first_rows_then_query_again() {
+        // A chunk of 4 rows whose values are the row number; execute 2 of them.
+        let mut c = Chunker::new(4, Execution::Chunks { steps: 2 });
+        let mut rows = Vec::new();
+        for step in 0..6u64 {
+            if c.needs_query() {
+                c.open = (0..4).flat_map(|r| [r as f64; 14]).collect();
+                rows.push(-1.0);
+            }
+            rows.push(c.goal(step)[0]);
+            c.step += 1;
+        }
+        assert_eq!(rows, [-1.0, 0.0, 1.0, -1.0, 0.0, 1.0, -1.0, 0.0, 1.0]);
+        // 0 (or more than the chunk) executes the whole chunk.
+        for steps in [0, 9] {
+            let c = Chunker::new(4, Execution::Chunks { steps });
+            assert_eq!(c.execute, 4);
+        }
     }
 }
