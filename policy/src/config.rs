@@ -133,6 +133,9 @@ impl ActConfig {
             backbone_width: 16,
             image_height: 96,
             image_width: 128,
+            // Rung 5 of the ladder with 60 demonstrations: held-out z = 0 L1 0.044
+            // against 0.065 without, grasps 7/10 against 4/10 (docs/experiment/ladder.md).
+            image_shift: 4,
             lr: 1e-4,
             lr_backbone: 1e-4,
             batch_size: 8,
