@@ -8,7 +8,7 @@ use policy::device::DeviceChoice;
 use policy::model::{ChunkPolicy, NativePolicy, ScriptedPolicy};
 use policy::runner::Execution;
 use policy::train::{train, TrainOptions};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(
@@ -186,6 +186,10 @@ enum Cmd {
     Config {
         #[arg(long, default_value = "tiny")]
         preset: String,
+        /// A TOML file overriding preset fields, as `policy train --config`: prints the
+        /// config that train would use.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
 }
 
@@ -313,6 +317,24 @@ fn session_name(session_dir: &std::path::Path) -> Result<String> {
         .to_owned())
 }
 
+/// `cfg` with the fields of the TOML file at `path` over it; and whether the file names
+/// `backbone_norm`.
+fn with_overrides(cfg: ActConfig, path: Option<&Path>) -> Result<(ActConfig, bool)> {
+    let Some(path) = path else {
+        return Ok((cfg, false));
+    };
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut table = toml::Table::try_from(&cfg)?;
+    let over: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{}: not valid TOML", path.display()))?;
+    let norm_given = over.contains_key("backbone_norm");
+    table.extend(over);
+    let cfg = table
+        .try_into()
+        .with_context(|| format!("{}: not a valid ACT config", path.display()))?;
+    Ok((cfg, norm_given))
+}
 fn parse_device(s: &str) -> Result<DeviceChoice> {
     Ok(match s {
         "auto" => DeviceChoice::Auto,
@@ -463,8 +485,9 @@ fn main() -> Result<()> {
                 bail!("the runner would not see what the dataset holds (see the figures above)");
             }
         }
-        Cmd::Config { preset: p } => {
-            print!("{}", toml::to_string(&preset(&p)?)?);
+        Cmd::Config { preset: p, config } => {
+            let (cfg, _) = with_overrides(preset(&p)?, config.as_deref())?;
+            print!("{}", toml::to_string(&cfg)?);
         }
         Cmd::Train {
             data,
@@ -482,21 +505,7 @@ fn main() -> Result<()> {
             resume,
             pretrained,
         } => {
-            let mut cfg = preset(&p)?;
-            let mut norm_given = false;
-            if let Some(path) = config {
-                let text = std::fs::read_to_string(&path)
-                    .with_context(|| format!("reading {}", path.display()))?;
-                // Fields in the file override the preset's.
-                let mut table = toml::Table::try_from(&cfg)?;
-                let over: toml::Table = toml::from_str(&text)
-                    .with_context(|| format!("{}: not valid TOML", path.display()))?;
-                norm_given = over.contains_key("backbone_norm");
-                table.extend(over);
-                cfg = table
-                    .try_into()
-                    .with_context(|| format!("{}: not a valid ACT config", path.display()))?;
-            }
+            let (mut cfg, norm_given) = with_overrides(preset(&p)?, config.as_deref())?;
             if no_force {
                 cfg.use_force = false;
             }
