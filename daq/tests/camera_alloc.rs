@@ -40,14 +40,19 @@ fn mjpeg_hot_loop_does_not_allocate() {
     let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i % 253) as u8).collect();
     let mut j = Vec::new();
     assert!(sim::camera::encode_jpeg(&rgb, w, h, 80, &mut j));
-    // One block of 20 parts, alternating framing, written again and again.
+    // One block of 20 parts, alternating framing, written again and again; each pass
+    // rewrites the parts' fixed-width timestamps in place (time moves on, as a camera's
+    // does: a repeated time is a stale frame the driver skips), allocating nothing.
     let mut block = Vec::new();
+    let mut stamps = Vec::new();
     for k in 0..20 {
         block.extend_from_slice(b"--frame\r\nContent-Type: image/jpeg\r\n");
         if k % 2 == 0 {
             block.extend_from_slice(format!("Content-Length: {}\r\n", j.len()).as_bytes());
         }
-        block.extend_from_slice(format!("X-Timestamp: {k}.5\r\n\r\n").as_bytes());
+        block.extend_from_slice(b"X-Timestamp: ");
+        stamps.push(block.len());
+        block.extend_from_slice(format!("{k:010}.5\r\n\r\n").as_bytes());
         block.extend_from_slice(&j);
         block.extend_from_slice(b"\r\n");
     }
@@ -63,8 +68,17 @@ fn mjpeg_hot_loop_does_not_allocate() {
             b"HTTP/1.1 200 OK\r\nContent-Type: multipart/x-mixed-replace; boundary=frame\r\n\r\n",
         )
         .unwrap();
-        // From here on this thread only writes pre-built bytes: no allocation.
+        // From here on this thread only rewrites digits and writes bytes: no allocation.
+        let mut pass = 0u64;
         while !st.load(Ordering::Relaxed) {
+            for (k, &at) in stamps.iter().enumerate() {
+                let mut t = pass * 20 + k as u64;
+                for d in block[at..at + 10].iter_mut().rev() {
+                    *d = b'0' + (t % 10) as u8;
+                    t /= 10;
+                }
+            }
+            pass += 1;
             if s.write_all(&block).is_err() {
                 break;
             }
