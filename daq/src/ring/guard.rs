@@ -11,7 +11,7 @@
 //! The handler does only what is async-signal-safe: atomic loads and stores, `mmap`,
 //! and `sigaction`.
 
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
 use std::sync::Once;
 
 /// Mappings watched at once (daq maps about a dozen rings; a runner fewer).
@@ -19,7 +19,11 @@ const SLOTS: usize = 256;
 
 static START: [AtomicUsize; SLOTS] = [const { AtomicUsize::new(0) }; SLOTS];
 static LEN: [AtomicUsize; SLOTS] = [const { AtomicUsize::new(0) }; SLOTS];
-static HIT: [AtomicBool; SLOTS] = [const { AtomicBool::new(false) }; SLOTS];
+/// Per slot: [`MAPPED`], [`REMAPPING`] (one thread is replacing it), [`REPLACED`].
+static STATE: [AtomicU8; SLOTS] = [const { AtomicU8::new(MAPPED) }; SLOTS];
+const MAPPED: u8 = 0;
+const REMAPPING: u8 = 1;
+const REPLACED: u8 = 2;
 static INSTALL: Once = Once::new();
 /// The disposition before ours, restored for a SIGBUS that is not ours.
 static mut PREVIOUS: std::mem::MaybeUninit<libc::sigaction> = std::mem::MaybeUninit::zeroed();
@@ -43,7 +47,7 @@ impl Watch {
                 .compare_exchange(0, usize::MAX, Ordering::AcqRel, Ordering::Relaxed)
                 .is_ok()
             {
-                HIT[slot].store(false, Ordering::Relaxed);
+                STATE[slot].store(MAPPED, Ordering::Relaxed);
                 LEN[slot].store(len, Ordering::Relaxed);
                 // Published last: the handler matches only complete entries.
                 START[slot].store(ptr as usize, Ordering::Release);
@@ -56,7 +60,7 @@ impl Watch {
     /// The file shrank under this mapping; it now holds private zeros.
     #[inline]
     pub(crate) fn truncated(&self) -> bool {
-        HIT[self.slot].load(Ordering::Relaxed)
+        STATE[self.slot].load(Ordering::Relaxed) == REPLACED
     }
 }
 
@@ -89,6 +93,23 @@ extern "C" fn on_sigbus(_sig: libc::c_int, info: *mut libc::siginfo_t, _ctx: *mu
         }
         let len = LEN[slot].load(Ordering::Relaxed);
         if addr >= start && addr < start.saturating_add(len) {
+            // Once: threads that faulted on the old mapping while it was being replaced
+            // wait for it and retry on the new one. A second replacement would wipe
+            // what the producer wrote into the first.
+            match STATE[slot].compare_exchange(
+                MAPPED,
+                REMAPPING,
+                Ordering::AcqRel,
+                Ordering::Acquire,
+            ) {
+                Ok(_) => {}
+                Err(_) => {
+                    while STATE[slot].load(Ordering::Acquire) == REMAPPING {
+                        std::hint::spin_loop();
+                    }
+                    return;
+                }
+            }
             // SAFETY: replaces exactly the registered mapping (page-aligned, owned by
             // a live Region) with anonymous memory of the same size.
             let p = unsafe {
@@ -102,9 +123,10 @@ extern "C" fn on_sigbus(_sig: libc::c_int, info: *mut libc::siginfo_t, _ctx: *mu
                 )
             };
             if p != libc::MAP_FAILED {
-                HIT[slot].store(true, Ordering::Release);
+                STATE[slot].store(REPLACED, Ordering::Release);
                 return;
             }
+            STATE[slot].store(MAPPED, Ordering::Release);
         }
     }
     // Not a ring: put the previous disposition back; the access faults again under it.
