@@ -53,13 +53,18 @@ fn another_user_cannot_drive_the_session_even_through_a_loosened_socket() {
     }
     let mut s = common::start_sim_session("perm-user", |_| {});
     let (dir, sock) = (s.dir.clone(), s.sock.clone());
-    // A client as `nobody` (uid 65534): one request, prints the reply or the error.
+    // A client as `nobody` (uid 65534): one request, prints the reply or the error. A
+    // refused peer is answered and closed at once, so the send may meet a closed socket
+    // (EPIPE) while the answer is already there to read.
     let as_nobody = |line: &str| -> String {
         let code = format!(
             "import socket,sys\n\
              s=socket.socket(socket.AF_UNIX)\n\
-             try:\n s.connect({:?}); s.sendall(b{:?}); print(s.makefile().readline().strip())\n\
-             except OSError as e:\n print('oserror', e.errno)\n",
+             try:\n s.connect({:?})\n\
+             except OSError as e:\n print('oserror', e.errno); sys.exit()\n\
+             try:\n s.sendall(b{:?})\n\
+             except BrokenPipeError:\n pass\n\
+             print(s.makefile().readline().strip())\n",
             sock.to_str().unwrap(),
             format!("{line}\n")
         );
