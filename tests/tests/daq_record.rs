@@ -581,6 +581,23 @@ impl Drop for Mount {
     }
 }
 
+impl Mount {
+    /// A tmpfs of `size` (e.g. "1500k") on `dir`; `None` (printed as skipped) where
+    /// mounting needs a root this test does not have.
+    fn tmpfs(dir: &Path, size: &str) -> Option<Mount> {
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        if !ok {
+            println!("SKIPPED: cannot mount a small tmpfs here (needs root)");
+        }
+        ok.then(|| Mount(dir.to_owned()))
+    }
+}
+
 /// Free space under `--min-free-mib` ends the episode: kept, indexed, and marked as
 /// ended by low disk (it was left "unlabelled" with nothing saying why it was short).
 #[test]
@@ -588,17 +605,9 @@ fn a_low_disk_stop_says_what_ended_the_episode() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("lowdisk");
     // 2.5 MB, and a stop below 1 MiB free: the second or third 6 s episode ends early.
-    let ok = Command::new("mount")
-        .args(["-t", "tmpfs", "-o", "size=2500k", "tmpfs"])
-        .arg(&out.0)
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        println!("SKIPPED: cannot mount a small tmpfs here (needs root)");
+    let Some(_m) = Mount::tmpfs(&out.0, "2500k") else {
         return;
-    }
-    let _m = Mount(out.0.clone());
+    };
     let session = session_name("lowdisk");
     let o = daq(&[
         "record",
@@ -649,17 +658,9 @@ fn full_disk_ends_the_episode_and_keeps_the_earlier_ones() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("full");
     // A 1.5 MB disk: two 6 s episodes fit, the third does not.
-    let ok = Command::new("mount")
-        .args(["-t", "tmpfs", "-o", "size=1500k", "tmpfs"])
-        .arg(&out.0)
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        println!("SKIPPED: cannot mount a small tmpfs here (needs root)");
+    let Some(_m) = Mount::tmpfs(&out.0, "1500k") else {
         return;
-    }
-    let _m = Mount(out.0.clone());
+    };
     let session = session_name("full");
     let o = daq(&[
         "record",
