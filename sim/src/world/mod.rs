@@ -50,7 +50,9 @@ pub struct World {
     flap_mass: f64,
     /// Flap angle about its hinge, rad (0 = flat).
     flap_angle: f64,
-    grasped_by: Option<usize>,
+    /// The arm holding the flap, and where its jaws hold it.
+    held: Option<(usize, tissue::Hold)>,
+    modulus_pa: f64,
     prev_jaw: [f64; 2],
     last_release: Option<Release>,
     /// Contact force applied by the tools on the tissue, in W.
@@ -69,6 +71,7 @@ impl World {
             contact_k,
             hinge_k,
             flap_mass,
+            modulus_pa,
         } = tissue::constants(cfg, spec.material);
         let rate = if cfg.rate_hz.is_finite() && cfg.rate_hz >= 100.0 {
             cfg.rate_hz
@@ -91,7 +94,8 @@ impl World {
             hinge_k,
             flap_mass,
             flap_angle: 0.0,
-            grasped_by: None,
+            held: None,
+            modulus_pa,
             last_release: None,
             force_w: [0.0; 3],
             wrench: board::resting_wrench(cfg.board_mass_kg),
@@ -130,7 +134,7 @@ impl World {
     }
     /// Which arm holds the flap.
     pub fn grasped_by(&self) -> Option<usize> {
-        self.grasped_by
+        self.held.map(|(i, _)| i)
     }
     /// Last release kind.
     pub fn last_release(&self) -> Option<Release> {
@@ -174,13 +178,13 @@ impl World {
             self.arms[i].update_effort(f_on_tip_w);
         }
         // Free flap falls back to rest.
-        if self.grasped_by.is_none() && self.flap_angle > 0.0 {
+        if self.held.is_none() && self.flap_angle > 0.0 {
             self.flap_angle = tissue::flap_fall(self.flap_angle, dt, self.cfg.flap_fall_tau_s);
         }
         self.force_w = self.pose.vec_to_world(f_total_b);
         self.wrench = board::sensor_wrench(self.cfg.board_mass_kg, f_total_b, torque_b);
         self.tick += 1;
-        let grasped = self.grasped_by.is_some();
+        let grasped = self.held.is_some();
         let (t, f) = (self.time(), norm(self.force_w));
         self.tally
             .record(&self.judge, t, f, grasped, self.flap_angle);
@@ -203,14 +207,16 @@ impl World {
         }
         self.grasp_or_drop(i, tip_b, &contact);
         // Grasped: the flap follows the tip about its hinge.
-        if self.grasped_by == Some(i) {
-            let g = tissue::grip(&self.cfg, self.hinge_k, self.flap_mass, tip_b);
-            self.flap_angle = g.theta;
-            if norm(g.force) > self.cfg.slip_force_n {
-                self.release(Release::Slip);
-            } else {
-                f_on_tissue = add(f_on_tissue, g.force);
-                *torque_b = add(*torque_b, cross(g.flap_tip, g.force));
+        if let Some((held_by, hold)) = self.held {
+            if held_by == i {
+                let g = tissue::grip(&self.cfg, self.hinge_k, self.flap_mass, &hold, tip_b);
+                self.flap_angle = g.theta;
+                if norm(g.force) > self.cfg.slip_force_n {
+                    self.release(Release::Slip);
+                } else {
+                    f_on_tissue = add(f_on_tissue, g.force);
+                    *torque_b = add(*torque_b, cross(g.anchor, g.force));
+                }
             }
         }
         f_on_tissue
@@ -223,26 +229,26 @@ impl World {
         let jaw = self.arms[i].jaw;
         let closed_now = jaw < self.cfg.jaw_closed_rad;
         let closed_before = self.prev_jaw[i] < self.cfg.jaw_closed_rad;
-        if closed_now && !closed_before && self.grasped_by.is_none() {
+        if closed_now && !closed_before && self.held.is_none() {
             let ft = tissue::flap_tip_b(&self.cfg, 0.0);
             let dx = tip_b[0] - ft[0];
             let dy = tip_b[1] - ft[1];
             let near = (dx * dx + dy * dy).sqrt() <= self.cfg.grasp_radius_mm * 1e-3;
             if near && contact.pen > 0.0 && self.flap_angle < 0.05 && contact.on_pad {
-                self.grasped_by = Some(i);
+                self.held = Some((i, tissue::hold_at(&self.cfg, self.modulus_pa, tip_b)));
                 self.tally.grasps += 1;
             } else {
                 self.tally.air_grasps += 1;
             }
         }
-        if self.grasped_by == Some(i) && jaw > self.cfg.jaw_release_rad {
+        if self.grasped_by() == Some(i) && jaw > self.cfg.jaw_release_rad {
             self.release(Release::Drop);
         }
         self.prev_jaw[i] = jaw;
     }
 
     fn release(&mut self, kind: Release) {
-        if self.grasped_by.take().is_some() {
+        if self.held.take().is_some() {
             self.last_release = Some(kind);
             self.tally.record_release(kind);
         }
@@ -253,7 +259,7 @@ impl World {
         self.tally.outcome(
             &self.judge,
             self.time(),
-            self.grasped_by.is_some(),
+            self.held.is_some(),
             self.flap_angle,
             self.arms.iter().any(|a| a.state == OpState::Fault),
         )
@@ -290,7 +296,7 @@ impl World {
             hinge_axis: self.pose.vec_to_world([1.0, 0.0, 0.0]),
             flap_dir: self.pose.vec_to_world(u),
             pad_top_z: self.pose.height + geom::PAD_TOP,
-            grasped_by: self.grasped_by,
+            grasped_by: self.grasped_by(),
             arms: (0..2)
                 .map(|i| {
                     let a = &self.arms[i];

@@ -14,6 +14,8 @@ pub(super) struct Constants {
     pub hinge_k: f64,
     /// Flap mass, kg.
     pub flap_mass: f64,
+    /// Young's modulus of the material, Pa.
+    pub modulus_pa: f64,
 }
 
 /// The constants of `material` under `cfg`.
@@ -32,6 +34,7 @@ pub(super) fn constants(cfg: &WorldConfig, material: Material) -> Constants {
         contact_k,
         hinge_k,
         flap_mass,
+        modulus_pa: e_kpa * 1e3,
     }
 }
 
@@ -112,39 +115,99 @@ pub(super) fn surface_contact(
     }
 }
 
+/// Where the jaws hold the flap: the material point they closed on, in the flap's rest
+/// frame, and the stiffness of the silicone between it and the hinge.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) struct Hold {
+    /// Distance from the hinge along the flap's flat direction, m.
+    pub along: f64,
+    /// Offset along the hinge axis, m.
+    pub across: f64,
+    /// Pull per metre the held point is drawn off its place on the turning flap, N/m.
+    pub k: f64,
+}
+
+/// Length of flap the closed jaws cover, m: the strip that stretches ends at their
+/// proximal edge, half of it behind the point they closed on.
+const JAW_BITE_M: f64 = 4e-3;
+
+/// The hold of jaws closing at `tip_b` (B) on a flap of Young's modulus `modulus_pa`.
+///
+/// The flap is a triangle (base `b` at the hinge, length `L`, thickness `t`), so the
+/// strip between the hinge and the jaws narrows towards them: its axial stiffness is
+/// `E·t·b / (L·ln(L/δ))`, δ the flap length left beyond the jaws' proximal edge. That
+/// strip and the tissue squeezed between the jaws (`grip_stiffness`) act in series.
+/// E is the paper's "100 % modulus" (§III-C: 55 kPa seen, 151 kPa unseen; Smooth-On's
+/// figure, the stress at 100 % stretch), taken as linear up to there. With jaws at the
+/// tip the seen flap gives 75 N/m (63 N/m with the jaws in series), the unseen 206
+/// (136); an inextensible flap made every millimetre off the hinge arc cost 0.4 N on
+/// both.
+pub(super) fn hold_at(cfg: &WorldConfig, modulus_pa: f64, tip_b: [f64; 3]) -> Hold {
+    let (h, u) = flap_frame();
+    let axis = cross(u, [0.0, 0.0, 1.0]);
+    let r = sub(tip_b, h);
+    let along = dot(r, u);
+    let across = dot(r, axis);
+    let l = cfg.flap_length_mm * 1e-3;
+    let b = cfg.flap_base_mm * 1e-3;
+    let t = cfg.flap_thickness_mm * 1e-3;
+    let delta = (l - along + 0.5 * JAW_BITE_M).clamp(0.5 * JAW_BITE_M, l);
+    let k_flap = if delta >= l {
+        f64::INFINITY
+    } else {
+        modulus_pa * t * b / (l * (l / delta).ln())
+    };
+    let k = 1.0 / (1.0 / cfg.grip_stiffness + 1.0 / k_flap);
+    Hold { along, across, k }
+}
+
 /// A grasped flap following the tip.
 pub(super) struct Grip {
     /// Flap angle about the hinge, rad.
     pub theta: f64,
-    /// Flap tip in B at that angle.
-    pub flap_tip: [f64; 3],
+    /// The held material point in B at that angle.
+    pub anchor: [f64; 3],
     /// Pull of the jaws on the tissue in B, N.
     pub force: [f64; 3],
 }
 
 /// The flap held by jaws at `tip_b` (B): it turns about its hinge to follow the tip; the
-/// jaws pull against the hinge stiffness, the flap's weight and the peel force.
-pub(super) fn grip(cfg: &WorldConfig, hinge_k: f64, flap_mass: f64, tip_b: [f64; 3]) -> Grip {
+/// jaws pull against the stretch of the flap, the hinge stiffness, the flap's weight and
+/// the peel force.
+pub(super) fn grip(
+    cfg: &WorldConfig,
+    hinge_k: f64,
+    flap_mass: f64,
+    hold: &Hold,
+    tip_b: [f64; 3],
+) -> Grip {
     let (h, u) = flap_frame();
+    let axis = cross(u, [0.0, 0.0, 1.0]);
     let r = sub(tip_b, h);
     let ru = dot(r, u);
     let rz = r[2];
     let theta = rz.atan2(ru).clamp(0.0, 170f64.to_radians());
-    let flap_tip = flap_tip_b(cfg, theta);
-    let e = sub(tip_b, flap_tip);
-    let l = cfg.flap_length_mm * 1e-3;
     let (s, c) = theta.sin_cos();
+    let anchor = [
+        h[0] + hold.across * axis[0] + hold.along * c * u[0],
+        h[1] + hold.across * axis[1] + hold.along * c * u[1],
+        h[2] + hold.across * axis[2] + hold.along * s,
+    ];
+    let e = sub(tip_b, anchor);
+    let l = cfg.flap_length_mm * 1e-3;
     let tangent = [-s * u[0], -s * u[1], c];
     let peel = cfg.peel_force_n * l * (-theta / cfg.peel_angle_deg.max(0.1).to_radians()).exp();
     let tau = hinge_k * theta + flap_mass * G * (l / 3.0) * c + peel;
+    // The torque about the hinge is carried at the held point's lever.
+    let lever = hold.along.max(0.25 * l);
     let force = [
-        cfg.grip_stiffness * e[0] + tau / l * tangent[0],
-        cfg.grip_stiffness * e[1] + tau / l * tangent[1],
-        cfg.grip_stiffness * e[2] + tau / l * tangent[2],
+        hold.k * e[0] + tau / lever * tangent[0],
+        hold.k * e[1] + tau / lever * tangent[1],
+        hold.k * e[2] + tau / lever * tangent[2],
     ];
     Grip {
         theta,
-        flap_tip,
+        anchor,
         force,
     }
 }
@@ -158,4 +221,73 @@ pub(super) fn flap_fall(angle: f64, dt: f64, tau_s: f64) -> f64 {
         angle = 0.0;
     }
     angle
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tip_hold(cfg: &WorldConfig, modulus_pa: f64, inboard_mm: f64) -> ([f64; 3], Hold) {
+        let mut at = flap_tip_b(cfg, 0.0);
+        let (_, u) = flap_frame();
+        for k in 0..3 {
+            at[k] -= inboard_mm * 1e-3 * u[k];
+        }
+        (at, hold_at(cfg, modulus_pa, at))
+    }
+
+    #[test]
+    fn the_held_point_is_where_the_jaws_closed() {
+        let cfg = WorldConfig::default();
+        let (at, hold) = tip_hold(&cfg, 55e3, 3.0);
+        let g = grip(&cfg, 0.012, 0.0, &hold, at);
+        // Nothing stretched yet: the pull is the hinge, weight and peel load alone,
+        // tangent to the flap (vertical while it lies flat).
+        assert!(
+            g.force[0].abs() < 1e-9 && g.force[1].abs() < 1e-9,
+            "{:?}",
+            g.force
+        );
+        assert!(g.force[2] > 0.0);
+        assert!(norm3(sub(g.anchor, at)) < 1e-12);
+    }
+
+    #[test]
+    fn the_stiffer_silicone_pulls_harder_for_the_same_stretch() {
+        // The stretch alone: no hinge, weight or peel load.
+        let cfg = WorldConfig {
+            peel_force_n: 0.0,
+            ..WorldConfig::default()
+        };
+        let pull = |modulus_pa: f64| {
+            let (at, hold) = tip_hold(&cfg, modulus_pa, 1.0);
+            let (_, u) = flap_frame();
+            // 5 mm further from the hinge than the held point.
+            let off = [at[0] + 5e-3 * u[0], at[1] + 5e-3 * u[1], at[2]];
+            let g = grip(&cfg, 0.0, 0.0, &hold, off);
+            (norm3(g.force), hold.k)
+        };
+        let (seen, k_seen) = pull(55e3);
+        let (unseen, k_unseen) = pull(151e3);
+        assert!(k_seen < k_unseen && k_unseen < cfg.grip_stiffness);
+        assert!((seen - 5e-3 * k_seen).abs() < 0.05, "{seen} N");
+        assert!(unseen > 2.0 * seen, "{unseen} N against {seen} N");
+    }
+
+    #[test]
+    fn jaws_nearer_the_hinge_hold_a_stiffer_strip() {
+        let cfg = WorldConfig::default();
+        let (_, at_tip) = tip_hold(&cfg, 55e3, 0.0);
+        let (_, inboard) = tip_hold(&cfg, 55e3, 4.0);
+        assert!(
+            inboard.k > at_tip.k,
+            "{} N/m at the tip, {} N/m 4 mm in",
+            at_tip.k,
+            inboard.k
+        );
+    }
+
+    fn norm3(v: [f64; 3]) -> f64 {
+        dot(v, v).sqrt()
+    }
 }
