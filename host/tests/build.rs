@@ -5,12 +5,23 @@
 //! Python check opens the ACT and LeRobot outputs.
 
 use std::path::{Path, PathBuf};
+use std::sync::{RwLock, RwLockReadGuard};
 
 use host::build::{build, BuildOpts, Format};
 use host::synth::{self, SynthSpec};
 use schemas::preprocess::{observations_batch, observations_streamed, FtWindow, PreprocessConfig};
 use schemas::recording::Label;
 use schemas::Topic;
+
+/// HDF5 opens its files without close-on-exec and locks them with flock, so a child
+/// spawned while another test has a file open inherits the descriptor and its lock, and
+/// that test's next open of the file fails with EAGAIN (seen in CI). The test that spawns
+/// takes this for writing, the others for reading.
+static SPAWN: RwLock<()> = RwLock::new(());
+
+fn no_spawn() -> RwLockReadGuard<'static, ()> {
+    SPAWN.read().unwrap_or_else(|e| e.into_inner())
+}
 
 fn spec(ep: u32, label: Label) -> SynthSpec {
     SynthSpec {
@@ -137,6 +148,7 @@ fn read2(f: &hdf5::File, name: &str) -> ndarray::Array2<f32> {
 
 #[test]
 fn every_row_matches_the_formula() {
+    let _g = no_spawn();
     let dir = tempfile::tempdir().unwrap();
     for w in [FtWindow::Seconds(0.05), FtWindow::Samples(7)] {
         let s = spec(0, Label::Success);
@@ -213,6 +225,7 @@ fn every_row_matches_the_formula() {
 
 #[test]
 fn streaming_equals_batch_on_a_recording() {
+    let _g = no_spawn();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("ep.mcap");
     let s = SynthSpec {
@@ -277,6 +290,7 @@ fn session(root: &Path) -> PathBuf {
 
 #[test]
 fn byte_identical_filters_shards_and_bad_inputs() {
+    let _g = no_spawn();
     let dir = tempfile::tempdir().unwrap();
     let sess = session(dir.path());
     // A foreign file and a truncated recording among the inputs.
@@ -347,6 +361,7 @@ fn byte_identical_filters_shards_and_bad_inputs() {
 
 #[test]
 fn python_opens_act_and_lerobot() {
+    let _spawning = SPAWN.write().unwrap_or_else(|e| e.into_inner());
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let py = root.join(".venv/bin/python");
     if !py.exists() {
@@ -379,6 +394,7 @@ fn python_opens_act_and_lerobot() {
 
 #[test]
 fn resize_is_applied() {
+    let _g = no_spawn();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("ep.mcap");
     synth::write_episode(&file, &spec(0, Label::Success)).unwrap();
@@ -401,6 +417,7 @@ fn resize_is_applied() {
 
 #[test]
 fn raw_camera_frames_convert() {
+    let _g = no_spawn();
     let dir = tempfile::tempdir().unwrap();
     for (enc, tol) in [("rgb8", 0), ("bgr8", 0), ("yuv422_yuy2", 3)] {
         let file = dir.path().join(format!("{enc}.mcap"));
@@ -446,6 +463,7 @@ fn raw_camera_frames_convert() {
 
 #[test]
 fn an_episode_whose_camera_stopped_is_refused() {
+    let _g = no_spawn();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("ep.mcap");
     // The left camera stops at 1 s of 4 s: before, 120 "success" frames were written.
@@ -471,6 +489,7 @@ fn an_episode_whose_camera_stopped_is_refused() {
 
 #[test]
 fn a_damaged_session_json_does_not_stop_the_build() {
+    let _g = no_spawn();
     let dir = tempfile::tempdir().unwrap();
     let sess = session(dir.path());
     std::fs::write(sess.join("session.json"), b"{\"session\": \"s1\", \"episo").unwrap();
