@@ -1,7 +1,8 @@
 //! A ring file truncated under daq mid-episode (a process of the owner, a stray
 //! `truncate`) raised SIGBUS and killed daq: the episode unfinished, the session
 //! unindexed. Now daq goes on with the ring in its own memory, answers, and `quit` ends
-//! the session cleanly with the episode finished and indexed; a reader that attached
+//! the session cleanly with the episode finished and indexed, the F/T recorded on after
+//! the truncation; a reader that attached
 //! from outside is told the ring was truncated (daq/src/ring/tests.rs).
 
 mod common;
@@ -45,13 +46,13 @@ fn daq_survives_its_wrench_ring_truncated_mid_episode() {
         "{n} wrench messages in {:.2} s (800 Hz: {want}) with the ring truncated at 0.5 s",
         e.duration_s
     );
-    // What was recorded before the truncation is all there. Whether the F/T goes on
-    // being recorded after it is not asserted: in about half the runs it does (1,610 of
-    // 1,604), in the others the recorder sees nothing after the truncation (cause not
-    // found yet; docs in the README's reliability table).
+    // Recorded before and after: the samples published between the recorder's last
+    // read and the truncation went with the file (a batch at most); the rest is there.
+    // (Until the cursor learned to skip wiped slots, the recorder in about half the runs
+    // waited a whole ring lap and recorded nothing after the truncation.)
     assert!(
-        n >= want / 5,
-        "the F/T before the truncation was lost: {n} of {want}"
+        n as f64 >= 0.9 * want as f64,
+        "the F/T was not recorded on after the truncation: {n} of {want}"
     );
     let scan = daq::recorder::recover::scan(&std::fs::read(s.dir.join(&e.file)).unwrap());
     assert!(!scan.truncated, "the episode's file is finished");

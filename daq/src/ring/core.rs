@@ -169,7 +169,25 @@ impl Cursor {
                     self.next += 1;
                     return Some(std::mem::take(&mut self.pending_lost));
                 }
-                Slot::NotYet => return None,
+                Slot::NotYet => {
+                    // A ring whose file was truncated is zeros from that instant
+                    // (guard.rs): samples the producer had published past this reader
+                    // are gone, and without this the reader would wait a whole lap for
+                    // their slots. Off the fast path: only a replaced mapping looks.
+                    if !core.region.truncated() || core.head() <= self.next {
+                        return None;
+                    }
+                    // The head says sample `next` was published; a second look at its
+                    // stamp (now ordered after the head) tells a late view from a wipe.
+                    match core.read(self.next, &mut copy) {
+                        Slot::Read => {
+                            self.next += 1;
+                            return Some(std::mem::take(&mut self.pending_lost));
+                        }
+                        Slot::NotYet => self.skip(1),
+                        Slot::Overwritten => continue,
+                    }
+                }
                 Slot::Overwritten => {
                     // Lapped. Samples head-cap+1 .. head-1 are intact at this instant
                     // (sample `head` may be overwriting the oldest slot right now). If

@@ -390,4 +390,37 @@ mod shm_files {
         assert!(own.try_next().is_some_and(|x| x.sample.is_whole()));
         assert_eq!(p.published(), 2000);
     }
+
+    /// An in-process reader that was behind the producer when the file was truncated:
+    /// the samples it had not read are gone with the file, and it goes on with the next
+    /// one the producer publishes (counted as lost), not a whole lap later.
+    #[test]
+    fn a_reader_behind_the_producer_goes_on_after_a_truncation() {
+        let path = tmp_path("truncated-behind");
+        let mut p = Producer::<Seq64>::create(&path, 1 << 10, ShmAccess::default()).unwrap();
+        let mut own = p.handle().reader(Start::Oldest);
+        for i in 0..10 {
+            p.push(&Seq64::new(i));
+        }
+        for i in 0..3 {
+            assert_eq!(own.try_next().unwrap().sample, Seq64::new(i));
+        }
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(0)
+            .unwrap();
+        // The first push after the truncation faults and gets the private zeros.
+        p.push(&Seq64::new(10));
+        let x = own
+            .try_next()
+            .expect("the sample published after the truncation");
+        assert_eq!(x.sample, Seq64::new(10));
+        assert_eq!(x.lost_before, 7, "samples 3-9 went with the file");
+        p.push(&Seq64::new(11));
+        assert_eq!(own.try_next().unwrap().sample, Seq64::new(11));
+        assert!(own.try_next().is_none());
+        assert_eq!(own.lost_total(), 7);
+    }
 }
