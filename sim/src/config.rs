@@ -30,6 +30,11 @@ pub struct Scenario {
     pub judge: JudgeConfig,
     /// Faults per device (`ati`, `psm1`, `psm2`, `psm1_teleop`, `psm2_teleop`, `camera`).
     pub faults: BTreeMap<String, FaultConfig>,
+    /// `SCHED_FIFO` priority (1–99) of the threads that stand for hardware — physics,
+    /// the F/T senders, the streamers — or 0 for the normal scheduler. In the lab those
+    /// are boxes with their own CPUs, never late because the workstation is busy; on a
+    /// shared machine the renderer, recorder and policy would otherwise delay them.
+    pub rt_priority: i32,
 }
 
 impl Scenario {

@@ -165,6 +165,7 @@ fn streamer_loop(
     key: &'static str,
     name: String,
 ) {
+    crate::pace::enter_device_thread(shared.scenario.rt_priority);
     let period = shared.scenario.dvrk.period_s.clamp(0.001, 1.0);
     let mut inj = Injector::new(key);
     let mut rx = [0u8; RECV_BUFFER];

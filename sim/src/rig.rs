@@ -138,6 +138,7 @@ fn spawn_physics(shared: Arc<Shared>) -> JoinHandle<()> {
     std::thread::Builder::new()
         .name("physics".into())
         .spawn(move || {
+            crate::pace::enter_device_thread(shared.scenario.rt_priority);
             // Wake at 1 kHz and catch up to the world's own rate (1.5 kHz by default).
             let t0 = Instant::now();
             let mut k: u64 = 0;

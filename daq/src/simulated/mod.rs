@@ -45,8 +45,9 @@ pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, R
         })
         .collect();
     let opts = opts.clone();
+    let rt_priority = cfg.session.rt_priority;
     Rig::assemble(cfg, session, arms, move |psm_locals| {
-        let sim = start_simulator(&opts, psm_locals)?;
+        let sim = start_simulator(&opts, rt_priority, psm_locals)?;
         let ports = sim.ports().clone();
         let missing = || RigError::Sim("a device did not report its port".into());
         // Tared before every episode, as the lab biases the sensor before each trial:
@@ -78,9 +79,16 @@ pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, R
     })
 }
 
-/// The simulator with one streamer per arm, sending to that arm's driver.
-fn start_simulator(opts: &SimOptions, psm_locals: &[SocketAddr]) -> Result<sim::Sim, RigError> {
+/// The simulator with one streamer per arm, sending to that arm's driver; its device
+/// threads at daq's driver priority (`session.rt_priority`), as hardware would not wait
+/// for the recorder or the policy.
+fn start_simulator(
+    opts: &SimOptions,
+    rt_priority: i32,
+    psm_locals: &[SocketAddr],
+) -> Result<sim::Sim, RigError> {
     let mut sc = sim::config::Scenario::ephemeral();
+    sc.rt_priority = rt_priority;
     sc.ati.rate_hz = opts.ati_rate_hz;
     sc.camera.enabled = opts.camera;
     sc.dvrk.streamers.clear();

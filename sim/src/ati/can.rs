@@ -300,6 +300,7 @@ pub(crate) fn spawn(shared: Arc<Shared>) -> Result<(JoinHandle<()>, SocketAddr),
 }
 
 fn board_loop(shared: Arc<Shared>, sock: UdpSocket) {
+    crate::pace::enter_device_thread(shared.scenario.rt_priority);
     let cfg = shared.scenario.ati.clone();
     let base = cfg.can_base_id;
     let mut model = SensorModel::new(&cfg);

@@ -276,6 +276,7 @@ struct Stream {
 }
 
 fn rdt_loop(shared: Arc<Shared>, sock: UdpSocket, live: Arc<Mutex<Live>>) {
+    crate::pace::enter_device_thread(shared.scenario.rt_priority);
     let cfg = shared.scenario.ati.clone();
     let mut model = SensorModel::new(&cfg);
     let mut inj = Injector::new("ati");

@@ -139,6 +139,7 @@ fn write_all(master: &mut File, b: &[u8]) {
 }
 
 fn controller_loop(shared: Arc<Shared>, pty: Pty) {
+    crate::pace::enter_device_thread(shared.scenario.rt_priority);
     let cfg = shared.scenario.ati.clone();
     let (cpf, cpt) = (cfg.counts_per_force as f64, cfg.counts_per_torque as f64);
     let period = Duration::from_secs_f64(1.0 / cfg.rate_hz.clamp(1.0, 10_000.0));
