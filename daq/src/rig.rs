@@ -544,11 +544,19 @@ fn relay_loop(path: &Path, mut out: Producer<CommandSample>, stop: &AtomicBool, 
                 } else {
                     idle += 1;
                 }
-                // A closed runner ring is left for a new one; a stalled one is kept
-                // (the runner may just be idle between rollouts).
-                if idle > 100 && r.producer_status(now, u64::MAX) == ProducerStatus::Closed {
-                    input = None;
-                    st.attached.store(false, Ordering::Relaxed);
+                // A closed runner ring is left for a new one, and so is one truncated
+                // under us (its mapping is private zeros now) or replaced at its path
+                // (a runner killed before it could close its ring, then restarted); a
+                // stalled one is kept (the runner may just be idle between rollouts).
+                if idle > 100 && idle % 50 == 1 {
+                    let gone = match r.producer_status(now, u64::MAX) {
+                        ProducerStatus::Closed | ProducerStatus::Truncated => true,
+                        _ => !r.still_at(path),
+                    };
+                    if gone {
+                        input = None;
+                        st.attached.store(false, Ordering::Relaxed);
+                    }
                 }
                 std::thread::sleep(Duration::from_micros(200));
             }

@@ -231,6 +231,17 @@ impl<T: Sample> Reader<T> {
         Ok(Self::new(Arc::new(Core::new(Arc::new(region), geo)), start))
     }
 
+    /// False once `path` no longer names the file this reader maps (a new producer
+    /// replaced it, or it was removed); always true for an in-process ring. A syscall:
+    /// for idle moments, not the read loop.
+    #[cfg(not(loom))]
+    pub fn still_at(&self, path: impl AsRef<Path>) -> bool {
+        match self.core.region.file() {
+            Some(file) => shm::same_file(path.as_ref(), file),
+            None => true,
+        }
+    }
+
     /// The next sample, or `None` if the reader has caught up.
     #[inline]
     pub fn try_next(&mut self) -> Option<Received<T>> {
