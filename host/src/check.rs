@@ -361,8 +361,17 @@ fn check_metadata(f: &mut Findings, s: &Scan) {
 
 /// What daq counted as sent by a device and never received, against what arrived.
 fn check_device_loss(f: &mut Findings, s: &Scan, max_share: f64) {
+    let (errors, warnings) = device_loss(s, max_share);
+    f.errors.extend(errors);
+    f.warnings.extend(warnings);
+}
+
+/// Streams whose device lost more than `max_share` of what it sent (errors), and the
+/// smaller losses (warnings), from the episode's `device_lost:` metadata.
+pub fn device_loss(s: &Scan, max_share: f64) -> (Vec<String>, Vec<String>) {
+    let (mut errors, mut warnings) = (Vec::new(), Vec::new());
     let Some(m) = s.metadata.get(rec::META_EPISODE) else {
-        return;
+        return (errors, warnings);
     };
     for (k, v) in m {
         let Some(topic) = k.strip_prefix("device_lost:") else {
@@ -383,12 +392,12 @@ fn check_device_loss(f: &mut Findings, s: &Scan, max_share: f64) {
             share * 100.0
         );
         if share > max_share {
-            f.errors
-                .push(format!("{line}, more than {:.1} %", max_share * 100.0));
+            errors.push(format!("{line}, more than {:.1} %", max_share * 100.0));
         } else {
-            f.warnings.push(line);
+            warnings.push(line);
         }
     }
+    (errors, warnings)
 }
 
 /// The episode's label: present, a label, the same as in session.json.

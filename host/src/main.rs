@@ -135,6 +135,10 @@ struct BuildArgs {
     /// Only episodes labelled success.
     #[arg(long)]
     success_only: bool,
+    /// Refuse an episode in which a device lost more than this share of a stream,
+    /// percent (as `host validate --max-device-loss`).
+    #[arg(long, default_value_t = 2.0, value_name = "PERCENT")]
+    max_device_loss: f64,
     /// Only these sessions (repeatable).
     #[arg(long = "session")]
     sessions: Vec<String>,
@@ -322,6 +326,7 @@ fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
         },
         resize,
         success_only: a.success_only,
+        max_device_loss: a.max_device_loss / 100.0,
         sessions: a.sessions,
         labels,
         shard: a.shard.as_deref().map(parse_shard).transpose()?,

@@ -47,6 +47,7 @@ fn opts(inputs: Vec<PathBuf>, out: &Path, w: FtWindow) -> BuildOpts {
         },
         resize: None,
         success_only: false,
+        max_device_loss: 0.02,
         sessions: vec![],
         labels: vec![],
         shard: None,
@@ -482,6 +483,48 @@ fn an_episode_whose_camera_stopped_is_refused() {
     let e = s.outcomes[0].error.clone().unwrap();
     assert!(
         e.contains("/camera/left/image/compressed: covers 0.02-0.99 s of the 4.00 s episode")
+            && e.contains("not converted"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_episode_whose_device_lost_too_much_is_refused() {
+    let _g = no_spawn();
+    let dir = tempfile::tempdir().unwrap();
+    // 4 s of F/T at the synthetic rate; 10 % of what the sensor sent never arrived in
+    // one file, 1 % in the other: the first is refused, the second converts.
+    let mut files = Vec::new();
+    for (ep, share) in [(0u32, 0.10), (1, 0.01)] {
+        let file = dir.path().join(format!("ep{ep}.mcap"));
+        let base = SynthSpec {
+            duration_s: 4.0,
+            ..spec(ep, Label::Success)
+        };
+        let got = base.duration_s * 1e9 / base.ft_period_ns as f64;
+        let lost = (got * share / (1.0 - share)).round() as u64;
+        synth::write_episode(
+            &file,
+            &SynthSpec {
+                device_lost: vec![(Topic::AtiWrench, lost)],
+                ..base
+            },
+        )
+        .unwrap();
+        files.push(file);
+    }
+    let out = dir.path().join("out");
+    let s = build(&opts(files, &out, FtWindow::Seconds(0.05))).unwrap();
+    assert_eq!((s.converted, s.failed), (1, 1), "{:?}", s.outcomes);
+    let e = s
+        .outcomes
+        .iter()
+        .find_map(|o| o.error.clone())
+        .expect("the refusal");
+    assert!(
+        e.contains("ep0.mcap")
+            && e.contains("/ati/wrench: the device lost")
+            && e.contains("more than 2.0 %")
             && e.contains("not converted"),
         "{e}"
     );

@@ -29,6 +29,7 @@ fn streamed_observations_equal_the_dataset_rows() {
         preprocess: pre,
         resize: Some(hw),
         success_only: false,
+        max_device_loss: 0.02,
         sessions: vec![],
         labels: vec![],
         shard: None,

@@ -50,6 +50,7 @@ fn a_daq_recording_streams_to_the_dataset_rows() {
         preprocess: pre,
         resize: Some(hw),
         success_only: false,
+        max_device_loss: 0.02,
         sessions: vec![],
         labels: vec![],
         shard: None,

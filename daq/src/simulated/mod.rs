@@ -57,6 +57,10 @@ pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, R
                 sensor: ports.ati_rdt.ok_or_else(missing)?.to_string(),
                 local: lo(0).to_string(),
                 http: ports.ati_http.ok_or_else(missing)?.to_string(),
+                // The emulator sends from the port it listens on, so the stream is
+                // pinned to that port from the first record: on loopback any local
+                // user's socket has the sensor's address.
+                check_source_port: true,
                 ..Default::default()
             }),
             rate_hz: opts.ati_rate_hz,

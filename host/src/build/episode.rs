@@ -60,11 +60,14 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
     let (scan, streams) = read::load(path, false)?;
     // A stream that stopped (or began late) would become frames with stale joints or
     // images: such an episode is refused, as `host validate` reports it.
-    let gaps = crate::check::coverage_errors(
+    let mut gaps = crate::check::coverage_errors(
         &scan,
         &streams,
         crate::check::Expect::default().coverage_slack_s,
     );
+    // So would a stream that the device thinned out (F/T sequence gaps, arm timestamp
+    // gaps): the frames would hold samples older than the 50 ms window says.
+    gaps.extend(crate::check::device_loss(&scan, opts.max_device_loss).0);
     if let Some(first) = gaps.first() {
         bail!(
             "{}: {first}{}; not converted (`host validate` lists every stream)",

@@ -25,6 +25,9 @@ pub struct BuildOpts {
     /// Resize every image to (width, height); `None` keeps the camera's size.
     pub resize: Option<(u32, u32)>,
     pub success_only: bool,
+    /// Refuse an episode in which a device lost more than this share of a stream
+    /// (0.02 = 2 %, `host validate`'s limit).
+    pub max_device_loss: f64,
     pub sessions: Vec<String>,
     pub labels: Vec<Label>,
     /// (i, n): keep the episodes whose index is i modulo n.
