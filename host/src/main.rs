@@ -43,7 +43,8 @@ enum Cmd {
     Validate(ValidateArgs),
     /// Turn an unfinished or damaged MCAP into a valid one with every complete chunk.
     ///
-    /// Exit status 0 when nothing was lost, 3 when something was (the report says what).
+    /// Exit status 0 when nothing was lost, 3 when something was (the report says what),
+    /// 2 when nothing was readable (then nothing is written).
     Recover {
         input: PathBuf,
         /// Output file (default: INPUT with `.recovered.mcap`).
@@ -286,7 +287,26 @@ fn recover(input: PathBuf, output: Option<PathBuf>, json: bool, force: bool) -> 
             output.display()
         );
     }
-    let rep = host::recover::recover_file(&input, &output)?;
+    // Exit codes and refusals as `daq recover`'s: 2 and nothing left at the output when
+    // nothing could be read, 3 when something was lost, 0 when nothing was.
+    let rep = match host::recover::recover_file(&input, &output) {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_file(&output);
+            return Err(e);
+        }
+    };
+    if rep.messages_kept == 0 && rep.metadata_kept == 0 {
+        let _ = std::fs::remove_file(&output);
+        bail!(
+            "{}: nothing readable (no message and no metadata record){}; nothing written",
+            input.display(),
+            rep.stopped
+                .as_ref()
+                .map(|w| format!(" ({w})"))
+                .unwrap_or_default()
+        );
+    }
     if json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {

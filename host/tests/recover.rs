@@ -179,3 +179,40 @@ fn cli_reports_and_exits_3_when_lossy() {
         .unwrap();
     assert_eq!(o.status.code(), Some(3));
 }
+
+/// As `daq recover` (daq/tests/recover_cli.rs): an input with nothing readable is an
+/// error, exit 2, and no output file is left where the user asked for a recording.
+#[test]
+fn nothing_readable_exits_2_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut magic_then_noise = b"\x89MCAP0\r\n".to_vec();
+    magic_then_noise.extend((0..5000u32).map(|i| (i * 7 % 251) as u8));
+    for (name, bytes) in [
+        (
+            "random",
+            (0..5000u32).map(|i| (i * 7 % 251) as u8).collect(),
+        ),
+        ("empty", Vec::new()),
+        ("magic-then-noise", magic_then_noise),
+    ] {
+        let input = dir.path().join(format!("{name}.mcap"));
+        std::fs::write(&input, bytes).unwrap();
+        let out = dir.path().join(format!("{name}-out.mcap"));
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_host"))
+            .args([
+                "recover",
+                input.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert_eq!(o.status.code(), Some(2), "{name}: {text}");
+        assert!(!out.exists(), "{name}: an output was written: {text}");
+    }
+}
