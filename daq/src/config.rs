@@ -836,8 +836,12 @@ impl RigConfig {
             }
             arms.push(r);
             check_capacity("psm.ring_capacity", p.ring_capacity).map_err(invalid)?;
-            if p.rate_hz.is_nan() || p.rate_hz <= 0.0 {
-                return Err(invalid(format!("psm.rate_hz = {} must be > 0", p.rate_hz)));
+            // The loss grid has a slot per expected sample: an infinite rate has none.
+            if !(p.rate_hz > 0.0 && p.rate_hz <= 10_000.0) {
+                return Err(invalid(format!(
+                    "psm.rate_hz = {} must be in (0, 10000]",
+                    p.rate_hz
+                )));
             }
             if !(1..=60_000).contains(&p.silence_ms) {
                 return Err(invalid(format!(
@@ -1278,6 +1282,11 @@ mod tests {
                 "[[psm]]\narm = \"PSM1\"\nlocal = \"0.0.0.0:48051\"\nstreamer_ip = \"1.2.3.4\"\n\
                  [[psm]]\narm = \"PSM2\"\nlocal = \"127.0.0.1:48051\"\nstreamer_ip = \"1.2.3.4\"\n",
                 "psm[1].local",
+            ),
+            (
+                "[[psm]]\narm = \"PSM1\"\nlocal = \"0.0.0.0:48051\"\nstreamer_ip = \"1.2.3.4\"\n\
+                 rate_hz = inf\n",
+                "psm.rate_hz",
             ),
             (
                 "[ati]\nsensor = \"1.2.3.4:49152\"\nstall_timeout_ms = 0\n",

@@ -106,3 +106,43 @@ fn long_lines_and_many_connections_are_bounded() {
     drop(first);
     assert!(sim.daq.0.wait().unwrap().success());
 }
+
+/// The operator's stdin (`--no-tui`) is bounded the same way: a 64 MiB line is refused
+/// without being held, skipped to its end, and the next command is answered.
+#[test]
+fn a_long_stdin_line_is_refused_and_the_next_one_answered() {
+    let mut sim = common::start_sim_session("ctl-stdin", |c| {
+        c.stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped());
+    });
+    let pid = sim.daq.0.id();
+    let mut stdin = sim.daq.0.stdin.take().unwrap();
+    let mut out = BufReader::new(sim.daq.0.stdout.take().unwrap());
+    let mut line = String::new();
+    writeln!(stdin, "status").unwrap();
+    out.read_line(&mut line).unwrap();
+    assert!(line.contains("\"state\":\"idle\""), "{line}");
+    let rss0 = rss_kib(pid);
+    let chunk = vec![b'x'; 1 << 20];
+    for _ in 0..64 {
+        stdin.write_all(&chunk).unwrap();
+    }
+    writeln!(stdin).unwrap();
+    writeln!(stdin, "status").unwrap();
+    line.clear();
+    out.read_line(&mut line).unwrap();
+    assert!(
+        line.starts_with("error: request longer than 4096 bytes; ignored"),
+        "{line:?}"
+    );
+    line.clear();
+    out.read_line(&mut line).unwrap();
+    assert!(line.contains("\"state\":\"idle\""), "{line}");
+    let rss1 = rss_kib(pid);
+    assert!(rss1 < rss0 + 16 * 1024, "RSS {rss0} -> {rss1} KiB");
+    writeln!(stdin, "quit").unwrap();
+    line.clear();
+    out.read_line(&mut line).unwrap();
+    assert_eq!(line.trim(), "ok quitting");
+    assert!(sim.daq.0.wait().unwrap().success());
+}

@@ -190,12 +190,35 @@ pub fn serve_stdin(tx: CommandTx) {
         .name("control-stdin".into())
         .spawn(move || {
             let stdin = std::io::stdin();
-            for line in stdin.lock().lines() {
-                let Ok(line) = line else { break };
-                if line.trim().is_empty() {
-                    continue;
+            let mut r = stdin.lock();
+            let mut buf = Vec::with_capacity(256);
+            loop {
+                // Bounded as a socket connection is; an over-long line is refused and
+                // skipped to its end, and the operator's terminal stays open.
+                buf.clear();
+                match (&mut r)
+                    .take(MAX_LINE as u64 + 1)
+                    .read_until(b'\n', &mut buf)
+                {
+                    Ok(0) | Err(_) => break,
+                    Ok(_) => {}
                 }
-                let reply = answer(&line, &tx);
+                let reply = if buf.len() > MAX_LINE {
+                    while buf.last() != Some(&b'\n') {
+                        buf.clear();
+                        match (&mut r).take(MAX_LINE as u64).read_until(b'\n', &mut buf) {
+                            Ok(0) | Err(_) => break,
+                            Ok(_) => {}
+                        }
+                    }
+                    format!("error: request longer than {MAX_LINE} bytes; ignored")
+                } else {
+                    match std::str::from_utf8(&buf) {
+                        Ok(line) if line.trim().is_empty() => continue,
+                        Ok(line) => answer(line.trim_end_matches(['\n', '\r']), &tx),
+                        Err(_) => "error: the request is not UTF-8".to_owned(),
+                    }
+                };
                 let mut out = std::io::stdout().lock();
                 let _ = writeln!(out, "{reply}");
                 let _ = out.flush();
