@@ -513,7 +513,7 @@ impl Drop for Rig {
 fn relay_loop(path: &Path, mut out: Producer<CommandSample>, stop: &AtomicBool, st: &RelayStats) {
     let mut input: Option<Reader<CommandSample>> = None;
     let mut next_try = 0u64;
-    let mut idle = 0u32;
+    let mut idle = 0u64;
     while !stop.load(Ordering::Acquire) {
         let now = schemas::clock::mono_now_ns();
         out.beat(now);

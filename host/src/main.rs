@@ -303,6 +303,7 @@ fn recover(input: PathBuf, output: Option<PathBuf>, json: bool, force: bool) -> 
             input.display(),
             rep.stopped
                 .as_ref()
+                .or(rep.damage.first())
                 .map(|w| format!(" ({w})"))
                 .unwrap_or_default()
         );
