@@ -43,7 +43,10 @@ fn device_threads_take_the_scenario_priority() {
     let seen = loop {
         let t = threads();
         let fifo = |name: &str| t.iter().any(|(n, p)| n.starts_with(name) && *p == 1);
-        if want.iter().all(|w| fifo(w)) || Instant::now() > deadline {
+        // A new thread names itself when it first runs: until then it shows its
+        // parent's name, so the renderer is waited for too.
+        let render = t.iter().any(|(n, _)| n == "camera-render");
+        if (render && want.iter().all(|w| fifo(w))) || Instant::now() > deadline {
             break t;
         }
         std::thread::yield_now();
