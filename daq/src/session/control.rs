@@ -101,6 +101,47 @@ pub const MAX_LINE: usize = 4096;
 /// Control connections served at once; more are answered with an error and closed.
 pub const MAX_CONNECTIONS: usize = 16;
 
+/// What one bounded read of a request line gave.
+enum LineRead {
+    /// End of input, or a read error.
+    End,
+    /// More than [`MAX_LINE`] bytes without a newline (the first `MAX_LINE + 1` read).
+    TooLong,
+    /// A whole line in the buffer.
+    Line,
+}
+
+/// Reads one request line into `buf`, never more than `MAX_LINE + 1` bytes.
+fn read_request(r: &mut impl BufRead, buf: &mut Vec<u8>) -> LineRead {
+    buf.clear();
+    match r.take(MAX_LINE as u64 + 1).read_until(b'\n', buf) {
+        Ok(0) | Err(_) => LineRead::End,
+        Ok(_) if buf.len() > MAX_LINE => LineRead::TooLong,
+        Ok(_) => LineRead::Line,
+    }
+}
+
+/// Skips the rest of an over-long line, `MAX_LINE` bytes at a time; true at end of input.
+fn skip_line(r: &mut impl BufRead, buf: &mut Vec<u8>) -> bool {
+    while buf.last() != Some(&b'\n') {
+        buf.clear();
+        match r.take(MAX_LINE as u64).read_until(b'\n', buf) {
+            Ok(0) | Err(_) => return true,
+            Ok(_) => {}
+        }
+    }
+    false
+}
+
+/// The reply to a request line; `None` for a blank one.
+fn reply_to(line: &[u8], tx: &CommandTx) -> Option<String> {
+    match std::str::from_utf8(line) {
+        Ok(l) if l.trim().is_empty() => None,
+        Ok(l) => Some(answer(l.trim_end_matches(['\n', '\r']), tx)),
+        Err(_) => Some("error: the request is not UTF-8".to_owned()),
+    }
+}
+
 /// One connection: a reply line per request line, until it closes or sends a line
 /// longer than [`MAX_LINE`] (refused without being held in memory).
 fn serve_connection(conn: UnixStream, tx: &CommandTx, active: &AtomicUsize) {
@@ -118,22 +159,16 @@ fn serve_connection(conn: UnixStream, tx: &CommandTx, active: &AtomicUsize) {
     let Ok(mut w) = w else { return };
     let mut buf = Vec::with_capacity(256);
     loop {
-        buf.clear();
-        match (&mut r)
-            .take(MAX_LINE as u64 + 1)
-            .read_until(b'\n', &mut buf)
-        {
-            Ok(0) | Err(_) => return,
-            Ok(_) => {}
-        }
-        if buf.len() > MAX_LINE {
-            let _ = writeln!(w, "error: request longer than {MAX_LINE} bytes; closing");
-            return;
-        }
-        let reply = match std::str::from_utf8(&buf) {
-            Ok(line) if line.trim().is_empty() => continue,
-            Ok(line) => answer(line.trim_end_matches(['\n', '\r']), tx),
-            Err(_) => "error: the request is not UTF-8".to_owned(),
+        let reply = match read_request(&mut r, &mut buf) {
+            LineRead::End => return,
+            LineRead::TooLong => {
+                let _ = writeln!(w, "error: request longer than {MAX_LINE} bytes; closing");
+                return;
+            }
+            LineRead::Line => match reply_to(&buf, tx) {
+                Some(reply) => reply,
+                None => continue,
+            },
         };
         if writeln!(w, "{reply}").is_err() {
             return;
@@ -195,29 +230,18 @@ pub fn serve_stdin(tx: CommandTx) {
             loop {
                 // Bounded as a socket connection is; an over-long line is refused and
                 // skipped to its end, and the operator's terminal stays open.
-                buf.clear();
-                match (&mut r)
-                    .take(MAX_LINE as u64 + 1)
-                    .read_until(b'\n', &mut buf)
-                {
-                    Ok(0) | Err(_) => break,
-                    Ok(_) => {}
-                }
-                let reply = if buf.len() > MAX_LINE {
-                    while buf.last() != Some(&b'\n') {
-                        buf.clear();
-                        match (&mut r).take(MAX_LINE as u64).read_until(b'\n', &mut buf) {
-                            Ok(0) | Err(_) => break,
-                            Ok(_) => {}
+                let reply = match read_request(&mut r, &mut buf) {
+                    LineRead::End => break,
+                    LineRead::TooLong => {
+                        if skip_line(&mut r, &mut buf) {
+                            break;
                         }
+                        format!("error: request longer than {MAX_LINE} bytes; ignored")
                     }
-                    format!("error: request longer than {MAX_LINE} bytes; ignored")
-                } else {
-                    match std::str::from_utf8(&buf) {
-                        Ok(line) if line.trim().is_empty() => continue,
-                        Ok(line) => answer(line.trim_end_matches(['\n', '\r']), &tx),
-                        Err(_) => "error: the request is not UTF-8".to_owned(),
-                    }
+                    LineRead::Line => match reply_to(&buf, &tx) {
+                        Some(reply) => reply,
+                        None => continue,
+                    },
                 };
                 let mut out = std::io::stdout().lock();
                 let _ = writeln!(out, "{reply}");
