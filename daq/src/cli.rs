@@ -122,6 +122,11 @@ struct RecordArgs {
     /// Folder of the shared-memory rings (overrides session.ring_dir).
     #[arg(long)]
     ring_dir: Option<PathBuf>,
+    /// Share the session with this lab group, a name or a number (overrides
+    /// session.group): its members may read the rings and recordings and drive the
+    /// control socket; commanding the arm stays with you.
+    #[arg(long, value_name = "GROUP", value_parser = crate::ring::group::LabGroup::resolve)]
+    group: Option<crate::ring::group::LabGroup>,
     /// Refuse to start, and end, an episode below this much free disk, MiB (overrides
     /// recorder.min_free_mib).
     #[arg(long)]
@@ -387,6 +392,12 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
     }
     if let Some(r) = &a.ring_dir {
         cfg.session.ring_dir = r.clone();
+    }
+    if let Some(g) = &a.group {
+        cfg.session.group = Some(g.clone());
+        cfg.session
+            .check_group()
+            .map_err(|e| anyhow::anyhow!("--group: {e}"))?;
     }
     if let Some(p) = a.rt_priority {
         cfg.session.rt_priority = p;

@@ -75,6 +75,37 @@ pub struct SessionConfig {
     /// `SCHED_FIFO` priority of the driver threads (1–99; 0 = the normal scheduler).
     /// Below the policy runner's control thread (50): it must never wait for a driver.
     pub rt_priority: i32,
+    /// A lab group to share the session with (a name or a number; this user must be in
+    /// it): its members may read the rings and the recordings and drive the control
+    /// socket (rings 0640, their folder 0750, socket 0660, session folder setgid 2750).
+    /// Commanding the arm stays with this user: the command relay attaches only a
+    /// command ring of this user's. Unset: nobody but this user (and root).
+    pub group: Option<crate::ring::group::LabGroup>,
+}
+
+impl SessionConfig {
+    /// This user must be in `group`, or daq cannot give its files to it.
+    pub fn check_group(&self) -> Result<(), String> {
+        let Some(g) = &self.group else { return Ok(()) };
+        // SAFETY: geteuid(2) cannot fail.
+        let uid = unsafe { libc::geteuid() };
+        if g.has_member(uid) {
+            return Ok(());
+        }
+        Err(format!(
+            "session.group = {:?}: this user (uid {uid}) is not a member, so daq cannot \
+             give its files to it; `id` shows your groups (`sudo usermod -aG {} $USER`, \
+             then log in again)",
+            g.name, g.name
+        ))
+    }
+
+    /// The ring access the group gives (none without one).
+    pub fn ring_access(&self) -> crate::ring::ShmAccess {
+        crate::ring::ShmAccess {
+            group: self.group.as_ref().map(|g| g.gid),
+        }
+    }
 }
 
 impl Default for SessionConfig {
@@ -85,6 +116,7 @@ impl Default for SessionConfig {
             operator: String::new(),
             tissue: String::new(),
             rt_priority: 40,
+            group: None,
         }
     }
 }
@@ -794,6 +826,7 @@ impl RigConfig {
                 ))
             })?;
         }
+        self.session.check_group().map_err(invalid)?;
         if !(0..=99).contains(&self.session.rt_priority) {
             return Err(invalid(format!(
                 "session.rt_priority = {} must be 0 (the normal scheduler) to 99",

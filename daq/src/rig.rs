@@ -139,6 +139,7 @@ pub struct Rig {
 struct Builder<'a> {
     dir: &'a Path,
     session: &'a str,
+    access: ShmAccess,
     rings: Vec<(Stream, PathBuf)>,
 }
 
@@ -149,12 +150,11 @@ impl Builder<'_> {
         capacity: usize,
     ) -> Result<Producer<T>, RigError> {
         let path = stream.path(self.dir, self.session);
-        let p = Producer::create(&path, capacity, ShmAccess::default()).map_err(|source| {
-            RigError::Ring {
+        let p =
+            Producer::create(&path, capacity, self.access).map_err(|source| RigError::Ring {
                 path: path.clone(),
                 source,
-            }
-        })?;
+            })?;
         self.rings.push((stream, path));
         Ok(p)
     }
@@ -218,7 +218,7 @@ impl Builder<'_> {
             &path,
             c.slots,
             c.max_frame_kib * 1024,
-            ShmAccess::default(),
+            self.access,
         )
         .map_err(|source| RigError::Ring {
             path: path.clone(),
@@ -353,6 +353,7 @@ impl Rig {
         let mut b = Builder {
             dir,
             session,
+            access: cfg.session.ring_access(),
             rings: Vec::new(),
         };
         let cap = cfg.commands.ring_capacity;

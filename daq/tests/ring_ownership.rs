@@ -127,3 +127,35 @@ fn another_user_cannot_plant_a_ring_in_the_ring_folder() {
     assert!(!st.success(), "nobody created {}", planted.display());
     assert!(!planted.exists());
 }
+
+/// With a session group, a reader also trusts a ring that a member made for the group,
+/// and still nothing else: not a member's ring outside the group, not a ring given to
+/// the group by someone outside it.
+#[test]
+fn a_reader_trusts_another_users_ring_only_through_the_session_group() {
+    if !is_root() {
+        eprintln!("skipped: rings of other users need root to chown (not root here)");
+        return;
+    }
+    let t = TempDir::new("trust");
+    let path = t.0.join("wrench");
+    let nogroup = ShmAccess {
+        group: Some(NOBODY),
+    };
+    let _p = Producer::<CommandSample>::create(&path, 8, nogroup).unwrap();
+    let open = |trust| Reader::<CommandSample>::open_trusting(&path, Start::Next, trust);
+    // nobody's ring for nogroup (nobody's primary group).
+    std::os::unix::fs::chown(&path, Some(NOBODY), Some(NOBODY)).unwrap();
+    assert!(matches!(
+        open(ShmAccess::default()),
+        Err(RingError::NotOwned { .. })
+    ));
+    open(nogroup).unwrap();
+    // Given to the group by a user outside it (uid 65533 has no account).
+    std::os::unix::fs::chown(&path, Some(NOBODY - 1), Some(NOBODY)).unwrap();
+    let e = open(nogroup).err().unwrap();
+    assert!(e.to_string().contains("session's group 65534"), "{e}");
+    // A member's ring that does not carry the group.
+    std::os::unix::fs::chown(&path, Some(NOBODY), Some(0)).unwrap();
+    assert!(open(nogroup).is_err());
+}

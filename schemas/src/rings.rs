@@ -14,10 +14,36 @@ use std::path::{Path, PathBuf};
 /// ring before the runner (and have its commands sent to the arm) or lock a ring path
 /// so that daq cannot start. The same for every process of one user, so daq and the
 /// runner agree on it without being told.
+///
+/// That name can itself be taken first by another user (a file, a link, or a folder
+/// that is not this user's). Then, where the login provides one, the private
+/// `$XDG_RUNTIME_DIR/forceact` (`/run/user/<uid>`, which no one else can enter) is used
+/// instead; every process of the user makes the same choice from the same facts.
+/// Without it, the taken name is returned and daq refuses it, saying why.
 pub fn default_dir() -> PathBuf {
     // SAFETY: geteuid(2) cannot fail and touches no memory.
     let uid = unsafe { libc::geteuid() };
-    PathBuf::from(format!("/dev/shm/forceact-{uid}"))
+    let shm = PathBuf::from(format!("/dev/shm/forceact-{uid}"));
+    let found = std::fs::symlink_metadata(&shm).ok().map(|m| {
+        use std::os::unix::fs::MetadataExt;
+        (m.file_type().is_dir(), m.uid(), m.mode())
+    });
+    choose_dir(shm, found, uid, std::env::var_os("XDG_RUNTIME_DIR"))
+}
+
+/// [`default_dir`]'s choice, from what is at the `/dev/shm` name (is a folder, owner,
+/// mode) and the runtime folder.
+fn choose_dir(
+    shm: PathBuf,
+    found: Option<(bool, u32, u32)>,
+    uid: u32,
+    runtime: Option<std::ffi::OsString>,
+) -> PathBuf {
+    let taken = found.is_some_and(|(dir, owner, mode)| !dir || owner != uid || mode & 0o022 != 0);
+    match runtime.filter(|r| taken && Path::new(r).is_absolute()) {
+        Some(r) => PathBuf::from(r).join("forceact"),
+        None => shm,
+    }
 }
 
 /// What an arm publishes (one ring each).
@@ -121,6 +147,29 @@ impl std::fmt::Display for Stream {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_taken_shm_folder_sends_the_rings_to_the_runtime_folder() {
+        let shm = || PathBuf::from("/dev/shm/forceact-1000");
+        let run = || Some(std::ffi::OsString::from("/run/user/1000"));
+        let ours = Some((true, 1000, 0o40700));
+        // Missing, or ours and private: the /dev/shm name.
+        assert_eq!(choose_dir(shm(), None, 1000, run()), shm());
+        assert_eq!(choose_dir(shm(), ours, 1000, run()), shm());
+        // Another user's folder, one others may write, or a file/link: the runtime one.
+        let fallback = PathBuf::from("/run/user/1000/forceact");
+        for taken in [
+            (true, 1001, 0o40700),
+            (true, 1000, 0o41777),
+            (false, 1000, 0o120777),
+        ] {
+            assert_eq!(choose_dir(shm(), Some(taken), 1000, run()), fallback);
+            // No runtime folder (or a relative one): the taken name, which daq refuses.
+            assert_eq!(choose_dir(shm(), Some(taken), 1000, None), shm());
+            let rel = Some(std::ffi::OsString::from("run"));
+            assert_eq!(choose_dir(shm(), Some(taken), 1000, rel), shm());
+        }
+    }
 
     #[test]
     fn names_round_trip_and_match_the_ring_paths() {

@@ -42,7 +42,7 @@ pub enum RingError {
     Geometry { path: PathBuf, why: String },
     #[error("invalid ring parameters: {0}")]
     Parameters(String),
-    #[error("ring folder {path}: {why}; rings must live in a folder only their user can write (the default, /dev/shm/forceact-<uid>, is made so)")]
+    #[error("ring folder {path}: {why}; rings must live in a folder only their user can write (the default, /dev/shm/forceact-<uid>, is made so; if another user took that name, run from a login with $XDG_RUNTIME_DIR or set session.ring_dir)")]
     UnsafeDir { path: PathBuf, why: String },
     #[error("ring {path}: {why}; only rings of this user (or root) are attached, so no other local user can feed or command through one")]
     NotOwned { path: PathBuf, why: String },

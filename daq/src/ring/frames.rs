@@ -158,13 +158,24 @@ impl<M: Sample> FrameReader<M> {
     /// Opens a shared-memory frame pool read-only, checking its header.
     #[cfg(not(loom))]
     pub fn open(path: impl AsRef<Path>, start: Start) -> Result<Self, RingError> {
+        Self::open_trusting(path, start, super::ShmAccess::default())
+    }
+
+    /// [`FrameReader::open`], also trusting a pool that a member of `trust.group` made
+    /// for the group (see [`super::Reader::open_trusting`]).
+    #[cfg(not(loom))]
+    pub fn open_trusting(
+        path: impl AsRef<Path>,
+        start: Start,
+        trust: super::ShmAccess,
+    ) -> Result<Self, RingError> {
         let expect = shm::Expect {
             kind: RingKind::Frames,
             type_id: M::TYPE_ID,
             type_name: M::NAME,
             elem_size: size_of::<M>() as u32,
         };
-        let (region, geo) = shm::open(path.as_ref(), &expect)?;
+        let (region, geo) = shm::open(path.as_ref(), &expect, trust)?;
         Ok(Self::new(Arc::new(Core::new(Arc::new(region), geo)), start))
     }
 

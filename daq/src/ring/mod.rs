@@ -12,6 +12,8 @@ mod core;
 mod error;
 pub mod frames;
 #[cfg(not(loom))]
+pub mod group;
+#[cfg(not(loom))]
 mod guard;
 mod layout;
 mod region;
@@ -221,13 +223,24 @@ impl<T: Sample> Reader<T> {
     /// not describe a ring of `T`.
     #[cfg(not(loom))]
     pub fn open(path: impl AsRef<Path>, start: Start) -> Result<Self, RingError> {
+        Self::open_trusting(path, start, ShmAccess::default())
+    }
+
+    /// [`Reader::open`], also trusting a ring that a member of `trust.group` made for
+    /// the group (a session shared with a lab group, `session.group`).
+    #[cfg(not(loom))]
+    pub fn open_trusting(
+        path: impl AsRef<Path>,
+        start: Start,
+        trust: ShmAccess,
+    ) -> Result<Self, RingError> {
         let expect = shm::Expect {
             kind: RingKind::Samples,
             type_id: T::TYPE_ID,
             type_name: T::NAME,
             elem_size: size_of::<T>() as u32,
         };
-        let (region, geo) = shm::open(path.as_ref(), &expect)?;
+        let (region, geo) = shm::open(path.as_ref(), &expect, trust)?;
         Ok(Self::new(Arc::new(Core::new(Arc::new(region), geo)), start))
     }
 

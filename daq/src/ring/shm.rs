@@ -6,15 +6,19 @@ use super::error::RingError;
 use super::layout::*;
 use super::region::Region;
 use super::sync::Ordering;
+use std::ffi::{CStr, CString};
 use std::fs::{File, OpenOptions, Permissions};
-use std::os::fd::AsRawFd;
+use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+use std::os::unix::ffi::OsStrExt;
 use std::os::unix::fs::{DirBuilderExt, MetadataExt, OpenOptionsExt, PermissionsExt};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// Who may read a ring file. Only the producer ever writes it.
+/// Who may read a ring file (for a producer), or whose rings to trust (for a reader).
+/// Only the producer ever writes it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct ShmAccess {
-    /// Also let this group read the ring (mode 0640 instead of 0600).
+    /// Also let this group read the ring (mode 0640 instead of 0600, the folder 0750);
+    /// a reader trusts rings of this group's members.
     pub group: Option<u32>,
 }
 
@@ -35,42 +39,123 @@ fn euid() -> u32 {
     unsafe { libc::geteuid() }
 }
 
-/// Makes `dir` (mode 0700) if it is missing, and checks that it is a real folder of
-/// this user that no one else can write: else another user could plant or lock files
-/// under the predictable ring names.
+/// Makes `dir` (mode 0700, or 0750 for a group) if it is missing, and checks that it is
+/// a real folder of this user that no one else can write: else another user could plant
+/// or lock files under the predictable ring names. With a group, the folder is given to
+/// it so its members can reach the rings (they still cannot write there).
 pub fn ensure_private_dir(dir: &Path) -> Result<(), RingError> {
-    let unsafe_dir = |why: String| RingError::UnsafeDir {
-        path: dir.to_owned(),
-        why,
-    };
-    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
-        Err(e) => return Err(unsafe_dir(format!("cannot create it: {e}"))),
-    }
-    check_private_dir(dir).map_err(unsafe_dir)
+    open_private_dir(dir, ShmAccess::default()).map(drop)
 }
 
 /// Why an existing `dir` is no place for rings, if it is not (see [`ensure_private_dir`]).
 pub fn check_private_dir(dir: &Path) -> Result<(), String> {
-    let m = std::fs::symlink_metadata(dir).map_err(|e| e.to_string())?;
-    if !m.file_type().is_dir() {
-        return Err("not a folder (a symbolic link or a file)".into());
+    let fd = open_dir(dir).map_err(|e| dir_open_why(&e))?;
+    check_dir_fd(&fd).map(drop)
+}
+
+/// The folder itself, never a symbolic link planted in its place; every check and every
+/// file made afterwards goes through this descriptor, so a swap after the check changes
+/// nothing.
+fn open_dir(dir: &Path) -> std::io::Result<OwnedFd> {
+    let c = CString::new(dir.as_os_str().as_bytes())
+        .map_err(|_| std::io::Error::from(std::io::ErrorKind::InvalidInput))?;
+    // SAFETY: a valid C string; open(2) only reads it.
+    let fd = unsafe {
+        libc::open(
+            c.as_ptr(),
+            libc::O_RDONLY | libc::O_DIRECTORY | libc::O_NOFOLLOW | libc::O_CLOEXEC,
+        )
+    };
+    if fd < 0 {
+        return Err(std::io::Error::last_os_error());
     }
-    if m.uid() != euid() {
+    // SAFETY: a descriptor open(2) just returned, owned by nobody else.
+    Ok(unsafe { OwnedFd::from_raw_fd(fd) })
+}
+
+fn dir_open_why(e: &std::io::Error) -> String {
+    match e.raw_os_error() {
+        Some(libc::ELOOP) | Some(libc::ENOTDIR) => {
+            "not a folder (a symbolic link or a file)".into()
+        }
+        _ => e.to_string(),
+    }
+}
+
+fn fstat(fd: &impl AsRawFd) -> std::io::Result<libc::stat> {
+    // SAFETY: an all-zero stat is a valid out-parameter; the descriptor is open.
+    let mut st: libc::stat = unsafe { std::mem::zeroed() };
+    if unsafe { libc::fstat(fd.as_raw_fd(), &mut st) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(st)
+}
+
+fn check_dir_fd(fd: &OwnedFd) -> Result<libc::stat, String> {
+    let st = fstat(fd).map_err(|e| e.to_string())?;
+    if st.st_uid != euid() {
         return Err(format!(
             "owned by uid {}, not by this user (uid {})",
-            m.uid(),
+            st.st_uid,
             euid()
         ));
     }
-    if m.mode() & 0o022 != 0 {
+    if st.st_mode & 0o022 != 0 {
         return Err(format!(
             "mode {:o}: other users can create files in it",
-            m.mode() & 0o7777
+            st.st_mode & 0o7777
         ));
     }
-    Ok(())
+    Ok(st)
+}
+
+/// [`ensure_private_dir`], keeping the folder's descriptor for the files made in it.
+fn open_private_dir(dir: &Path, access: ShmAccess) -> Result<OwnedFd, RingError> {
+    let unsafe_dir = |why: String| RingError::UnsafeDir {
+        path: dir.to_owned(),
+        why,
+    };
+    let mode = if access.group.is_some() { 0o750 } else { 0o700 };
+    match std::fs::DirBuilder::new().mode(mode).create(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(unsafe_dir(format!("cannot create it: {e}"))),
+    }
+    let fd = open_dir(dir).map_err(|e| unsafe_dir(dir_open_why(&e)))?;
+    let st = check_dir_fd(&fd).map_err(unsafe_dir)?;
+    if let Some(gid) = access.group {
+        // The group may enter (to open the rings it may read) but never write.
+        let want = (st.st_mode & 0o7777 & !0o022) | 0o050;
+        // SAFETY: an open descriptor of a folder this user owns (checked above).
+        let ok = (st.st_gid == gid || unsafe { libc::fchown(fd.as_raw_fd(), u32::MAX, gid) } == 0)
+            && (st.st_mode & 0o7777 == want
+                || unsafe { libc::fchmod(fd.as_raw_fd(), want as libc::mode_t) } == 0);
+        if !ok {
+            return Err(unsafe_dir(format!(
+                "cannot give it to group {gid}: {}",
+                std::io::Error::last_os_error()
+            )));
+        }
+    }
+    Ok(fd)
+}
+
+/// Opens `name` inside the folder `dir` without following a symbolic link.
+fn open_at(dir: &OwnedFd, name: &CStr, flags: libc::c_int, mode: u32) -> std::io::Result<File> {
+    // SAFETY: an open folder descriptor and a valid C string.
+    let fd = unsafe {
+        libc::openat(
+            dir.as_raw_fd(),
+            name.as_ptr(),
+            flags | libc::O_NOFOLLOW | libc::O_CLOEXEC,
+            mode as libc::c_uint,
+        )
+    };
+    if fd < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    // SAFETY: a descriptor openat(2) just returned, owned by nobody else.
+    Ok(File::from(unsafe { OwnedFd::from_raw_fd(fd) }))
 }
 
 /// Tries to take the producer's exclusive lock; false if another process holds it.
@@ -91,16 +176,23 @@ fn try_lock(file: &File) -> std::io::Result<bool> {
 /// Creates (or replaces a dead producer's) ring file and maps it read-write.
 ///
 /// The file is built under a temporary name and renamed into place, so a reader that
-/// opens `path` always finds a complete header.
+/// opens `path` always finds a complete header. Both names are reached through the
+/// checked folder's descriptor ([`open_private_dir`]).
 pub(crate) fn create(path: &Path, geo: &Geometry, access: ShmAccess) -> Result<Region, RingError> {
     let create_err = |source| RingError::Create {
         path: path.to_owned(),
         source,
     };
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        ensure_private_dir(dir)?;
-    }
-    if let Ok(old) = File::open(path) {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let dirfd = open_private_dir(dir, access)?;
+    let name = path
+        .file_name()
+        .and_then(|n| CString::new(n.as_bytes()).ok())
+        .ok_or_else(|| create_err(std::io::Error::from(std::io::ErrorKind::InvalidInput)))?;
+    if let Ok(old) = open_at(&dirfd, &name, libc::O_RDONLY, 0) {
         if !try_lock(&old).map_err(create_err)? {
             let pid = pid_of(&old).unwrap_or(0);
             return Err(RingError::InUse {
@@ -111,16 +203,17 @@ pub(crate) fn create(path: &Path, geo: &Geometry, access: ShmAccess) -> Result<R
         // Unlocked: its producer is gone. The rename below replaces it; readers still
         // mapping the old file see its heartbeat stop.
     }
-    let tmp = tmp_name(path);
-    let file = OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create_new(true)
-        .mode(access.mode())
-        .open(&tmp)
-        .map_err(create_err)?;
+    let tmp = tmp_name(&name);
+    let file = open_at(
+        &dirfd,
+        &tmp,
+        libc::O_RDWR | libc::O_CREAT | libc::O_EXCL,
+        access.mode(),
+    )
+    .map_err(create_err)?;
     let cleanup = |e: std::io::Error| {
-        let _ = std::fs::remove_file(&tmp);
+        // SAFETY: an open folder descriptor and a valid C string.
+        unsafe { libc::unlinkat(dirfd.as_raw_fd(), tmp.as_ptr(), 0) };
         create_err(e)
     };
     // The umask may have narrowed the mode; set it exactly.
@@ -146,14 +239,25 @@ pub(crate) fn create(path: &Path, geo: &Geometry, access: ShmAccess) -> Result<R
         std::process::id() as u64,
         schemas::clock::mono_now_ns(),
     );
-    std::fs::rename(&tmp, path).map_err(cleanup)?;
+    // SAFETY: an open folder descriptor (both ends) and valid C strings.
+    let rc = unsafe {
+        libc::renameat(
+            dirfd.as_raw_fd(),
+            tmp.as_ptr(),
+            dirfd.as_raw_fd(),
+            name.as_ptr(),
+        )
+    };
+    if rc != 0 {
+        return Err(cleanup(std::io::Error::last_os_error()));
+    }
     Ok(region)
 }
 
-fn tmp_name(path: &Path) -> PathBuf {
-    let mut name = path.file_name().unwrap_or_default().to_owned();
-    name.push(format!(".tmp{}", std::process::id()));
-    path.with_file_name(name)
+fn tmp_name(name: &CStr) -> CString {
+    let mut t = name.to_bytes().to_vec();
+    t.extend_from_slice(format!(".tmp{}", std::process::id()).as_bytes());
+    CString::new(t).expect("a file name has no NUL")
 }
 
 /// Reserves the file's blocks (tmpfs allocates on first write).
@@ -182,7 +286,14 @@ pub(crate) struct Expect {
 }
 
 /// Opens a ring file read-only and checks its header against `expect`.
-pub(crate) fn open(path: &Path, expect: &Expect) -> Result<(Region, Geometry), RingError> {
+///
+/// A ring is trusted if this user or root made it, or, with `trust.group`, a member of
+/// that group whose file carries the group (only members can give a file to a group).
+pub(crate) fn open(
+    path: &Path,
+    expect: &Expect,
+    trust: ShmAccess,
+) -> Result<(Region, Geometry), RingError> {
     // Not through a symbolic link: the file itself is checked below.
     let file = OpenOptions::new()
         .read(true)
@@ -200,12 +311,22 @@ pub(crate) fn open(path: &Path, expect: &Expect) -> Result<(Region, Geometry), R
         path: path.to_owned(),
         why,
     };
-    if meta.uid() != euid() && meta.uid() != 0 {
-        return Err(not_owned(format!(
-            "owned by uid {}, not by this user (uid {})",
-            meta.uid(),
-            euid()
-        )));
+    let by_group = |gid: u32| meta.gid() == gid && super::group::in_group(meta.uid(), gid);
+    if meta.uid() != euid() && meta.uid() != 0 && !trust.group.is_some_and(by_group) {
+        return Err(not_owned(match trust.group {
+            None => format!(
+                "owned by uid {}, not by this user (uid {})",
+                meta.uid(),
+                euid()
+            ),
+            Some(g) => format!(
+                "owned by uid {} (group {}), neither this user (uid {}) nor a member of \
+                 the session's group {g} whose file carries it",
+                meta.uid(),
+                meta.gid(),
+                euid()
+            ),
+        }));
     }
     if meta.mode() & 0o022 != 0 {
         return Err(not_owned(format!(

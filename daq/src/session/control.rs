@@ -3,6 +3,7 @@
 //! `<session dir>/control.sock` and, when stdin is not a terminal, on stdin/stdout.
 
 use crate::live::CommandTx;
+use crate::ring::group::LabGroup;
 use schemas::control::{parse_line, Command, Reply};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::fd::AsRawFd;
@@ -45,8 +46,13 @@ fn answer(line: &str, tx: &CommandTx) -> String {
     }
 }
 
-/// Serves the socket at `path` (replacing a stale one) until the process ends.
-pub fn serve_socket(path: &Path, tx: CommandTx) -> std::io::Result<PathBuf> {
+/// Serves the socket at `path` (replacing a stale one) until the process ends, to this
+/// user, root, and the members of `group`.
+pub fn serve_socket(
+    path: &Path,
+    tx: CommandTx,
+    group: Option<LabGroup>,
+) -> std::io::Result<PathBuf> {
     if path.exists() {
         if UnixStream::connect(path).is_ok() {
             return Err(std::io::Error::new(
@@ -56,13 +62,18 @@ pub fn serve_socket(path: &Path, tx: CommandTx) -> std::io::Result<PathBuf> {
         }
         std::fs::remove_file(path)?;
     }
-    // Only the owner drives a session: the socket is born 0600, whatever the umask, with
-    // no moment at which it has a wider mode.
+    // Only the owner (and the group) drive a session: the socket is born 0600 (0660),
+    // whatever the umask, with no moment at which it has a wider mode. Until the chown
+    // below it carries this user's primary group; the peer check turns those away.
+    let mask = if group.is_some() { 0o117 } else { 0o177 };
     // SAFETY: umask(2) only swaps the process's file-mode mask.
-    let old = unsafe { libc::umask(0o177) };
+    let old = unsafe { libc::umask(mask) };
     let bound = UnixListener::bind(path);
     unsafe { libc::umask(old) };
     let l = bound?;
+    if let Some(g) = &group {
+        std::os::unix::fs::chown(path, None, Some(g.gid))?;
+    }
     let active = Arc::new(AtomicUsize::new(0));
     std::thread::Builder::new()
         .name("control-sock".into())
@@ -71,7 +82,7 @@ pub fn serve_socket(path: &Path, tx: CommandTx) -> std::io::Result<PathBuf> {
                 let Ok(mut conn) = conn else { continue };
                 // The mode keeps others out; the peer's credentials say so again (root
                 // may always connect, as it may always read the rings).
-                if !peer_is_owner(&conn) {
+                if !peer_may_drive(&conn, group.as_ref()) {
                     let _ = writeln!(conn, "error: this session belongs to another user");
                     continue;
                 }
@@ -176,8 +187,9 @@ fn serve_connection(conn: UnixStream, tx: &CommandTx, active: &AtomicUsize) {
     }
 }
 
-/// Whether the connected process runs as this process's user (or as root).
-fn peer_is_owner(conn: &UnixStream) -> bool {
+/// Whether the connected process runs as this process's user, as root, or as a member
+/// of the session's group.
+fn peer_may_drive(conn: &UnixStream, group: Option<&LabGroup>) -> bool {
     let mut cred = libc::ucred {
         pid: 0,
         uid: u32::MAX,
@@ -195,7 +207,10 @@ fn peer_is_owner(conn: &UnixStream) -> bool {
         )
     };
     // SAFETY: geteuid(2) cannot fail.
-    r == 0 && (cred.uid == unsafe { libc::geteuid() } || cred.uid == 0)
+    r == 0
+        && (cred.uid == unsafe { libc::geteuid() }
+            || cred.uid == 0
+            || group.is_some_and(|g| g.has_member(cred.uid)))
 }
 
 /// Turns SIGTERM, SIGINT and SIGHUP (`systemctl stop`, Ctrl-C without the monitor, a

@@ -106,7 +106,22 @@ pub fn run(
     }
     // A folder made earlier (by the monitor's log, or by hand) gets the mode daq gives
     // its own: the owner's and the group's, nobody else's.
-    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o750))
+    // With a lab group the folder is the group's and setgid, so every file daq writes in
+    // it (0640 by the umask) is readable by the group and nobody else.
+    let mode = match &cfg.session.group {
+        Some(g) => {
+            std::os::unix::fs::chown(&dir, None, Some(g.gid)).with_context(|| {
+                format!(
+                    "cannot give the session folder {} to group {}",
+                    dir.display(),
+                    g.name
+                )
+            })?;
+            0o2750
+        }
+        None => 0o750,
+    };
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(mode))
         .with_context(|| format!("cannot restrict the session folder {}", dir.display()))?;
     let wall = WallOffset::measure();
     let mut idx = SessionIndex {
@@ -138,7 +153,7 @@ pub fn run(
 
     let (tx, rx) = std::sync::mpsc::channel::<control::Request>();
     let sock = dir.join("control.sock");
-    control::serve_socket(&sock, tx.clone()).with_context(|| {
+    control::serve_socket(&sock, tx.clone(), cfg.session.group.clone()).with_context(|| {
         format!(
             "cannot serve the control socket {}; is another daq using this session folder?",
             sock.display()
