@@ -364,6 +364,52 @@ fn check_device_loss(f: &mut Findings, s: &Scan, max_share: f64) {
     let (errors, warnings) = device_loss(s, max_share);
     f.errors.extend(errors);
     f.warnings.extend(warnings);
+    f.warnings.extend(refused(s));
+}
+
+/// Messages of `topic`, or of the image topic under a camera's eye (`/camera/left`).
+fn received(s: &Scan, topic: &str) -> u64 {
+    s.channels
+        .values()
+        .find(|c| {
+            c.topic == topic
+                || c.topic
+                    .strip_prefix(topic)
+                    .is_some_and(|rest| rest.starts_with('/'))
+        })
+        .map_or(0, |c| c.count)
+}
+
+/// What daq counted and dropped during the episode (`duplicates:` and `foreign:`
+/// metadata), and the frames a camera's clock skipped (`skipped:`; a camera slower
+/// than its rate also fails the rate check): warnings, worth seeing.
+fn refused(s: &Scan) -> Vec<String> {
+    let Some(m) = s.metadata.get(rec::META_EPISODE) else {
+        return Vec::new();
+    };
+    let mut out = Vec::new();
+    for (k, v) in m {
+        let n = v.parse::<u64>().unwrap_or(0);
+        if n == 0 {
+            continue;
+        }
+        if let Some(topic) = k.strip_prefix("duplicates:") {
+            out.push(format!("{topic}: {n} duplicated samples dropped by daq"));
+        } else if let Some(topic) = k.strip_prefix("foreign:") {
+            out.push(format!(
+                "{topic}: {n} datagrams from another sender than the device dropped by daq"
+            ));
+        } else if let Some(topic) = k.strip_prefix("skipped:") {
+            let got = received(s, topic);
+            out.push(format!(
+                "{topic}: the camera's clock skipped {n} frames ({:.1} % of the {} it \
+                 should have sent)",
+                n as f64 * 100.0 / (n + got).max(1) as f64,
+                n + got
+            ));
+        }
+    }
+    out
 }
 
 /// Streams whose device lost more than `max_share` of what it sent (errors), and the
@@ -381,11 +427,7 @@ pub fn device_loss(s: &Scan, max_share: f64) -> (Vec<String>, Vec<String>) {
         if lost == 0 {
             continue;
         }
-        let got = s
-            .channels
-            .values()
-            .find(|c| c.topic == topic)
-            .map_or(0, |c| c.count);
+        let got = received(s, topic);
         let share = lost as f64 / (lost + got) as f64;
         let line = format!(
             "{topic}: the device lost {lost} samples ({:.2} % of what it sent)",

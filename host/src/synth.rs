@@ -341,6 +341,7 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
             .iter()
             .map(|(t, n)| (t.name().to_owned(), *n))
             .collect(),
+        streams: BTreeMap::new(),
         ended_by: spec.ended_by,
         outcome: None,
     })

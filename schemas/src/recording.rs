@@ -148,12 +148,36 @@ pub struct EpisodeEntry {
     /// the F/T, `Timestamp` gaps of the arms' `measured_js`).
     #[serde(default)]
     pub device_lost: BTreeMap<String, u64>,
+    /// Per stream: how much of the episode it covered, and what daq refused from it.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub streams: BTreeMap<String, StreamHealth>,
     /// What ended it: anything but the operator cut it short.
     #[serde(default)]
     pub ended_by: EndedBy,
     /// The simulated rig's judge at the stop: how far the attempt got.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub outcome: Option<crate::sim_api::Outcome>,
+}
+
+/// One stream over one episode, beside its `messages`, `dropped` and `device_lost`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StreamHealth {
+    /// Seconds from the episode's start to its first and last sample; `None` if none
+    /// arrived. A stream that stopped early shows it here.
+    pub first_s: Option<f64>,
+    pub last_s: Option<f64>,
+    /// The same measurement received again (same sequence number or `Timestamp`),
+    /// dropped and not stored.
+    #[serde(default)]
+    pub duplicates: u64,
+    /// Datagrams from another sender than the pinned device, dropped.
+    #[serde(default)]
+    pub foreign: u64,
+    /// Frames a camera should have sent at its nominal rate by its own clock and did
+    /// not (dropped by the grabber or the network, or a source slower than its rate): a
+    /// camera has no sequence number for `device_lost` to count.
+    #[serde(default)]
+    pub skipped: u64,
 }
 
 /// `session.json`: what a session holds, rewritten (atomically) after every episode.

@@ -883,3 +883,80 @@ fn reordered_ft_datagrams_are_all_kept() {
     assert_eq!(dropped, 0, "records that arrived were thrown away");
     remove_rings(&session);
 }
+
+/// Per stream, `session.json` and the file's metadata say how much of the episode it
+/// covered, how many duplicates daq dropped, and how many frames the camera skipped
+/// (by its own clock: it has no sequence number for `device_lost`). A camera that stops mid-episode
+/// shows it in its coverage and `host validate` refuses the episode.
+#[test]
+fn each_stream_reports_its_coverage_duplicates_and_lost_frames() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("health");
+    let session = session_name("health");
+    let mut child = sim_daq(&out.0, &session, &[]);
+    let dir = out.0.join(&session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    let rings: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("rings.json")).unwrap()).unwrap();
+    let control = rings["sim_control"].as_str().unwrap().to_owned();
+    for (device, fault) in [
+        ("ati", r#""duplicate":0.05,"seed":6"#),
+        ("psm1", r#""duplicate":0.05,"seed":7"#),
+        ("camera", r#""loss":0.1,"seed":8"#),
+    ] {
+        let body = format!(r#"{{"device":"{device}",{fault}}}"#);
+        assert_eq!(post(&control, "/faults", &body), 200, "{body}");
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(ask(&sock, "start").starts_with("ok"));
+    std::thread::sleep(Duration::from_secs(4));
+    // The camera stops 4 s into a 6 s episode.
+    let stop = r#"{"device":"camera","stopped":true,"seed":8}"#;
+    assert_eq!(post(&control, "/faults", stop), 200);
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(ask(&sock, "stop").starts_with("ok"));
+    assert_eq!(ask(&sock, "quit"), "ok quitting");
+    assert!(child.0.wait().unwrap().success());
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    let e = &idx.episodes[0];
+    let scan = recover::scan(&std::fs::read(dir.join(&e.file)).unwrap());
+    let meta = scan.metadata(rec::META_EPISODE).unwrap();
+    println!("streams {:#?}\ndevice_lost {:?}", e.streams, e.device_lost);
+    let h = |s: &str| e.streams.get(s).copied().unwrap_or_else(|| panic!("no {s}"));
+    // Duplicates: 5 % of 800 F/T datagrams/s and of 100 arm datagrams/s over 6 s, and
+    // none on the arm without a fault. The file says what session.json says.
+    let (ati, psm1, psm2) = (h("/ati/wrench"), h("/psm1/measured_js"), h("/psm2/measured_js"));
+    assert!((120..=360).contains(&ati.duplicates), "{ati:?}");
+    assert!((10..=60).contains(&psm1.duplicates), "{psm1:?}");
+    assert_eq!(psm2.duplicates, 0);
+    assert_eq!(meta["duplicates:/ati/wrench"], ati.duplicates.to_string());
+    assert_eq!(meta["foreign:/psm1/measured_js"], "0");
+    // Skipped frames: the 10 % dropped at the source, at least (a debug build's
+    // renderer under a loaded machine also falls short of 30 Hz, which is skipping too).
+    // Received and skipped together are what 30 Hz gives over the span of the frames.
+    let cam = h("/camera/left");
+    let got = scan.counts()["/camera/left/image/compressed"];
+    let due = got + cam.skipped;
+    println!("camera: {got} frames recorded, {} skipped", cam.skipped);
+    assert!(cam.skipped * 100 >= due * 5, "{cam:?}: {got} received");
+    let span = cam.last_s.unwrap() - cam.first_s.unwrap();
+    assert!((due as f64 - span * 30.0).abs() <= span * 30.0 * 0.1 + 2.0, "{due} in {span} s");
+    assert_eq!(meta["skipped:/camera/left"], cam.skipped.to_string());
+    // Coverage: the F/T to the end; the camera stopped near 4 s of 6.
+    let (first, last) = (ati.first_s.unwrap(), ati.last_s.unwrap());
+    assert!(first < 0.05 && last > e.duration_s - 0.05, "{ati:?} of {}", e.duration_s);
+    let cam_last = cam.last_s.unwrap();
+    assert!((3.5..4.8).contains(&cam_last), "{cam:?}");
+    assert!(meta["coverage:/camera/left"].ends_with(&format!("{cam_last:.3}")));
+    // host's validation names the camera's coverage and loss, and the duplicates.
+    let found = host::check::validate_paths(&[dir.clone()], &Default::default()).unwrap();
+    let errors: Vec<&String> = found.iter().flat_map(|f| &f.errors).collect();
+    let warnings: Vec<&String> = found.iter().flat_map(|f| &f.warnings).collect();
+    let has = |v: &[&String], a: &str, b: &str| v.iter().any(|l| l.contains(a) && l.contains(b));
+    assert!(has(&errors, "/camera/left", "covers"), "{errors:?}");
+    assert!(has(&warnings, "/camera/left", "skipped"), "{warnings:?}");
+    assert!(has(&warnings, "/ati/wrench", "duplicated samples dropped"), "{warnings:?}");
+    remove_rings(&session);
+}

@@ -82,6 +82,8 @@ pub enum Event {
         jitter_us: BTreeMap<String, [f64; 3]>,
         /// Device-reported losses during the episode (RDT sequence gaps), per stream.
         device_lost: BTreeMap<String, u64>,
+        /// Coverage, duplicates and foreign datagrams, per stream.
+        streams: BTreeMap<String, rec::StreamHealth>,
         error: Option<String>,
         /// What ended it (the recorder itself on a write error or low disk).
         ended_by: rec::EndedBy,
@@ -150,7 +152,7 @@ impl Recorder {
                 msg: WrenchStamped::default(),
                 status: AtiStatus::default(),
                 last: WrenchSample::default(),
-                lost_at_start: 0,
+                at_start: DriverCounts::default(),
                 spark_next: 0,
             });
         }
@@ -173,7 +175,7 @@ impl Recorder {
                 state_msg: Default::default(),
                 last: JointSample::default(),
                 last_state: ArmStateSample::default(),
-                lost_at_start: 0,
+                at_start: DriverCounts::default(),
             });
         }
         let thread = {
@@ -261,8 +263,43 @@ struct WrenchIn {
     msg: WrenchStamped,
     status: AtiStatus,
     last: WrenchSample,
-    lost_at_start: u64,
+    /// The driver's counts when the episode started.
+    at_start: DriverCounts,
     spark_next: u64,
+}
+
+/// What a driver counted, at one moment: episode figures are differences of two.
+#[derive(Clone, Copy, Debug, Default)]
+struct DriverCounts {
+    lost: u64,
+    duplicates: u64,
+    foreign: u64,
+}
+
+impl DriverCounts {
+    fn ati(s: &crate::drivers::ati::AtiStats) -> Self {
+        DriverCounts {
+            lost: s.lost.load(Ordering::Relaxed),
+            duplicates: s.duplicates.load(Ordering::Relaxed),
+            foreign: s.foreign.load(Ordering::Relaxed),
+        }
+    }
+
+    fn psm(s: &crate::drivers::dvrk::PsmStats) -> Self {
+        DriverCounts {
+            lost: s.lost.load(Ordering::Relaxed),
+            duplicates: s.stale.load(Ordering::Relaxed),
+            foreign: s.foreign.load(Ordering::Relaxed),
+        }
+    }
+
+    fn since(self, start: DriverCounts) -> DriverCounts {
+        DriverCounts {
+            lost: self.lost.saturating_sub(start.lost),
+            duplicates: self.duplicates.saturating_sub(start.duplicates),
+            foreign: self.foreign.saturating_sub(start.foreign),
+        }
+    }
 }
 
 struct ArmIn {
@@ -282,8 +319,8 @@ struct ArmIn {
     state_msg: schemas::msgs::forceact_msgs::ArmState,
     last: JointSample,
     last_state: ArmStateSample,
-    /// The driver's `lost` when the episode started.
-    lost_at_start: u64,
+    /// The driver's counts when the episode started.
+    at_start: DriverCounts,
 }
 
 struct CamIn {
@@ -460,10 +497,10 @@ impl Worker {
         let w = episode::create_file(&path, &self.cfg, &topics, metadata, self.bytes.clone())
             .map_err(|e| e.to_string())?;
         if let Some(wi) = &mut self.inputs.wrench {
-            wi.lost_at_start = wi.stats.lost.load(Ordering::Relaxed);
+            wi.at_start = DriverCounts::ati(&wi.stats);
         }
         for a in &mut self.inputs.arms {
-            a.lost_at_start = a.stats.lost.load(Ordering::Relaxed);
+            a.at_start = DriverCounts::psm(&a.stats);
         }
         self.each_counter(|c| c.start_episode());
         self.ep = Some(Open {
@@ -520,18 +557,51 @@ impl Worker {
         for c in &self.inputs.cameras {
             put(&c.c);
         }
+        let mut streams: BTreeMap<String, rec::StreamHealth> = BTreeMap::new();
+        let episode_start = o.start;
+        let mut cover = |c: &StreamCounters, meta: &mut BTreeMap<String, String>| {
+            let rel = |t: u64| (t != 0).then(|| t.saturating_sub(episode_start) as f64 / 1e9);
+            let h = streams.entry(c.name.clone()).or_default();
+            h.first_s = rel(c.episode_first_t);
+            h.last_s = rel(c.episode_last_t);
+            meta.insert(
+                format!("coverage:{}", c.name),
+                match (h.first_s, h.last_s) {
+                    (Some(a), Some(b)) => format!("{a:.3}-{b:.3}"),
+                    _ => "none".into(),
+                },
+            );
+        };
         if let Some(w) = &self.inputs.wrench {
-            let lost = w.stats.lost.load(Ordering::Relaxed) - w.lost_at_start;
-            device_lost.insert(w.c.name.clone(), lost);
-            meta.insert("device_lost:/ati/wrench".into(), lost.to_string());
+            cover(&w.c, &mut meta);
         }
         for a in &self.inputs.arms {
-            let lost = a.stats.lost.load(Ordering::Relaxed) - a.lost_at_start;
-            meta.insert(
-                format!("device_lost:{}", a.c_measured.name),
-                lost.to_string(),
-            );
-            device_lost.insert(a.c_measured.name.clone(), lost);
+            cover(&a.c_measured, &mut meta);
+            cover(&a.c_setpoint, &mut meta);
+        }
+        for c in &self.inputs.cameras {
+            cover(&c.c, &mut meta);
+        }
+        let mut counted = |name: &str, d: DriverCounts, meta: &mut BTreeMap<String, String>| {
+            device_lost.insert(name.to_owned(), d.lost);
+            let h = streams.entry(name.to_owned()).or_default();
+            (h.duplicates, h.foreign) = (d.duplicates, d.foreign);
+            meta.insert(format!("device_lost:{name}"), d.lost.to_string());
+            meta.insert(format!("duplicates:{name}"), d.duplicates.to_string());
+            meta.insert(format!("foreign:{name}"), d.foreign.to_string());
+        };
+        if let Some(w) = &self.inputs.wrench {
+            counted(&w.c.name, DriverCounts::ati(&w.stats).since(w.at_start), &mut meta);
+        }
+        for a in &self.inputs.arms {
+            let d = DriverCounts::psm(&a.stats).since(a.at_start);
+            counted(&a.c_measured.name, d, &mut meta);
+        }
+        // A camera has no sequence number: what its own clock says it skipped.
+        for c in &self.inputs.cameras {
+            let n = c.c.episode_skipped();
+            streams.entry(c.c.name.clone()).or_default().skipped = n;
+            meta.insert(format!("skipped:{}", c.c.name), n.to_string());
         }
         meta.extend(std::mem::take(&mut o.extra));
         let messages = o.w.message_counts();
@@ -560,6 +630,7 @@ impl Worker {
             dropped,
             jitter_us: jitter,
             device_lost,
+            streams,
             error,
             ended_by: o.ended_by,
         });
@@ -946,6 +1017,7 @@ fn drain_camera(cam: &mut CamIn, ep: &mut Option<Open>, wall: WallOffset) -> usi
         let t = f.meta.t_mono_ns;
         let rec_on = in_episode(ep, t);
         cam.c.sample(t, f.lost_before, rec_on, true);
+        cam.c.source_stamp(f.meta.device_time_ns, rec_on);
         if rec_on {
             let o = ep.as_mut().expect("in_episode checked");
             let bytes = &cam.buf[..f.len];

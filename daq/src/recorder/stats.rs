@@ -93,7 +93,17 @@ pub struct StreamCounters {
     pub jitter_episode: Jitter,
     /// Lost by the recorder during the current episode.
     pub episode_lost: u64,
+    /// Arrival stamps of the current episode's first and last sample (0: none yet): how
+    /// much of the episode the stream covered.
+    pub episode_first_t: u64,
+    pub episode_last_t: u64,
+    /// The source's own stamps of the current episode's first and last sample, and how
+    /// many samples carried one ([`StreamCounters::source_stamp`]).
+    source_first_t: u64,
+    source_last_t: u64,
+    source_n: u64,
 }
+
 
 impl StreamCounters {
     pub fn new(name: &str, expected_hz: f64) -> Self {
@@ -114,6 +124,11 @@ impl StreamCounters {
             jitter_window: Jitter::default(),
             jitter_episode: Jitter::default(),
             episode_lost: 0,
+            episode_first_t: 0,
+            episode_last_t: 0,
+            source_first_t: 0,
+            source_last_t: 0,
+            source_n: 0,
         }
     }
 
@@ -137,7 +152,39 @@ impl StreamCounters {
                 self.jitter_episode.add(j);
             }
         }
+        if recording {
+            if self.episode_first_t == 0 {
+                self.episode_first_t = t;
+            }
+            self.episode_last_t = t;
+        }
         self.last_t = t;
+    }
+
+    /// The source's own stamp of a sample of the episode (0: unknown; cameras: the
+    /// capture time).
+    #[inline]
+    pub fn source_stamp(&mut self, source_t: u64, recording: bool) {
+        if source_t == 0 || !recording {
+            return;
+        }
+        if self.source_n == 0 {
+            self.source_first_t = source_t;
+        }
+        self.source_last_t = self.source_last_t.max(source_t);
+        self.source_n += 1;
+    }
+
+    /// Samples the source should have sent in the episode at its nominal rate, by its
+    /// own clock, and did not: a camera has no sequence number to count them by. From
+    /// the span of its stamps, so a late frame and the quick one after it lose nothing.
+    pub fn episode_skipped(&self) -> u64 {
+        let p = self.nominal_ns;
+        if self.source_n < 2 || p == 0 {
+            return 0;
+        }
+        let span = self.source_last_t.saturating_sub(self.source_first_t);
+        ((span + p / 2) / p + 1).saturating_sub(self.source_n)
     }
 
     /// Closes the rate window of `secs` seconds.
@@ -155,6 +202,11 @@ impl StreamCounters {
     pub fn start_episode(&mut self) {
         self.episode_lost = 0;
         self.jitter_episode.clear();
+        self.episode_first_t = 0;
+        self.episode_last_t = 0;
+        self.source_first_t = 0;
+        self.source_last_t = 0;
+        self.source_n = 0;
     }
 }
 
@@ -198,5 +250,41 @@ mod tests {
         assert_eq!(c.jitter_episode.count(), 1);
         c.close_window(1.0);
         assert_eq!(c.rate_hz, 3.0);
+    }
+
+    #[test]
+    fn an_episode_knows_its_first_and_last_sample_and_the_frames_a_source_skipped() {
+        // 30 Hz: a 33.3 ms period.
+        let mut c = StreamCounters::new("cam", 30.0);
+        let p = 33_333_333u64;
+        // Before the episode: not counted.
+        c.sample(5, 0, false, true);
+        c.source_stamp(100, false);
+        c.start_episode();
+        // On time, then gaps of 2, 3 and 5 periods: 1 + 2 + 4 frames missing.
+        let mut dev = 100 + p;
+        let mut arrival = 1_000;
+        for gap in [1, 1, 1, 2, 1, 3, 5, 1] {
+            dev += gap * p;
+            arrival += 10;
+            c.sample(arrival, 0, true, true);
+            c.source_stamp(dev, true);
+        }
+        assert_eq!(c.episode_skipped(), 7);
+        assert_eq!((c.episode_first_t, c.episode_last_t), (1_010, 1_080));
+        // A late frame and the quick one after it (1.6 then 0.4 periods) lose nothing.
+        c.start_episode();
+        let mut d = dev;
+        for k in 0..10 {
+            d += if k % 2 == 0 { p * 16 / 10 } else { p * 4 / 10 };
+            c.source_stamp(d, true);
+        }
+        assert_eq!(c.episode_skipped(), 0);
+        assert_eq!(c.episode_first_t, 0, "no sample counted in this episode yet");
+        // Unknown stamps (0) are ignored. Ten frames over 8.4 periods, then a silence of
+        // ten: 11 frames where the clock says 19 (18.4 periods) were due.
+        c.source_stamp(0, true);
+        c.source_stamp(d + 10 * p, true);
+        assert_eq!(c.episode_skipped(), 8);
     }
 }

@@ -670,6 +670,7 @@ impl Controller<'_> {
             dropped,
             jitter_us,
             device_lost,
+            streams,
             error,
             ended_by,
         } = e;
@@ -694,6 +695,7 @@ impl Controller<'_> {
             messages: messages.clone(),
             dropped: dropped.clone(),
             device_lost: device_lost.clone(),
+            streams,
             ended_by,
             outcome,
         };
