@@ -106,10 +106,16 @@ def check_lerobot(d):
         ts = t.column("timestamp").to_numpy()
         if ts.dtype != np.float32 or np.max(np.abs(ts - fi / fps)) > 1e-4:
             fail(f"{p}: timestamp is not frame_index/fps")
-        for k in ["observation.state", "action", "observation.force"]:
+        cols = {}
+        for k in ["observation.state", "action", "observation.force",
+                  "observation.environment_state"]:
             arr = np.stack(t.column(k).to_numpy(zero_copy_only=False))
             if arr.shape != (n, feats[k]["shape"][0]) or arr.dtype != np.float32:
                 fail(f"{p}: {k} is {arr.dtype} {arr.shape}")
+            cols[k] = arr
+        # The F/T where LeRobot's ACT looks for an extra token: the same values.
+        if not np.array_equal(cols["observation.force"], cols["observation.environment_state"]):
+            fail(f"{p}: observation.environment_state differs from observation.force")
         img = t.column("observation.images.left")[0].as_py()
         if not img["bytes"].startswith(b"\x89PNG"):
             fail(f"{p}: image is not PNG bytes")

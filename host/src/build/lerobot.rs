@@ -39,12 +39,18 @@ use super::stats::Feat;
 const CHUNKS_SIZE: usize = 1000;
 
 /// Features whose statistics are kept (name, dimension, is image).
-const FEATURES: [(&str, usize, bool); 11] = [
+///
+/// The F/T is written twice: as `observation.force` (what it is) and as
+/// `observation.environment_state`, the one extra key LeRobot's ACT tokenises
+/// (its own `Linear(6, dim_model)` token), so LeRobot trains a force policy from this
+/// dataset with no code change.
+const FEATURES: [(&str, usize, bool); 12] = [
     ("observation.images.left", 3, true),
     ("observation.images.right", 3, true),
     ("observation.state", QPOS_DIM, false),
     ("observation.velocity", QPOS_DIM, false),
     ("observation.force", WRENCH_DIM, false),
+    ("observation.environment_state", WRENCH_DIM, false),
     ("action", QPOS_DIM, false),
     ("timestamp", 1, false),
     ("frame_index", 1, false),
@@ -189,6 +195,7 @@ fn schema() -> Schema {
         list_field("observation.state", QPOS_DIM),
         list_field("observation.velocity", QPOS_DIM),
         list_field("observation.force", WRENCH_DIM),
+        list_field("observation.environment_state", WRENCH_DIM),
         list_field("action", QPOS_DIM),
         Field::new("timestamp", DataType::Float32, true),
         Field::new("frame_index", DataType::Int64, true),
@@ -211,6 +218,7 @@ fn hf_features() -> serde_json::Value {
         "observation.state": seq(QPOS_DIM),
         "observation.velocity": seq(QPOS_DIM),
         "observation.force": seq(WRENCH_DIM),
+        "observation.environment_state": seq(WRENCH_DIM),
         "action": seq(QPOS_DIM),
         "timestamp": {"dtype": "float32", "_type": "Value"},
         "frame_index": {"dtype": "int64", "_type": "Value"},
@@ -261,6 +269,7 @@ pub fn info_json(
             "observation.state": {"dtype": "float32", "shape": [QPOS_DIM], "names": joint_names()},
             "observation.velocity": {"dtype": "float32", "shape": [QPOS_DIM], "names": joint_names()},
             "observation.force": {"dtype": "float32", "shape": [WRENCH_DIM], "names": ["fx", "fy", "fz", "tx", "ty", "tz"]},
+            "observation.environment_state": {"dtype": "float32", "shape": [WRENCH_DIM], "names": ["fx", "fy", "fz", "tx", "ty", "tz"]},
             "action": {"dtype": "float32", "shape": [QPOS_DIM], "names": joint_names()},
             "timestamp": scalar("float32"),
             "frame_index": scalar("int64"),
@@ -369,6 +378,7 @@ impl EpisodeWriter {
             (e.qpos, QPOS_DIM),
             (e.qvel, QPOS_DIM),
             (e.force, WRENCH_DIM),
+            (e.force, WRENCH_DIM),
             (e.action, QPOS_DIM),
         ] {
             cols.push(fsl(&v[rows.start * d..rows.end * d], d)?);
@@ -436,6 +446,7 @@ impl EpisodeWriter {
             ("observation.state", e.qpos, QPOS_DIM),
             ("observation.velocity", e.qvel, QPOS_DIM),
             ("observation.force", e.force, WRENCH_DIM),
+            ("observation.environment_state", e.force, WRENCH_DIM),
             ("action", e.action, QPOS_DIM),
         ] {
             st.insert(name.to_string(), Feat::of_rows(v, d));
