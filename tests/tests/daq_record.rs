@@ -950,6 +950,35 @@ fn each_stream_reports_its_coverage_duplicates_and_lost_frames() {
     let cam_last = cam.last_s.unwrap();
     assert!((3.5..4.8).contains(&cam_last), "{cam:?}");
     assert!(meta["coverage:/camera/left"].ends_with(&format!("{cam_last:.3}")));
+    // /diagnostics (once a second) carries every F/T counter, implausible and resyncs
+    // included; its duplicates count reaches what the episode says.
+    use schemas::msgs::diagnostic_msgs::DiagnosticArray;
+    let diag: Vec<DiagnosticArray> = scan
+        .messages
+        .iter()
+        .filter(|m| m.topic == "/diagnostics")
+        .map(|m| decode(&m.data))
+        .collect();
+    let last = diag.last().expect("a /diagnostics message");
+    let ft = last
+        .status
+        .iter()
+        .find(|s| s.name.contains("/ati/wrench"))
+        .unwrap_or_else(|| panic!("no F/T status in {last:?}"));
+    let key = |k: &str| -> u64 {
+        ft.values
+            .iter()
+            .find(|v| v.key == k)
+            .unwrap_or_else(|| panic!("no {k} in {:?}", ft.values))
+            .value
+            .parse()
+            .unwrap()
+    };
+    for k in ["implausible", "resyncs", "foreign", "late", "out_of_order"] {
+        key(k);
+    }
+    let d = key("duplicates");
+    assert!(d >= ati.duplicates * 8 / 10 && d <= ati.duplicates + 200, "{d} vs {ati:?}");
     // host's validation names the camera's coverage and loss, and the duplicates.
     let found = host::check::validate_paths(&[dir.clone()], &Default::default()).unwrap();
     let errors: Vec<&String> = found.iter().flat_map(|f| &f.errors).collect();
