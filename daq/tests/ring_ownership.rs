@@ -90,7 +90,7 @@ fn a_reader_attaches_only_to_rings_of_its_own_user() {
     std::os::unix::fs::symlink(&path, &link).unwrap();
     assert!(Reader::<CommandSample>::open(&link, Start::Next).is_err());
     if !is_root() {
-        eprintln!("skipped: a ring of another user needs root to chown (not root here)");
+        eprintln!("SKIPPED: a ring of another user needs root to chown (not root here)");
         return;
     }
     // Another user's ring (as the attacker would plant it): refused.
@@ -105,7 +105,7 @@ fn a_reader_attaches_only_to_rings_of_its_own_user() {
 #[test]
 fn another_user_cannot_plant_a_ring_in_the_ring_folder() {
     if !is_root() {
-        eprintln!("skipped: running a process as another user needs root (not root here)");
+        eprintln!("SKIPPED: running a process as another user needs root (not root here)");
         return;
     }
     let d = default_dir();
@@ -134,7 +134,7 @@ fn another_user_cannot_plant_a_ring_in_the_ring_folder() {
 #[test]
 fn a_reader_trusts_another_users_ring_only_through_the_session_group() {
     if !is_root() {
-        eprintln!("skipped: rings of other users need root to chown (not root here)");
+        eprintln!("SKIPPED: rings of other users need root to chown (not root here)");
         return;
     }
     let t = TempDir::new("trust");
