@@ -48,7 +48,8 @@ fn status_shows_the_servo_jp_rate_while_commands_flow() {
     println!("/psm1/servo_jp in status: {seen:?}");
     // Sleeps of 10 ms make a little under 100 Hz; a loaded machine, less.
     assert!(
-        seen.iter().any(|r| r.is_some_and(|r| (40.0..=110.0).contains(&r))),
+        seen.iter()
+            .any(|r| r.is_some_and(|r| (40.0..=110.0).contains(&r))),
         "{seen:?}"
     );
     assert!(ask(&s.sock, "stop").starts_with("ok"));

@@ -20,7 +20,10 @@ fn pty() -> (File, File) {
         assert_eq!(libc::unlockpt(m), 0);
         let mut name = [0 as libc::c_char; 128];
         assert_eq!(libc::ptsname_r(m, name.as_mut_ptr(), name.len()), 0);
-        let path = std::ffi::CStr::from_ptr(name.as_ptr()).to_str().unwrap().to_owned();
+        let path = std::ffi::CStr::from_ptr(name.as_ptr())
+            .to_str()
+            .unwrap()
+            .to_owned();
         let master = File::from(OwnedFd::from_raw_fd(m));
         let slave = std::fs::OpenOptions::new()
             .read(true)
@@ -53,5 +56,8 @@ fn a_refused_restart_with_the_monitor_keeps_the_sessions_log() {
     assert!(!o.status.success());
     assert!(err.contains("already exists"), "{err}");
     let after = std::fs::read_to_string(dir.join("daq.log")).unwrap();
-    assert!(after.starts_with(&before), "daq.log lost its contents: {after:?}");
+    assert!(
+        after.starts_with(&before),
+        "daq.log lost its contents: {after:?}"
+    );
 }

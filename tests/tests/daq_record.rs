@@ -924,10 +924,19 @@ fn each_stream_reports_its_coverage_duplicates_and_lost_frames() {
     let scan = recover::scan(&std::fs::read(dir.join(&e.file)).unwrap());
     let meta = scan.metadata(rec::META_EPISODE).unwrap();
     println!("streams {:#?}\ndevice_lost {:?}", e.streams, e.device_lost);
-    let h = |s: &str| e.streams.get(s).copied().unwrap_or_else(|| panic!("no {s}"));
+    let h = |s: &str| {
+        e.streams
+            .get(s)
+            .copied()
+            .unwrap_or_else(|| panic!("no {s}"))
+    };
     // Duplicates: 5 % of 800 F/T datagrams/s and of 100 arm datagrams/s over 6 s, and
     // none on the arm without a fault. The file says what session.json says.
-    let (ati, psm1, psm2) = (h("/ati/wrench"), h("/psm1/measured_js"), h("/psm2/measured_js"));
+    let (ati, psm1, psm2) = (
+        h("/ati/wrench"),
+        h("/psm1/measured_js"),
+        h("/psm2/measured_js"),
+    );
     assert!((120..=360).contains(&ati.duplicates), "{ati:?}");
     assert!((10..=60).contains(&psm1.duplicates), "{psm1:?}");
     assert_eq!(psm2.duplicates, 0);
@@ -942,11 +951,18 @@ fn each_stream_reports_its_coverage_duplicates_and_lost_frames() {
     println!("camera: {got} frames recorded, {} skipped", cam.skipped);
     assert!(cam.skipped * 100 >= due * 5, "{cam:?}: {got} received");
     let span = cam.last_s.unwrap() - cam.first_s.unwrap();
-    assert!((due as f64 - span * 30.0).abs() <= span * 30.0 * 0.1 + 2.0, "{due} in {span} s");
+    assert!(
+        (due as f64 - span * 30.0).abs() <= span * 30.0 * 0.1 + 2.0,
+        "{due} in {span} s"
+    );
     assert_eq!(meta["skipped:/camera/left"], cam.skipped.to_string());
     // Coverage: the F/T to the end; the camera stopped near 4 s of 6.
     let (first, last) = (ati.first_s.unwrap(), ati.last_s.unwrap());
-    assert!(first < 0.05 && last > e.duration_s - 0.05, "{ati:?} of {}", e.duration_s);
+    assert!(
+        first < 0.05 && last > e.duration_s - 0.05,
+        "{ati:?} of {}",
+        e.duration_s
+    );
     let cam_last = cam.last_s.unwrap();
     assert!((3.5..4.8).contains(&cam_last), "{cam:?}");
     assert!(meta["coverage:/camera/left"].ends_with(&format!("{cam_last:.3}")));
@@ -978,14 +994,21 @@ fn each_stream_reports_its_coverage_duplicates_and_lost_frames() {
         key(k);
     }
     let d = key("duplicates");
-    assert!(d >= ati.duplicates * 8 / 10 && d <= ati.duplicates + 200, "{d} vs {ati:?}");
+    assert!(
+        d >= ati.duplicates * 8 / 10 && d <= ati.duplicates + 200,
+        "{d} vs {ati:?}"
+    );
     // host's validation names the camera's coverage and loss, and the duplicates.
-    let found = host::check::validate_paths(&[dir.clone()], &Default::default()).unwrap();
+    let found =
+        host::check::validate_paths(std::slice::from_ref(&dir), &Default::default()).unwrap();
     let errors: Vec<&String> = found.iter().flat_map(|f| &f.errors).collect();
     let warnings: Vec<&String> = found.iter().flat_map(|f| &f.warnings).collect();
     let has = |v: &[&String], a: &str, b: &str| v.iter().any(|l| l.contains(a) && l.contains(b));
     assert!(has(&errors, "/camera/left", "covers"), "{errors:?}");
     assert!(has(&warnings, "/camera/left", "skipped"), "{warnings:?}");
-    assert!(has(&warnings, "/ati/wrench", "duplicated samples dropped"), "{warnings:?}");
+    assert!(
+        has(&warnings, "/ati/wrench", "duplicated samples dropped"),
+        "{warnings:?}"
+    );
     remove_rings(&session);
 }

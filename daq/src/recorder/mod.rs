@@ -591,7 +591,11 @@ impl Worker {
             meta.insert(format!("foreign:{name}"), d.foreign.to_string());
         };
         if let Some(w) = &self.inputs.wrench {
-            counted(&w.c.name, DriverCounts::ati(&w.stats).since(w.at_start), &mut meta);
+            counted(
+                &w.c.name,
+                DriverCounts::ati(&w.stats).since(w.at_start),
+                &mut meta,
+            );
         }
         for a in &self.inputs.arms {
             let d = DriverCounts::psm(&a.stats).since(a.at_start);

@@ -104,7 +104,6 @@ pub struct StreamCounters {
     source_n: u64,
 }
 
-
 impl StreamCounters {
     pub fn new(name: &str, expected_hz: f64) -> Self {
         StreamCounters {
@@ -280,7 +279,10 @@ mod tests {
             c.source_stamp(d, true);
         }
         assert_eq!(c.episode_skipped(), 0);
-        assert_eq!(c.episode_first_t, 0, "no sample counted in this episode yet");
+        assert_eq!(
+            c.episode_first_t, 0,
+            "no sample counted in this episode yet"
+        );
         // Unknown stamps (0) are ignored. Ten frames over 8.4 periods, then a silence of
         // ten: 11 frames where the clock says 19 (18.4 periods) were due.
         c.source_stamp(0, true);
