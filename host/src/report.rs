@@ -744,9 +744,12 @@ fn table_figures(
             .flat_map(|r| r.forces.iter().copied())
             .collect()
     };
+    // A policy with no rollout on this tissue (the expert on the unseen one) has no bars
+    // and no place in the legend.
     let all: Vec<(String, Vec<f64>)> = policies
         .iter()
         .map(|(n, rs)| (n.clone(), sel(rs)))
+        .filter(|(_, x)| !x.is_empty())
         .collect();
     let fmax = all
         .iter()

@@ -79,11 +79,15 @@ fn tables_and_figures_from_rollouts() {
     // Unseen tissue: one each.
     rollout(&fa, "a2.mcap", 2, &[0.5, 0.5, 1.5], true, "unseen");
     rollout(&fb, "b2.mcap", 2, &[2.0, 3.0, 7.0], false, "unseen");
+    // An expert with the seen tissue only, as the demonstrations are.
+    let fe = dir.path().join("expert");
+    rollout(&fe, "e0.mcap", 0, &[0.5, 1.0], true, "seen");
     let out = dir.path().join("report");
     report::run(&ReportArgs {
         policies: vec![
             format!("Force Policy={}", fa.display()),
             format!("No Force Policy={}", fb.display()),
+            format!("Scripted expert={}", fe.display()),
         ],
         out: out.clone(),
         bin_width: 0.5,
@@ -145,6 +149,11 @@ fn tables_and_figures_from_rollouts() {
         let s = std::fs::read_to_string(&svg).unwrap();
         assert!(s.contains("<svg") && s.contains("<rect"), "{stem}.svg");
     }
+    // The expert is in the seen histogram's legend, not in the unseen one's, where it
+    // has no rollout.
+    let legend = |stem: &str| std::fs::read_to_string(out.join(format!("{stem}.svg"))).unwrap();
+    assert!(legend("figure3b_seen_histogram").contains("Scripted expert"));
+    assert!(!legend("figure4b_unseen_histogram").contains("Scripted expert"));
 }
 
 #[test]
