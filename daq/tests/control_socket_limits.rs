@@ -86,11 +86,12 @@ fn long_lines_and_many_connections_are_bounded() {
     let end = Instant::now() + Duration::from_secs(10);
     let mut again = loop {
         let mut s = connect(&sock);
-        writeln!(s, "status").unwrap();
+        // While the closed connection's thread has not ended, this one is refused and
+        // closed at once: the write may meet a closed socket (EPIPE), the read the
+        // refusal or nothing.
+        let _ = writeln!(s, "status");
         let mut r = String::new();
-        BufReader::new(s.try_clone().unwrap())
-            .read_line(&mut r)
-            .unwrap();
+        let _ = BufReader::new(s.try_clone().unwrap()).read_line(&mut r);
         if r.contains("\"state\"") {
             break s;
         }
