@@ -45,8 +45,13 @@ fn a_planted_default_ring_folder_sends_the_rings_to_the_runtime_folder() {
         chown(d, Some(USER), Some(USER)).unwrap();
         std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o700)).unwrap();
     }
+    // The build folder may be closed to other users (a CI clone under a 0700 folder):
+    // the user runs its own copy of daq.
+    let daq_bin = home.join("daq");
+    std::fs::copy(DAQ, &daq_bin).unwrap();
+    chown(&daq_bin, Some(USER), Some(USER)).unwrap();
     let mut daq = Reap(
-        Command::new(DAQ)
+        Command::new(&daq_bin)
             .args([
                 "record",
                 "--sim",
