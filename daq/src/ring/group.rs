@@ -135,7 +135,8 @@ fn groups_of(uid: u32) -> Vec<u32> {
     }
 }
 
-#[cfg(test)]
+// The group database is libc's NSS: not something Miri can run.
+#[cfg(all(test, not(miri)))]
 mod tests {
     use super::*;
 
