@@ -53,30 +53,8 @@ fn another_user_cannot_drive_the_session_even_through_a_loosened_socket() {
     }
     let mut s = common::start_sim_session("perm-user", |_| {});
     let (dir, sock) = (s.dir.clone(), s.sock.clone());
-    // A client as `nobody` (uid 65534): one request, prints the reply or the error. A
-    // refused peer is answered and closed at once, so the send may meet a closed socket
-    // (EPIPE) while the answer is already there to read.
-    let as_nobody = |line: &str| -> String {
-        let code = format!(
-            "import socket,sys\n\
-             s=socket.socket(socket.AF_UNIX)\n\
-             try:\n s.connect({:?})\n\
-             except OSError as e:\n print('oserror', e.errno); sys.exit()\n\
-             try:\n s.sendall(b{:?})\n\
-             except BrokenPipeError:\n pass\n\
-             print(s.makefile().readline().strip())\n",
-            sock.to_str().unwrap(),
-            format!("{line}\n")
-        );
-        let o = std::process::Command::new("python3")
-            .arg("-c")
-            .arg(code)
-            .uid(65534)
-            .gid(65534)
-            .output()
-            .unwrap();
-        String::from_utf8_lossy(&o.stdout).trim().to_owned() + &String::from_utf8_lossy(&o.stderr)
-    };
+    // A client as `nobody` (uid 65534).
+    let as_nobody = |line: &str| common::ask_as(65534, 65534, &sock, line);
     // As daq made them: the folder (0750) is closed to others.
     let r = as_nobody("start");
     assert!(

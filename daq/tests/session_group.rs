@@ -9,9 +9,8 @@
 
 mod common;
 
-use common::{ask, TempDir, DAQ};
+use common::{ask, ask_as, TempDir, DAQ};
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
-use std::os::unix::process::CommandExt;
 use std::path::Path;
 use std::process::Command;
 
@@ -36,29 +35,6 @@ fn mode_gid(p: &Path) -> (u32, u32) {
     (m.mode() & 0o7777, m.gid())
 }
 
-/// One request as `uid`/`gid` from a Python client: the reply line, or `oserror <errno>`.
-fn ask_as(uid: u32, gid: u32, sock: &Path, line: &str) -> String {
-    let code = format!(
-        "import socket,sys\n\
-         s=socket.socket(socket.AF_UNIX)\n\
-         try:\n s.connect({:?})\n\
-         except OSError as e:\n print('oserror', e.errno); sys.exit()\n\
-         try:\n s.sendall(b{:?})\n\
-         except BrokenPipeError:\n pass\n\
-         print(s.makefile().readline().strip())\n",
-        sock.to_str().unwrap(),
-        format!("{line}\n")
-    );
-    let o = Command::new("python3")
-        .arg("-c")
-        .arg(code)
-        .uid(uid)
-        .gid(gid)
-        .output()
-        .unwrap();
-    String::from_utf8_lossy(&o.stdout).trim().to_owned() + &String::from_utf8_lossy(&o.stderr)
-}
-
 /// Reads a file's first 8 bytes as `uid`/`gid`: `ok` or `oserror <errno>`.
 fn read_as(uid: u32, gid: u32, path: &Path) -> String {
     let code = format!(
@@ -66,14 +42,7 @@ fn read_as(uid: u32, gid: u32, path: &Path) -> String {
          except OSError as e:\n print('oserror', e.errno)\n",
         path.to_str().unwrap()
     );
-    let o = Command::new("python3")
-        .arg("-c")
-        .arg(code)
-        .uid(uid)
-        .gid(gid)
-        .output()
-        .unwrap();
-    String::from_utf8_lossy(&o.stdout).trim().to_owned()
+    common::python_as(uid, gid, &code)
 }
 
 #[test]

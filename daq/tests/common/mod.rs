@@ -88,3 +88,35 @@ pub fn ask(sock: &Path, line: &str) -> String {
     BufReader::new(s).read_line(&mut r).unwrap();
     r.trim().to_owned()
 }
+
+/// Runs a Python snippet as `uid`/`gid` (the caller must be root); its stdout, trimmed,
+/// then its stderr.
+pub fn python_as(uid: u32, gid: u32, code: &str) -> String {
+    use std::os::unix::process::CommandExt;
+    let o = Command::new("python3")
+        .arg("-c")
+        .arg(code)
+        .uid(uid)
+        .gid(gid)
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&o.stdout).trim().to_owned() + &String::from_utf8_lossy(&o.stderr)
+}
+
+/// One request on the control socket as `uid`/`gid`: the reply line, or
+/// `oserror <errno>`. A refused peer is answered and closed at once, so the send may
+/// meet a closed socket (EPIPE) while the answer is already there to read.
+pub fn ask_as(uid: u32, gid: u32, sock: &Path, line: &str) -> String {
+    let code = format!(
+        "import socket,sys\n\
+         s=socket.socket(socket.AF_UNIX)\n\
+         try:\n s.connect({:?})\n\
+         except OSError as e:\n print('oserror', e.errno); sys.exit()\n\
+         try:\n s.sendall(b{:?})\n\
+         except BrokenPipeError:\n pass\n\
+         print(s.makefile().readline().strip())\n",
+        sock.to_str().unwrap(),
+        format!("{line}\n")
+    );
+    python_as(uid, gid, &code)
+}
