@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use host::build::{BuildOpts, Format};
+use host::build::{BuildOpts, Format, Vcodec, VideoOpts};
 use host::check::Expect;
 use schemas::preprocess::{FtWindow, PreprocessConfig};
 use schemas::recording::Label;
@@ -155,6 +155,25 @@ struct BuildArgs {
     /// Task string (LeRobot tasks).
     #[arg(long, default_value = "tissue retraction")]
     task: String,
+    /// LeRobot v3.0 camera codec: av1 (SVT-AV1, LeRobot's default) or h264 (x264).
+    #[arg(long, value_enum, default_value_t = Vcodec::Av1)]
+    vcodec: Vcodec,
+    /// Video quality: constant rate factor (lower = better and larger; LeRobot's 30).
+    #[arg(long, default_value_t = 30)]
+    crf: u32,
+    /// Key frame every N frames (LeRobot's 2: any frame decodes quickly).
+    #[arg(long, default_value_t = 2)]
+    gop: u32,
+    /// SVT-AV1 speed preset, 0 (slowest) to 13 (LeRobot's 12).
+    #[arg(long, default_value_t = 12)]
+    svt_preset: u32,
+    /// Share of the successful episodes in the LeRobot v3.0 `validation` split (the last
+    /// ones in input order), e.g. 0.2; failures are always their own `failure` split.
+    #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
+    validation: f64,
+    /// Licence on the LeRobot dataset card (a Hugging Face identifier, e.g. cc-by-4.0).
+    #[arg(long, default_value = "other")]
+    license: String,
     /// Value of the ACT `sim` attribute. Default true: our action is already the next
     /// frame's joints, which is what ACT's loader assumes when sim is true.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -176,6 +195,11 @@ struct BuildArgs {
 }
 
 fn main() -> ExitCode {
+    // SVT-AV1 prints its whole configuration at info level for every encoder it opens
+    // (two per episode); warnings and errors still show. Set before any thread starts.
+    if std::env::var_os("SVT_LOG").is_none() {
+        std::env::set_var("SVT_LOG", "2");
+    }
     match run() {
         Ok(code) => code,
         Err(e) => {
@@ -337,6 +361,9 @@ fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
         .iter()
         .map(|l| Label::parse(l).with_context(|| format!("--label {l:?} is not a label")))
         .collect::<Result<Vec<_>>>()?;
+    if !(0.0..1.0).contains(&a.validation) {
+        bail!("--validation {}: a share in [0, 1)", a.validation);
+    }
     Ok(BuildOpts {
         inputs: a.inputs,
         out: a.out,
@@ -353,6 +380,14 @@ fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
         shard: a.shard.as_deref().map(parse_shard).transpose()?,
         fps: a.fps,
         task: a.task,
+        video: VideoOpts {
+            codec: a.vcodec,
+            crf: a.crf,
+            gop: a.gop,
+            preset: a.svt_preset,
+        },
+        validation: a.validation,
+        license: a.license,
         act_sim: a.act_sim,
         progress: !a.quiet,
     })

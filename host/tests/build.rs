@@ -54,6 +54,14 @@ fn opts(inputs: Vec<PathBuf>, out: &Path, w: FtWindow) -> BuildOpts {
         fps: 30,
         task: "tissue retraction".into(),
         act_sim: true,
+        // The synthetic frames are 32x24, under SVT-AV1's 64x64 minimum: H.264 here, AV1
+        // in the LeRobot load test (64x64 frames).
+        video: host::build::VideoOpts {
+            codec: host::build::Vcodec::H264,
+            ..Default::default()
+        },
+        validation: 0.0,
+        license: "other".into(),
         progress: false,
     }
 }
@@ -361,7 +369,7 @@ fn byte_identical_filters_shards_and_bad_inputs() {
 }
 
 #[test]
-fn python_opens_act_and_lerobot() {
+fn python_opens_act_and_lerobot_v21() {
     let _spawning = SPAWN.write().unwrap_or_else(|e| e.into_inner());
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let py = root.join(".venv/bin/python");
@@ -375,8 +383,13 @@ fn python_opens_act_and_lerobot() {
     let dir = tempfile::tempdir().unwrap();
     let sess = session(dir.path());
     let out = dir.path().join("ds");
-    let s = build(&opts(vec![sess], &out, FtWindow::Seconds(0.05))).unwrap();
+    let mut o = opts(vec![sess], &out, FtWindow::Seconds(0.05));
+    o.format = Format::LerobotV21;
+    let s = build(&o).unwrap();
     assert_eq!(s.converted, 4);
+    // ACT files too (v2.1 is written alone by its format).
+    o.format = Format::Act;
+    build(&o).unwrap();
     let o = std::process::Command::new(py)
         .arg(root.join("tests/python/check_datasets.py"))
         .arg(out.join("act"))
@@ -391,6 +404,80 @@ fn python_opens_act_and_lerobot() {
     );
     assert!(o.status.success(), "{text}");
     assert!(text.contains("check_datasets: ok"), "{text}");
+}
+
+/// LeRobot v3.0 with AV1 video, opened by the real `lerobot` package (PyPI, in the
+/// `.venv-lerobot` that scripts/setup makes): item 0, a 100-action chunk, decoded frames
+/// against the ACT file's raw frames, statistics, and failures kept in their own split.
+#[test]
+fn lerobot_itself_loads_v3_with_video() {
+    let _spawning = SPAWN.write().unwrap_or_else(|e| e.into_inner());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let py = root.join(".venv-lerobot/bin/python");
+    if !py.exists() {
+        eprintln!(
+            "SKIPPED: {} is absent (scripts/setup makes it with lerobot from PyPI)",
+            py.display()
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let specs: Vec<SynthSpec> = (0..5)
+        .map(|i| SynthSpec {
+            width: 64,
+            height: 64,
+            textured: true,
+            ..spec(
+                i,
+                if i == 1 {
+                    Label::Failure
+                } else {
+                    Label::Success
+                },
+            )
+        })
+        .collect();
+    let sess = synth::write_session(dir.path(), "s1", &specs).unwrap();
+    let out = dir.path().join("ds");
+    let mut o = opts(vec![sess], &out, FtWindow::Seconds(0.05));
+    o.video = host::build::VideoOpts::default();
+    o.validation = 0.34;
+    let s = build(&o).unwrap();
+    assert_eq!(s.converted, 5, "{:#?}", s.outcomes);
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("lerobot/meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["codebase_version"], "v3.0");
+    // 4 successes: 3 train, 1 validation; the failure last.
+    assert_eq!(
+        info["splits"],
+        serde_json::json!({"train": "0:3", "validation": "3:4", "failure": "4:5"})
+    );
+    assert_eq!(
+        info["features"]["observation.images.left"]["info"]["video.codec"],
+        "av1"
+    );
+    let card = std::fs::read_to_string(out.join("lerobot/README.md")).unwrap();
+    assert!(card.starts_with("---\nlicense: other\n"), "{card}");
+    assert!(card.contains("3 train, 1 validation, 1 failure"), "{card}");
+    let o = std::process::Command::new(py)
+        .arg(root.join("tests/python/check_lerobot_v3.py"))
+        .arg(out.join("lerobot"))
+        .arg(out.join("act"))
+        .arg("5")
+        .env("SVT_LOG", "2")
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{text}");
+    assert!(text.contains("check_lerobot_v3: ok"), "{text}");
+    for l in text.lines().filter(|l| l.starts_with("lerobot ")) {
+        println!("{l}");
+    }
 }
 
 #[test]

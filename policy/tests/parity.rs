@@ -36,6 +36,9 @@ fn streamed_observations_equal_the_dataset_rows() {
         fps: 30,
         task: "retract".into(),
         act_sim: true,
+        video: host::build::VideoOpts::default(),
+        validation: 0.0,
+        license: "other".into(),
         progress: false,
     })
     .unwrap();

@@ -57,6 +57,9 @@ fn a_daq_recording_streams_to_the_dataset_rows() {
         fps: 30,
         task: "retract".into(),
         act_sim: true,
+        video: host::build::VideoOpts::default(),
+        validation: 0.0,
+        license: "other".into(),
         progress: false,
     })
     .unwrap();

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use anyhow::{bail, Result};
 use schemas::preprocess::{align_episode, AlignStats, AlignedEpisode, QPOS_DIM, WRENCH_DIM};
 use schemas::read::{self, FrameData};
+use schemas::recording::{self as rec, Label};
 
 use super::decode;
 use super::opts::BuildOpts;
@@ -24,6 +25,19 @@ pub(super) struct Episode {
     pub(super) action: Vec<f32>,
     pub(super) t_ns: Vec<u64>,
     pub(super) align: AlignStats,
+    pub(super) meta: EpisodeMeta,
+}
+
+/// What the recording says of its episode, kept in LeRobot's episode metadata.
+#[derive(Clone, Debug, Default)]
+pub(super) struct EpisodeMeta {
+    pub(super) label: Label,
+    /// The judge's verdict (JSON, as recorded), when the episode was judged.
+    pub(super) outcome: Option<String>,
+    pub(super) tissue: Option<String>,
+    pub(super) operator: Option<String>,
+    /// Mean rate of each recorded topic, Hz.
+    pub(super) rates: Vec<(String, f64)>,
 }
 
 /// The borrowed rows of an episode the LeRobot writer takes (images are streamed).
@@ -52,6 +66,7 @@ pub(super) struct Prepared {
     pub(super) aligned: AlignedEpisode<Arc<FrameData>>,
     pub(super) width: u32,
     pub(super) height: u32,
+    pub(super) meta: EpisodeMeta,
 }
 
 /// Reads and aligns the recording at `path`; its image size is `opts.resize` or the
@@ -90,6 +105,23 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
             bail!("{}: no {what} messages", path.display());
         }
     }
+    let meta = EpisodeMeta {
+        label: read::label_of(&scan, Some(&streams)),
+        outcome: scan
+            .meta(rec::META_EPISODE, rec::KEY_OUTCOME)
+            .map(str::to_owned),
+        tissue: scan
+            .meta(rec::META_SESSION, rec::KEY_TISSUE)
+            .map(str::to_owned),
+        operator: scan
+            .meta(rec::META_SESSION, rec::KEY_OPERATOR)
+            .map(str::to_owned),
+        rates: scan
+            .channels
+            .values()
+            .map(|c| (c.topic.clone(), c.rate_hz))
+            .collect(),
+    };
     let aligned = align_episode(streams.input, &opts.preprocess);
     if aligned.observations.is_empty() {
         bail!(
@@ -112,6 +144,7 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
         aligned,
         width,
         height,
+        meta,
     })
 }
 
@@ -129,6 +162,7 @@ impl Prepared {
             action: Vec::with_capacity(n * QPOS_DIM),
             t_ns: Vec::with_capacity(n),
             align: self.aligned.stats,
+            meta: self.meta.clone(),
         };
         for (o, a) in self.aligned.observations.iter().zip(&self.aligned.actions) {
             ep.qpos.extend(o.qpos.iter().map(|v| *v as f32));

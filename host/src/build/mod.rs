@@ -1,10 +1,11 @@
-//! `build`: recordings to training sets (ACT HDF5 and LeRobot v2.1), through the shared
+//! `build`: recordings to training sets (ACT HDF5, LeRobot v3.0 and v2.1), through the shared
 //! preprocessing in `schemas::preprocess`.
 //!
 //! Output (under `--out`):
 //! * `act/episode_N.hdf5` (N = the episode's index in the filtered, sorted input list, so
 //!   shards never collide) and `act/dataset_stats.json` (this shard's statistics);
-//! * `lerobot/` a LeRobot v2.1 dataset (episode indices 0.. within this output);
+//! * `lerobot/` a LeRobot v3.0 (or, with `--format lerobot-v2.1`, v2.1) dataset
+//!   (episode indices 0.. within this output);
 //! * `build_report.json`: every input, converted or why not.
 //!
 //! Everything written depends only on the inputs and the options (sorted inputs, results
@@ -14,7 +15,9 @@
 //! This module selects the inputs and runs the passes; the parts, each importing only
 //! the ones above it in this list: `opts` (what to do), `stats` (normalisation
 //! statistics), `decode` (frames to pixels), `episode` (one episode read, aligned and
-//! its rows), `act_hdf5` (the ACT writer), [`lerobot`] (the LeRobot writer).
+//! its rows), `act_hdf5` (the ACT writer), `lerobot_features` (what the LeRobot writers
+//! share), `video` (MP4 through FFmpeg), `lerobot_v21` and `lerobot_v3` (the LeRobot
+//! writers).
 
 use std::path::{Path, PathBuf};
 
@@ -28,13 +31,16 @@ use serde::Serialize;
 mod act_hdf5;
 mod decode;
 mod episode;
-pub mod lerobot;
+mod lerobot_features;
+pub mod lerobot_v21;
+pub mod lerobot_v3;
 mod opts;
 mod stats;
+pub mod video;
 
 pub use episode::EpisodeView;
 use episode::{prepare, Episode};
-pub use opts::{BuildOpts, Format};
+pub use opts::{BuildOpts, Format, Vcodec, VideoOpts};
 pub use stats::Feat;
 
 /// One input's outcome.
@@ -63,14 +69,16 @@ pub fn build(opts: &BuildOpts) -> Result<BuildSummary> {
     let act_dir = opts.out.join("act");
     let lr_dir = opts.out.join("lerobot");
     let want_act = matches!(opts.format, Format::Act | Format::Both);
-    let want_lr = matches!(opts.format, Format::Lerobot | Format::Both);
+    let want_lr = matches!(
+        opts.format,
+        Format::Lerobot | Format::LerobotV21 | Format::Both
+    );
     if want_act {
         std::fs::create_dir_all(&act_dir)
             .with_context(|| format!("{}: cannot create", act_dir.display()))?;
     }
     if want_lr {
         std::fs::create_dir_all(lr_dir.join("meta"))?;
-        std::fs::create_dir_all(lr_dir.join("data/chunk-000"))?;
     }
 
     // Convert (parallel); LeRobot episode indices are assigned afterwards, so the
@@ -81,8 +89,10 @@ pub fn build(opts: &BuildOpts) -> Result<BuildSummary> {
     if want_act {
         act_hdf5::write_act_stats(&act_dir, &ok)?;
     }
-    if want_lr {
-        lerobot::write(&lr_dir, &ok, opts)?;
+    match opts.format {
+        Format::LerobotV21 => lerobot_v21::write(&lr_dir, &ok, opts)?,
+        Format::Lerobot | Format::Both => lerobot_v3::write(&lr_dir, &ok, opts)?,
+        Format::Act => {}
     }
     let summary = BuildSummary {
         converted: ok.len(),

@@ -7,11 +7,19 @@ use std::path::PathBuf;
 use schemas::preprocess::PreprocessConfig;
 use schemas::recording::Label;
 
+pub use super::video::{Vcodec, VideoOpts};
+
 /// Which outputs to write.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Format {
+    /// ACT HDF5 (`act/`).
     Act,
+    /// LeRobot v3.0 with MP4 cameras (`lerobot/`), what LeRobot >= 0.4 reads.
     Lerobot,
+    /// LeRobot v2.1 with PNG cameras (`lerobot/`), for tools pinned to LeRobot <= 0.3.
+    #[value(name = "lerobot-v2.1")]
+    LerobotV21,
+    /// ACT HDF5 and LeRobot v3.0.
     Both,
 }
 
@@ -34,6 +42,13 @@ pub struct BuildOpts {
     pub shard: Option<(usize, usize)>,
     pub fps: u32,
     pub task: String,
+    /// LeRobot v3.0 camera encoding.
+    pub video: VideoOpts,
+    /// Share of the successful episodes put in LeRobot v3.0's `validation` split (the
+    /// last ones in input order); 0 puts them all in `train`.
+    pub validation: f64,
+    /// The dataset card's `license` (a Hugging Face licence identifier).
+    pub license: String,
     pub act_sim: bool,
     pub progress: bool,
 }

@@ -2,13 +2,11 @@
 //! (`data/chunk-{c:03}/episode_{i:06}.parquet`), `meta/info.json`, `meta/tasks.jsonl`,
 //! `meta/episodes.jsonl`, `meta/episodes_stats.jsonl` (and a convenience `meta/stats.json`).
 //!
-//! Why v2.1 and not v3.0: v2.1 keeps one self-contained file per episode, so episodes are
-//! written in parallel and a `--shard` of a batch job is a complete dataset by itself;
-//! v3.0 packs many episodes into shared data files and videos (AV1 via ffmpeg, which this
-//! tool does not link) and needs per-episode offsets known in order. LeRobot >= 0.4 reads
-//! v2.1 through its official converter (`convert_dataset_v21_to_v30`). Cameras are
-//! `image` features (PNG bytes embedded in the parquet as the HF `Image` struct), which
-//! v2.1 allows without video.
+//! `--format lerobot-v2.1`, for tools pinned to LeRobot <= 0.3 (such as the Open-H dVRK
+//! collection); `--format lerobot` writes v3.0 (`lerobot_v3`). v2.1 keeps one
+//! self-contained file per episode, written in parallel. Cameras are `image` features
+//! (PNG bytes embedded in the parquet as the HF `Image` struct), which v2.1 allows
+//! without video.
 //!
 //! The LeRobot pass of a build (`write`) runs after the conversion pass, once every
 //! episode's index is known: it decodes the frames again and streams them into the
@@ -20,44 +18,33 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use arrow_array::builder::{BinaryBuilder, StringBuilder};
-use arrow_array::{
-    ArrayRef, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StructArray,
-};
+use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StructArray};
 use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use rayon::prelude::*;
-use schemas::preprocess::{ACTION_CONVENTION, OBSERVATION_CONVENTION, QPOS_DIM, WRENCH_DIM};
 use schemas::read::Found;
 use serde_json::json;
 
 use super::episode::{prepare, Episode, EpisodeView};
+use super::lerobot_features::{
+    fsl, hf_features, info_features, numeric_fields, provenance, vector_rows, CAMERAS,
+    INDEX_COLUMNS, VECTORS,
+};
 use super::opts::BuildOpts;
 use super::stats::Feat;
 
 const CHUNKS_SIZE: usize = 1000;
 
-/// Features whose statistics are kept (name, dimension, is image).
-///
-/// The F/T is written twice: as `observation.force` (what it is) and as
-/// `observation.environment_state`, the one extra key LeRobot's ACT tokenises
-/// (its own `Linear(6, dim_model)` token), so LeRobot trains a force policy from this
-/// dataset with no code change.
-const FEATURES: [(&str, usize, bool); 12] = [
-    ("observation.images.left", 3, true),
-    ("observation.images.right", 3, true),
-    ("observation.state", QPOS_DIM, false),
-    ("observation.velocity", QPOS_DIM, false),
-    ("observation.force", WRENCH_DIM, false),
-    ("observation.environment_state", WRENCH_DIM, false),
-    ("action", QPOS_DIM, false),
-    ("timestamp", 1, false),
-    ("frame_index", 1, false),
-    ("episode_index", 1, false),
-    ("index", 1, false),
-    ("task_index", 1, false),
-];
+/// Features whose statistics are kept (name, is image), in column order.
+fn stat_features() -> impl Iterator<Item = (&'static str, bool)> {
+    CAMERAS
+        .iter()
+        .map(|c| (*c, true))
+        .chain(VECTORS.iter().map(|(n, _)| (*n, false)))
+        .chain(INDEX_COLUMNS.iter().map(|(n, _)| (*n, false)))
+}
 
 /// Writes the LeRobot dataset of the converted episodes `eps` (in episode order) under
 /// `dir`: every episode's parquet file, then `meta/`.
@@ -139,7 +126,7 @@ fn write_meta(
         }))?;
         ep_lines.push('\n');
         let mut m = serde_json::Map::new();
-        for (name, _, image) in FEATURES {
+        for (name, image) in stat_features() {
             m.insert(name.into(), st[name].lerobot_json(image));
         }
         stat_lines += &serde_json::to_string(&json!({"episode_index": i, "stats": m}))?;
@@ -157,7 +144,7 @@ fn write_meta(
         serde_json::to_string(&json!({"task_index": 0, "task": opts.task}))? + "\n",
     )?;
     let mut stats = serde_json::Map::new();
-    for (name, _, image) in FEATURES {
+    for (name, image) in stat_features() {
         if let Some(f) = total.get(name) {
             stats.insert(name.into(), f.lerobot_json(image));
         }
@@ -166,17 +153,6 @@ fn write_meta(
     let info = info_json(eps.len(), n_frames, w, h, opts);
     std::fs::write(meta.join("info.json"), serde_json::to_vec_pretty(&info)?)?;
     Ok(())
-}
-
-fn list_field(name: &str, d: usize) -> Field {
-    Field::new(
-        name,
-        DataType::FixedSizeList(
-            Arc::new(Field::new("item", DataType::Float32, true)),
-            d as i32,
-        ),
-        true,
-    )
 }
 
 fn image_fields() -> Fields {
@@ -188,55 +164,17 @@ fn image_fields() -> Fields {
 
 fn schema() -> Schema {
     let img = |n: &str| Field::new(n, DataType::Struct(image_fields()), true);
-    let hf = json!({"info": {"features": hf_features()}}).to_string();
-    Schema::new(vec![
-        img("observation.images.left"),
-        img("observation.images.right"),
-        list_field("observation.state", QPOS_DIM),
-        list_field("observation.velocity", QPOS_DIM),
-        list_field("observation.force", WRENCH_DIM),
-        list_field("observation.environment_state", WRENCH_DIM),
-        list_field("action", QPOS_DIM),
-        Field::new("timestamp", DataType::Float32, true),
-        Field::new("frame_index", DataType::Int64, true),
-        Field::new("episode_index", DataType::Int64, true),
-        Field::new("index", DataType::Int64, true),
-        Field::new("task_index", DataType::Int64, true),
-    ])
-    .with_metadata(std::collections::HashMap::from([(
+    let mut hf = hf_features();
+    for c in CAMERAS {
+        hf.insert(c.into(), json!({"_type": "Image"}));
+    }
+    let hf = json!({"info": {"features": hf}}).to_string();
+    let mut fields: Vec<Field> = CAMERAS.iter().map(|c| img(c)).collect();
+    fields.extend(numeric_fields());
+    Schema::new(fields).with_metadata(std::collections::HashMap::from([(
         "huggingface".to_string(),
         hf,
     )]))
-}
-
-/// The HF `datasets` features (what LeRobot's own files carry in the parquet metadata).
-fn hf_features() -> serde_json::Value {
-    let seq = |d: usize| json!({"feature": {"dtype": "float32", "_type": "Value"}, "length": d, "_type": "Sequence"});
-    json!({
-        "observation.images.left": {"_type": "Image"},
-        "observation.images.right": {"_type": "Image"},
-        "observation.state": seq(QPOS_DIM),
-        "observation.velocity": seq(QPOS_DIM),
-        "observation.force": seq(WRENCH_DIM),
-        "observation.environment_state": seq(WRENCH_DIM),
-        "action": seq(QPOS_DIM),
-        "timestamp": {"dtype": "float32", "_type": "Value"},
-        "frame_index": {"dtype": "int64", "_type": "Value"},
-        "episode_index": {"dtype": "int64", "_type": "Value"},
-        "index": {"dtype": "int64", "_type": "Value"},
-        "task_index": {"dtype": "int64", "_type": "Value"},
-    })
-}
-
-fn joint_names() -> Vec<String> {
-    ["psm1", "psm2"]
-        .iter()
-        .flat_map(|a| {
-            schemas::PSM_JOINT_NAMES
-                .iter()
-                .map(move |j| format!("{a}_{j}"))
-        })
-        .collect()
 }
 
 /// `meta/info.json`.
@@ -249,7 +187,10 @@ pub fn info_json(
 ) -> serde_json::Value {
     let img =
         json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]});
-    let scalar = |t: &str| json!({"dtype": t, "shape": [1], "names": null});
+    let mut features = info_features();
+    for c in CAMERAS {
+        features.insert(c.into(), img.clone());
+    }
     json!({
         "codebase_version": "v2.1",
         "robot_type": "dvrk",
@@ -263,38 +204,9 @@ pub fn info_json(
         "splits": {"train": format!("0:{episodes}")},
         "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "video_path": null,
-        "features": {
-            "observation.images.left": img,
-            "observation.images.right": img,
-            "observation.state": {"dtype": "float32", "shape": [QPOS_DIM], "names": joint_names()},
-            "observation.velocity": {"dtype": "float32", "shape": [QPOS_DIM], "names": joint_names()},
-            "observation.force": {"dtype": "float32", "shape": [WRENCH_DIM], "names": ["fx", "fy", "fz", "tx", "ty", "tz"]},
-            "observation.environment_state": {"dtype": "float32", "shape": [WRENCH_DIM], "names": ["fx", "fy", "fz", "tx", "ty", "tz"]},
-            "action": {"dtype": "float32", "shape": [QPOS_DIM], "names": joint_names()},
-            "timestamp": scalar("float32"),
-            "frame_index": scalar("int64"),
-            "episode_index": scalar("int64"),
-            "index": scalar("int64"),
-            "task_index": scalar("int64"),
-        },
-        "forceact": {
-            "action_convention": ACTION_CONVENTION,
-            "observation_convention": OBSERVATION_CONVENTION,
-            "ft_window": opts.preprocess.ft_window.describe(),
-            "stereo_tolerance_ns": opts.preprocess.stereo_tolerance_ns,
-            "timestamp": "frame_index / fps (LeRobot requires 1/fps spacing); camera times are in the ACT files (/observations/t_ns)",
-        },
+        "features": features,
+        "forceact": provenance(opts),
     })
-}
-
-fn fsl(v: &[f32], d: usize) -> Result<ArrayRef> {
-    let values = Arc::new(Float32Array::from(v.to_vec()));
-    Ok(Arc::new(FixedSizeListArray::try_new(
-        Arc::new(Field::new("item", DataType::Float32, true)),
-        d as i32,
-        values,
-        None,
-    )?))
 }
 
 fn png(w: u32, h: u32, rgb: &[u8]) -> Result<Vec<u8>> {
@@ -374,13 +286,7 @@ impl EpisodeWriter {
             cols.push(self.image_column(k, data)?);
         }
         let rows = row..row + m;
-        for (v, d) in [
-            (e.qpos, QPOS_DIM),
-            (e.qvel, QPOS_DIM),
-            (e.force, WRENCH_DIM),
-            (e.force, WRENCH_DIM),
-            (e.action, QPOS_DIM),
-        ] {
+        for (v, (_, d)) in vector_rows(e).into_iter().zip(VECTORS) {
             cols.push(fsl(&v[rows.start * d..rows.end * d], d)?);
         }
         let fps = self.fps as f32;
@@ -395,7 +301,7 @@ impl EpisodeWriter {
             rows.clone().map(|k| (self.start + k) as i64),
         )));
         cols.push(Arc::new(Int64Array::from(vec![0i64; m])));
-        debug_assert_eq!(cols.len(), FEATURES.len());
+        debug_assert_eq!(cols.len(), self.schema.fields().len());
         self.writer
             .write(&RecordBatch::try_new(self.schema.clone(), cols)?)?;
         if self.writer.in_progress_size() > ROW_GROUP_BYTES {
@@ -442,13 +348,7 @@ impl EpisodeWriter {
         let [l, r] = self.images;
         st.insert("observation.images.left".to_string(), l);
         st.insert("observation.images.right".to_string(), r);
-        for (name, v, d) in [
-            ("observation.state", e.qpos, QPOS_DIM),
-            ("observation.velocity", e.qvel, QPOS_DIM),
-            ("observation.force", e.force, WRENCH_DIM),
-            ("observation.environment_state", e.force, WRENCH_DIM),
-            ("action", e.action, QPOS_DIM),
-        ] {
+        for (v, (name, d)) in vector_rows(e).into_iter().zip(VECTORS) {
             st.insert(name.to_string(), Feat::of_rows(v, d));
         }
         let ts: Vec<f32> = (0..n).map(|k| k as f32 / self.fps as f32).collect();

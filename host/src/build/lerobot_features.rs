@@ -1,0 +1,149 @@
+//! What both LeRobot writers (v2.1 and v3.0) share: the feature list, the numeric
+//! columns as Arrow arrays, and their descriptions in `info.json` and in the parquet
+//! files' Hugging Face metadata.
+
+use std::sync::Arc;
+
+use anyhow::Result;
+use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array};
+use arrow_schema::{DataType, Field};
+use schemas::preprocess::{QPOS_DIM, WRENCH_DIM};
+use serde_json::json;
+
+use super::episode::EpisodeView;
+
+/// The two cameras' feature keys.
+pub(super) const CAMERAS: [&str; 2] = ["observation.images.left", "observation.images.right"];
+
+/// The numeric per-frame features (name, dimension), in column order.
+///
+/// The F/T is written twice: as `observation.force` (what it is) and as
+/// `observation.environment_state`, the one extra key LeRobot's ACT tokenises
+/// (its own `Linear(6, dim_model)` token), so LeRobot trains a force policy from this
+/// dataset with no code change.
+pub(super) const VECTORS: [(&str, usize); 5] = [
+    ("observation.state", QPOS_DIM),
+    ("observation.velocity", QPOS_DIM),
+    ("observation.force", WRENCH_DIM),
+    ("observation.environment_state", WRENCH_DIM),
+    ("action", QPOS_DIM),
+];
+
+/// LeRobot's five index columns (name, dtype), after the features.
+pub(super) const INDEX_COLUMNS: [(&str, &str); 5] = [
+    ("timestamp", "float32"),
+    ("frame_index", "int64"),
+    ("episode_index", "int64"),
+    ("index", "int64"),
+    ("task_index", "int64"),
+];
+
+/// `VECTORS`' rows of an episode, in the same order.
+pub(super) fn vector_rows<'a>(e: &EpisodeView<'a>) -> [&'a [f32]; 5] {
+    [e.qpos, e.qvel, e.force, e.force, e.action]
+}
+
+fn joint_names() -> Vec<String> {
+    ["psm1", "psm2"]
+        .iter()
+        .flat_map(|a| {
+            schemas::PSM_JOINT_NAMES
+                .iter()
+                .map(move |j| format!("{a}_{j}"))
+        })
+        .collect()
+}
+
+/// The names of a vector feature's dimensions.
+fn names(feature: &str) -> Vec<String> {
+    if feature.contains("force") || feature.contains("environment_state") {
+        ["fx", "fy", "fz", "tx", "ty", "tz"]
+            .map(String::from)
+            .to_vec()
+    } else {
+        joint_names()
+    }
+}
+
+/// `info.json`'s `features` without the cameras (the writers add theirs).
+pub(super) fn info_features() -> serde_json::Map<String, serde_json::Value> {
+    let mut m = serde_json::Map::new();
+    for (name, d) in VECTORS {
+        m.insert(
+            name.into(),
+            json!({"dtype": "float32", "shape": [d], "names": names(name)}),
+        );
+    }
+    for (name, t) in INDEX_COLUMNS {
+        m.insert(
+            name.into(),
+            json!({"dtype": t, "shape": [1], "names": null}),
+        );
+    }
+    m
+}
+
+/// The Hugging Face `datasets` features of the numeric columns (what LeRobot's own
+/// parquet files carry in their `huggingface` metadata).
+pub(super) fn hf_features() -> serde_json::Map<String, serde_json::Value> {
+    let mut m = serde_json::Map::new();
+    for (name, d) in VECTORS {
+        m.insert(
+            name.into(),
+            json!({"feature": {"dtype": "float32", "_type": "Value"}, "length": d, "_type": "Sequence"}),
+        );
+    }
+    for (name, t) in INDEX_COLUMNS {
+        m.insert(name.into(), json!({"dtype": t, "_type": "Value"}));
+    }
+    m
+}
+
+/// An Arrow field of fixed-length float32 vectors.
+pub(super) fn list_field(name: &str, d: usize) -> Field {
+    Field::new(
+        name,
+        DataType::FixedSizeList(
+            Arc::new(Field::new("item", DataType::Float32, true)),
+            d as i32,
+        ),
+        true,
+    )
+}
+
+/// The fields of `VECTORS` and `INDEX_COLUMNS`, in order.
+pub(super) fn numeric_fields() -> Vec<Field> {
+    let mut f: Vec<Field> = VECTORS.iter().map(|(n, d)| list_field(n, *d)).collect();
+    for (name, t) in INDEX_COLUMNS {
+        let ty = if t == "float32" {
+            DataType::Float32
+        } else {
+            DataType::Int64
+        };
+        f.push(Field::new(name, ty, true));
+    }
+    f
+}
+
+/// Rows of `d` values as a fixed-size-list column.
+pub(super) fn fsl(v: &[f32], d: usize) -> Result<ArrayRef> {
+    let values = Arc::new(Float32Array::from(v.to_vec()));
+    Ok(Arc::new(FixedSizeListArray::try_new(
+        Arc::new(Field::new("item", DataType::Float32, true)),
+        d as i32,
+        values,
+        None,
+    )?))
+}
+
+/// The `forceact` block of `info.json`: how the rows were made.
+pub(super) fn provenance(opts: &super::opts::BuildOpts) -> serde_json::Value {
+    use schemas::preprocess::{ACTION_CONVENTION, OBSERVATION_CONVENTION};
+    json!({
+        "action_convention": ACTION_CONVENTION,
+        "observation_convention": OBSERVATION_CONVENTION,
+        "ft_window": opts.preprocess.ft_window.describe(),
+        "stereo_tolerance_ns": opts.preprocess.stereo_tolerance_ns,
+        "timestamp": "frame_index / fps (LeRobot requires 1/fps spacing); camera times are in the ACT files (/observations/t_ns)",
+    })
+}

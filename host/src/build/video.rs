@@ -1,0 +1,392 @@
+//! Camera streams as MP4 for LeRobot v3.0, through FFmpeg's libraries (the same encoders
+//! LeRobot drives through PyAV): [`ClipEncoder`] encodes one episode's frames of one
+//! camera into packets held in memory, [`Mp4File`] appends clips, in episode order, to
+//! one MP4 that holds many episodes.
+//!
+//! Every clip comes from a fresh encoder, so it begins with a key frame and depends on no
+//! other episode: clips are encoded in parallel, and a file of clips is the same whether
+//! its episodes were encoded here or on the machines of a sharded build.
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use anyhow::{anyhow, Context, Result};
+use ff::format::Pixel;
+use ffmpeg_next as ff;
+
+/// Which video codec LeRobot's cameras are written with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Vcodec {
+    /// AV1 through SVT-AV1 (`libsvtav1`): LeRobot's default.
+    Av1,
+    /// H.264 through x264 (`libx264`): for players and decoders without AV1.
+    H264,
+}
+
+impl Vcodec {
+    fn encoder(self) -> &'static str {
+        match self {
+            Vcodec::Av1 => "libsvtav1",
+            Vcodec::H264 => "libx264",
+        }
+    }
+
+    /// The name LeRobot's `get_video_info` records (`codec.canonical_name`).
+    pub fn canonical_name(self) -> &'static str {
+        match self {
+            Vcodec::Av1 => "av1",
+            Vcodec::H264 => "h264",
+        }
+    }
+}
+
+/// Encoder settings; the defaults are LeRobot's (`encode_video_frames`: crf 30, GOP 2,
+/// SVT-AV1 preset 12, yuv420p).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct VideoOpts {
+    pub codec: Vcodec,
+    /// Constant rate factor: lower is better quality and larger files.
+    pub crf: u32,
+    /// Key-frame interval in frames (2 makes any frame quick to seek to).
+    pub gop: u32,
+    /// SVT-AV1 speed preset (0 slowest .. 13 fastest); ignored for H.264.
+    pub preset: u32,
+}
+
+impl Default for VideoOpts {
+    fn default() -> Self {
+        VideoOpts {
+            codec: Vcodec::Av1,
+            crf: 30,
+            gop: 2,
+            preset: 12,
+        }
+    }
+}
+
+/// The pixel format written (LeRobot's `video.pix_fmt`).
+pub const PIX_FMT: &str = "yuv420p";
+
+fn init() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        // FFmpeg's global state; an error here would reappear as an encoder error.
+        let _ = ff::init();
+        ff::log::set_level(ff::log::Level::Error);
+    });
+}
+
+/// One episode of one camera, encoded: packets with time stamps in frames (time base
+/// 1/fps, first frame 0), and the stream's parameters.
+pub struct Clip {
+    packets: Vec<ff::Packet>,
+    params: ff::codec::Parameters,
+    pub frames: usize,
+    pub bytes: usize,
+}
+
+/// Encodes frames (packed RGB8) of one camera into a [`Clip`].
+///
+/// The FFmpeg encoder is opened on the first frame: SVT-AV1 1.4 (Debian 12) never
+/// returns from closing an encoder that was given no frame, even after end of stream.
+pub struct ClipEncoder {
+    settings: VideoOpts,
+    fps: u32,
+    width: u32,
+    height: u32,
+    open: Option<Open>,
+    sws: ff::software::scaling::Context,
+    rgb: ff::frame::Video,
+    yuv: ff::frame::Video,
+    packets: Vec<ff::Packet>,
+    frames: usize,
+    bytes: usize,
+}
+
+/// An opened encoder and its stream parameters.
+struct Open {
+    enc: ff::encoder::Video,
+    params: ff::codec::Parameters,
+    /// End of stream sent: closing SVT-AV1 without it blocks forever.
+    flushed: bool,
+}
+
+impl ClipEncoder {
+    pub fn new(width: u32, height: u32, fps: u32, o: &VideoOpts) -> Result<Self> {
+        init();
+        codec(o.codec)?;
+        let sws = ff::software::scaling::Context::get(
+            Pixel::RGB24,
+            width,
+            height,
+            Pixel::YUV420P,
+            width,
+            height,
+            ff::software::scaling::Flags::BICUBIC,
+        )?;
+        Ok(ClipEncoder {
+            settings: *o,
+            fps,
+            width,
+            height,
+            open: None,
+            sws,
+            rgb: ff::frame::Video::new(Pixel::RGB24, width, height),
+            yuv: ff::frame::Video::empty(),
+            packets: Vec::new(),
+            frames: 0,
+            bytes: 0,
+        })
+    }
+
+    fn open(&self) -> Result<Open> {
+        let o = &self.settings;
+        let codec = codec(o.codec)?;
+        let mut enc = ff::codec::context::Context::new_with_codec(codec)
+            .encoder()
+            .video()?;
+        enc.set_width(self.width);
+        enc.set_height(self.height);
+        enc.set_format(Pixel::YUV420P);
+        enc.set_time_base(ff::Rational(1, self.fps as i32));
+        enc.set_frame_rate(Some(ff::Rational(self.fps as i32, 1)));
+        // MP4 keeps the sequence header in the sample description (av1C / avcC).
+        enc.set_flags(ff::codec::Flags::GLOBAL_HEADER);
+        let mut d = ff::Dictionary::new();
+        d.set("crf", &o.crf.to_string());
+        d.set("g", &o.gop.to_string());
+        // One thread per encoder: the build already encodes episodes and cameras in
+        // parallel, and a single-threaded encoder's output does not depend on the
+        // machine's core count (shards built elsewhere merge byte for byte).
+        match o.codec {
+            Vcodec::Av1 => {
+                d.set("preset", &o.preset.to_string());
+                d.set("svtav1-params", "lp=1");
+            }
+            Vcodec::H264 => d.set("threads", "1"),
+        }
+        let enc = enc.open_as_with(codec, d).with_context(|| {
+            format!(
+                "cannot open the {} encoder for {}x{} (SVT-AV1 needs at least 64x64)",
+                o.codec.encoder(),
+                self.width,
+                self.height
+            )
+        })?;
+        let params = ff::codec::Parameters::from(&*enc);
+        Ok(Open {
+            enc,
+            params,
+            flushed: false,
+        })
+    }
+
+    /// Encodes the next frame (`width * height * 3` bytes, rows top to bottom).
+    pub fn push(&mut self, rgb: &[u8]) -> Result<()> {
+        let row = self.width as usize * 3;
+        anyhow::ensure!(
+            rgb.len() == row * self.height as usize,
+            "frame of {} bytes, expected {}x{} RGB",
+            rgb.len(),
+            self.width,
+            self.height
+        );
+        if self.open.is_none() {
+            self.open = Some(self.open()?);
+        }
+        let stride = self.rgb.stride(0);
+        let data = self.rgb.data_mut(0);
+        for (y, src) in rgb.chunks_exact(row).enumerate() {
+            data[y * stride..y * stride + row].copy_from_slice(src);
+        }
+        self.sws.run(&self.rgb, &mut self.yuv)?;
+        self.yuv.set_pts(Some(self.frames as i64));
+        let open = self.open.as_mut().expect("opened above");
+        open.enc.send_frame(&self.yuv)?;
+        self.frames += 1;
+        drain(&mut open.enc, &mut self.packets, &mut self.bytes)
+    }
+
+    /// Flushes the encoder and returns the clip (of at least one frame).
+    pub fn finish(mut self) -> Result<Clip> {
+        let mut open = self
+            .open
+            .take()
+            .ok_or_else(|| anyhow!("a video clip of no frames"))?;
+        open.flushed = true;
+        open.enc.send_eof()?;
+        drain(&mut open.enc, &mut self.packets, &mut self.bytes)?;
+        anyhow::ensure!(
+            self.packets.len() == self.frames,
+            "the encoder returned {} packets for {} frames",
+            self.packets.len(),
+            self.frames
+        );
+        Ok(Clip {
+            packets: std::mem::take(&mut self.packets),
+            params: open.params.clone(),
+            frames: self.frames,
+            bytes: self.bytes,
+        })
+    }
+}
+
+fn codec(c: Vcodec) -> Result<ff::Codec> {
+    ff::encoder::find_by_name(c.encoder()).ok_or_else(|| {
+        anyhow!(
+            "FFmpeg has no {} encoder (Debian 12's libavcodec59 has it)",
+            c.encoder()
+        )
+    })
+}
+
+/// Moves the packets the encoder has ready into `out`.
+fn drain(enc: &mut ff::encoder::Video, out: &mut Vec<ff::Packet>, bytes: &mut usize) -> Result<()> {
+    loop {
+        let mut p = ff::Packet::empty();
+        match enc.receive_packet(&mut p) {
+            Ok(()) => {
+                *bytes += p.size();
+                out.push(p);
+            }
+            Err(ff::Error::Other { errno }) if errno == ff::util::error::EAGAIN => return Ok(()),
+            Err(ff::Error::Eof) => return Ok(()),
+            Err(e) => return Err(e.into()),
+        }
+    }
+}
+
+impl Drop for Open {
+    /// An encoder dropped on an error path is flushed first, or closing it would hang.
+    fn drop(&mut self) {
+        if !self.flushed {
+            let _ = self.enc.send_eof();
+            let mut sink = Vec::new();
+            let _ = drain(&mut self.enc, &mut sink, &mut 0);
+        }
+    }
+}
+
+/// One MP4 file of consecutive clips, written to `<name>.part` and renamed when finished.
+pub struct Mp4File {
+    octx: ff::format::context::Output,
+    path: PathBuf,
+    tmp: PathBuf,
+    fps: i32,
+    stream_tb: ff::Rational,
+    pub frames: usize,
+    pub bytes: usize,
+}
+
+impl Mp4File {
+    /// Creates `path` for clips like `first` (same size and encoder settings).
+    pub fn create(path: &Path, first: &Clip, fps: u32) -> Result<Self> {
+        init();
+        if let Some(d) = path.parent() {
+            std::fs::create_dir_all(d)
+                .with_context(|| format!("{}: cannot create", d.display()))?;
+        }
+        let tmp = path.with_extension("mp4.part");
+        let mut octx = ff::format::output_as(&tmp, "mp4")
+            .with_context(|| format!("{}: cannot create", tmp.display()))?;
+        {
+            let mut st = octx.add_stream(ff::encoder::find(ff::codec::Id::None))?;
+            st.set_parameters(first.params.clone());
+            st.set_time_base(ff::Rational(1, fps as i32));
+            // Let the muxer choose the MP4 tag for the codec (av01 / avc1).
+            unsafe {
+                (*st.parameters().as_mut_ptr()).codec_tag = 0;
+            }
+        }
+        octx.write_header()
+            .with_context(|| format!("{}: cannot write the MP4 header", tmp.display()))?;
+        let stream_tb = octx.stream(0).expect("one stream").time_base();
+        Ok(Mp4File {
+            octx,
+            path: path.to_path_buf(),
+            tmp,
+            fps: fps as i32,
+            stream_tb,
+            frames: 0,
+            bytes: 0,
+        })
+    }
+
+    /// Appends `clip` after the clips already written; returns the time of its first
+    /// frame in this file (LeRobot's `from_timestamp`), in seconds.
+    pub fn append(&mut self, clip: &Clip) -> Result<f64> {
+        let from = self.frames as i64;
+        for p in &clip.packets {
+            let mut p = p.clone();
+            p.set_pts(p.pts().map(|t| t + from));
+            p.set_dts(p.dts().map(|t| t + from));
+            p.set_stream(0);
+            p.set_position(-1);
+            p.rescale_ts(ff::Rational(1, self.fps), self.stream_tb);
+            p.write_interleaved(&mut self.octx)
+                .with_context(|| format!("{}: cannot write", self.tmp.display()))?;
+        }
+        self.frames += clip.frames;
+        self.bytes += clip.bytes;
+        Ok(from as f64 / self.fps as f64)
+    }
+
+    /// Writes the index (`moov`) and renames the file into place.
+    pub fn finish(mut self) -> Result<()> {
+        self.octx
+            .write_trailer()
+            .with_context(|| format!("{}: cannot finish", self.tmp.display()))?;
+        drop(self.octx);
+        std::fs::rename(&self.tmp, &self.path)
+            .with_context(|| format!("{}: cannot write", self.path.display()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(w: u32, h: u32, k: usize) -> Vec<u8> {
+        (0..w * h)
+            .flat_map(|i| {
+                let (x, y) = ((i % w) as usize, (i / w) as usize);
+                [(x * 4 + k) as u8, (y * 4) as u8, 128]
+            })
+            .collect()
+    }
+
+    /// Two clips in one file: the second starts at the first's length, and both begin
+    /// with a key frame (each clip decodes on its own).
+    #[test]
+    fn clips_append_in_order_each_from_a_key_frame() {
+        let dir = std::env::temp_dir().join(format!("forceact-video-{}", std::process::id()));
+        let path = dir.join("v.mp4");
+        let mut clips = Vec::new();
+        for n in [5, 4] {
+            let mut e = ClipEncoder::new(64, 64, 30, &VideoOpts::default()).unwrap();
+            for k in 0..n {
+                e.push(&frame(64, 64, k)).unwrap();
+            }
+            let c = e.finish().unwrap();
+            assert_eq!(c.frames, n);
+            assert!(c.packets[0].is_key(), "a clip starts with a key frame");
+            clips.push(c);
+        }
+        let mut f = Mp4File::create(&path, &clips[0], 30).unwrap();
+        assert_eq!(f.append(&clips[0]).unwrap(), 0.0);
+        assert!((f.append(&clips[1]).unwrap() - 5.0 / 30.0).abs() < 1e-12);
+        f.finish().unwrap();
+        let input = ff::format::input(&path).unwrap();
+        let st = input.streams().best(ff::media::Type::Video).unwrap();
+        assert_eq!(st.frames(), 9);
+        // A wrong-sized frame is refused; an encoder given no frame, or one dropped
+        // half-way, closes (SVT-AV1 would hang on either if handled naively).
+        let mut e = ClipEncoder::new(64, 64, 30, &VideoOpts::default()).unwrap();
+        assert!(e.push(&[0; 3]).is_err());
+        assert!(e.finish().is_err());
+        let mut e = ClipEncoder::new(64, 64, 30, &VideoOpts::default()).unwrap();
+        e.push(&frame(64, 64, 0)).unwrap();
+        drop(e);
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
