@@ -460,7 +460,7 @@ fn lerobot_itself_loads_v3_with_video() {
     let card = std::fs::read_to_string(out.join("lerobot/README.md")).unwrap();
     assert!(card.starts_with("---\nlicense: other\n"), "{card}");
     assert!(card.contains("3 train, 1 validation, 1 failure"), "{card}");
-    let o = std::process::Command::new(py)
+    let o = std::process::Command::new(&py)
         .arg(root.join("tests/python/check_lerobot_v3.py"))
         .arg(out.join("lerobot"))
         .arg(out.join("act"))
@@ -476,6 +476,25 @@ fn lerobot_itself_loads_v3_with_video() {
     assert!(o.status.success(), "{text}");
     assert!(text.contains("check_lerobot_v3: ok"), "{text}");
     for l in text.lines().filter(|l| l.starts_with("lerobot ")) {
+        println!("{l}");
+    }
+    // LeRobot's own ACT, built from the dataset's features as lerobot-train builds it,
+    // takes the F/T as its env-state token and trains (a few CPU steps).
+    let o = std::process::Command::new(&py)
+        .arg(root.join("tests/python/lerobot_act_trains.py"))
+        .arg(out.join("lerobot"))
+        .arg(dir.path().join("lerobot-act"))
+        .arg("2")
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{text}");
+    assert!(text.contains("lerobot_act_trains: ok"), "{text}");
+    for l in text.lines().filter(|l| l.starts_with("lerobot ACT")) {
         println!("{l}");
     }
 }
