@@ -56,8 +56,21 @@ enum Cmd {
         #[arg(long)]
         force: bool,
     },
-    /// Build training sets (ACT HDF5 and/or LeRobot v2.1) from recordings.
+    /// Build training sets (ACT HDF5, LeRobot v3.0 or v2.1) from recordings.
     Build(BuildArgs),
+    /// Merge the LeRobot v3.0 outputs of `host build --shard i/n` into one dataset
+    /// (global episode indices and statistics; the same bytes as one build of the
+    /// whole input).
+    ///
+    /// Shards are the build output folders (or their `lerobot/`), in any order; they
+    /// must have been built with the same options. Writes OUT/lerobot.
+    Merge {
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        /// Output folder (OUT/lerobot must not exist).
+        #[arg(short, long)]
+        out: PathBuf,
+    },
     /// Rollouts to the paper's Tables I/II and Figures 3/4 (PNG, SVG, Markdown, CSV).
     Report(host::report::ReportArgs),
     /// Write a synthetic session (values are known functions of time), for tests and
@@ -230,6 +243,19 @@ fn run() -> Result<ExitCode> {
             force,
         } => recover(input, output, json, force),
         Cmd::Build(args) => build(args),
+        Cmd::Merge { shards, out } => {
+            let t0 = std::time::Instant::now();
+            let s = host::build::merge(&shards, &out)?;
+            println!(
+                "{} shards, {} episodes ({} frames) -> {} in {:.3} s",
+                s.shards,
+                s.episodes,
+                s.frames,
+                out.join("lerobot").display(),
+                t0.elapsed().as_secs_f64()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Cmd::Synth {
             out,
             session,

@@ -499,6 +499,59 @@ fn lerobot_itself_loads_v3_with_video() {
     }
 }
 
+/// `host merge` of `--shard i/n` builds writes the very bytes of one build of the whole
+/// input (LeRobot v3.0: data, videos, episodes, stats, info, card), whatever the order
+/// the shards are given in; a shard given twice is refused.
+#[test]
+fn merged_shards_equal_a_single_build() {
+    let _g = no_spawn();
+    let dir = tempfile::tempdir().unwrap();
+    let specs: Vec<SynthSpec> = (0..5)
+        .map(|i| SynthSpec {
+            textured: true,
+            ..spec(
+                i,
+                if i == 1 {
+                    Label::Failure
+                } else {
+                    Label::Success
+                },
+            )
+        })
+        .collect();
+    let sess = synth::write_session(dir.path(), "s1", &specs).unwrap();
+    let mk = |name: &str, shard: Option<(usize, usize)>| {
+        let out = dir.path().join(name);
+        let mut o = opts(vec![sess.clone()], &out, FtWindow::Seconds(0.05));
+        o.format = Format::Lerobot;
+        o.validation = 0.25;
+        o.shard = shard;
+        build(&o).unwrap();
+        out
+    };
+    let single = mk("single", None);
+    let shards: Vec<PathBuf> = (0..3).map(|k| mk(&format!("s{k}"), Some((k, 3)))).collect();
+    let merged = dir.path().join("merged");
+    let rev: Vec<PathBuf> = shards.iter().rev().cloned().collect();
+    let m = host::build::merge(&rev, &merged).unwrap();
+    assert_eq!((m.shards, m.episodes), (3, 5));
+    let (a, b) = (tree(&single.join("lerobot")), tree(&merged.join("lerobot")));
+    assert_eq!(
+        a.iter().map(|x| &x.0).collect::<Vec<_>>(),
+        b.iter().map(|x| &x.0).collect::<Vec<_>>()
+    );
+    let differ: Vec<String> = a
+        .iter()
+        .zip(&b)
+        .filter(|(x, y)| x.1 != y.1)
+        .map(|(x, _)| x.0.display().to_string())
+        .collect();
+    assert!(differ.is_empty(), "{differ:?} differ from the single build");
+    let twice = vec![shards[0].clone(), shards[0].clone()];
+    let e = host::build::merge(&twice, &dir.path().join("twice")).unwrap_err();
+    assert!(format!("{e:#}").contains("the same shard twice"), "{e:#}");
+}
+
 #[test]
 fn resize_is_applied() {
     let _g = no_spawn();

@@ -66,10 +66,86 @@ impl Split {
     }
 }
 
+/// How a v3.0 dataset was made: what its writer needs besides the episodes. A build takes
+/// it from its options; `host merge` from the shards' `info.json` (equal in all).
+#[derive(Clone, Debug, PartialEq)]
+pub(super) struct Settings {
+    pub(super) fps: u32,
+    pub(super) task: String,
+    pub(super) size: (u32, u32),
+    /// `info.json`'s `forceact` block: preprocessing, video settings, validation share,
+    /// licence.
+    pub(super) forceact: serde_json::Value,
+}
+
+impl Settings {
+    fn from_opts(opts: &BuildOpts, size: (u32, u32)) -> Self {
+        let mut prov = provenance(opts);
+        prov["video"] = json!({
+            "codec": opts.video.codec.canonical_name(),
+            "crf": opts.video.crf,
+            "g": opts.video.gop,
+            "preset": opts.video.preset,
+            "pix_fmt": PIX_FMT,
+        });
+        prov["validation_share"] = json!(opts.validation);
+        prov["license"] = json!(opts.license);
+        Settings {
+            fps: opts.fps,
+            task: opts.task.clone(),
+            size,
+            forceact: prov,
+        }
+    }
+
+    /// The settings a dataset's `info.json` records (`task` from `meta/tasks.parquet`).
+    pub(super) fn from_info(info: &serde_json::Value, task: String) -> Result<Self> {
+        let shape = &info["features"][CAMERAS[0]]["shape"];
+        let (h, w) = (shape[0].as_u64(), shape[1].as_u64());
+        let (Some(fps), Some(h), Some(w)) = (info["fps"].as_u64(), h, w) else {
+            bail!("info.json has no fps or camera shape");
+        };
+        anyhow::ensure!(
+            info["forceact"].is_object(),
+            "info.json has no forceact block (not written by host build)"
+        );
+        Ok(Settings {
+            fps: fps as u32,
+            task,
+            size: (w as u32, h as u32),
+            forceact: info["forceact"].clone(),
+        })
+    }
+
+    pub(super) fn validation(&self) -> f64 {
+        self.forceact["validation_share"].as_f64().unwrap_or(0.0)
+    }
+
+    fn text(&self, key: &str) -> String {
+        match &self.forceact[key] {
+            serde_json::Value::String(s) => s.clone(),
+            v => v.to_string(),
+        }
+    }
+}
+
+/// One episode as the writer takes it, from a build (decoded and encoded here) or from a
+/// shard (read back by `host merge`).
+pub(super) struct Incoming<'a> {
+    pub(super) input_index: usize,
+    pub(super) source: String,
+    pub(super) rows: EpisodeView<'a>,
+    pub(super) meta: super::episode::EpisodeMeta,
+    pub(super) clips: [Clip; 2],
+    /// Each camera's pixel statistics and quantiles.
+    pub(super) cameras: [(Feat, Quant); 2],
+    pub(super) split: Split,
+}
+
 /// The split of each episode (in input order): failures are the episodes not labelled
 /// success; of the successes, the last `validation` share (rounded, at least one when
 /// the share is positive and there are two or more) is validation.
-pub fn splits(labels: &[Label], validation: f64) -> Vec<Split> {
+pub(super) fn splits(labels: &[Label], validation: f64) -> Vec<Split> {
     let ok: Vec<usize> = (0..labels.len())
         .filter(|i| labels[*i] == Label::Success)
         .collect();
@@ -169,9 +245,9 @@ struct DataFile {
     tmp: PathBuf,
 }
 
-struct Writer<'a> {
+pub(super) struct Writer<'a> {
     dir: &'a Path,
-    opts: &'a BuildOpts,
+    settings: Settings,
     schema: Arc<Schema>,
     data: Option<DataFile>,
     data_at: (usize, usize),
@@ -197,10 +273,10 @@ fn props() -> WriterProperties {
 }
 
 impl<'a> Writer<'a> {
-    fn new(dir: &'a Path, opts: &'a BuildOpts) -> Self {
+    pub(super) fn new(dir: &'a Path, settings: Settings) -> Self {
         Writer {
             dir,
-            opts,
+            settings,
             schema: Arc::new(data_schema()),
             data: None,
             data_at: (0, 0),
@@ -250,7 +326,7 @@ impl<'a> Writer<'a> {
     }
 
     /// Appends camera `k`'s clip; returns its file and its span in it, seconds.
-    fn append_clip(&mut self, k: usize, clip: &Clip) -> Result<((usize, usize), f64, f64)> {
+    fn append_clip(&mut self, k: usize, clip: Clip) -> Result<((usize, usize), f64, f64)> {
         if let Some((f, _)) = &self.videos[k] {
             if f.bytes + clip.bytes >= VIDEO_FILE_MB << 20 {
                 let (f, _) = self.videos[k].take().expect("checked");
@@ -266,31 +342,25 @@ impl<'a> Writer<'a> {
                 "mp4",
             );
             self.videos[k] = Some((
-                Mp4File::create(&path, clip, self.opts.fps)?,
+                Mp4File::create(&path, &clip, self.settings.fps)?,
                 self.video_at[k],
             ));
         }
         let (f, at) = self.videos[k].as_mut().expect("opened above");
+        let frames = clip.frames;
         let from = f.append(clip)?;
-        Ok((*at, from, from + clip.frames as f64 / self.opts.fps as f64))
+        Ok((*at, from, from + frames as f64 / self.settings.fps as f64))
     }
 
-    /// Appends one episode (the next index) with its encoded cameras.
-    fn append(
-        &mut self,
-        input_index: usize,
-        f: &Found,
-        e: &Episode,
-        enc: Encoded,
-        split: Split,
-    ) -> Result<()> {
+    /// Appends one episode (the next index).
+    pub(super) fn append(&mut self, ep: Incoming) -> Result<()> {
         let i = self.rows.len();
-        let n = e.frames;
-        let view = EpisodeView::from(e);
+        let view = &ep.rows;
+        let n = view.frames;
         let start = self.frames;
-        let fps = self.opts.fps as f32;
+        let fps = self.settings.fps as f32;
         let mut cols: Vec<ArrayRef> = Vec::new();
-        for (v, (_, d)) in vector_rows(&view).into_iter().zip(VECTORS) {
+        for (v, (_, d)) in vector_rows(view).into_iter().zip(VECTORS) {
             cols.push(fsl(v, d)?);
         }
         cols.push(Arc::new(Float32Array::from_iter_values(
@@ -308,17 +378,15 @@ impl<'a> Writer<'a> {
         let d = self.data_file(n)?;
         d.writer.write(&batch)?;
         let data_at = d.at;
-        let videos = [
-            self.append_clip(0, &enc.clips[0])?,
-            self.append_clip(1, &enc.clips[1])?,
-        ];
+        let [c0, c1] = ep.clips;
+        let videos = [self.append_clip(0, c0)?, self.append_clip(1, c1)?];
         self.frames += n;
 
         let mut stats = BTreeMap::new();
-        for ((cam, px), h) in CAMERAS.iter().zip(&enc.pixels).zip(&enc.hist) {
-            stats.insert(cam.to_string(), (px.clone(), Quant::of_hist(h), true));
+        for (cam, (px, q)) in CAMERAS.iter().zip(ep.cameras) {
+            stats.insert(cam.to_string(), (px, q, true));
         }
-        for (v, (name, d)) in vector_rows(&view).into_iter().zip(VECTORS) {
+        for (v, (name, d)) in vector_rows(view).into_iter().zip(VECTORS) {
             stats.insert(
                 name.to_string(),
                 (Feat::of_rows(v, d), Quant::of_rows(v, d), false),
@@ -341,20 +409,21 @@ impl<'a> Writer<'a> {
         }
         self.rows.push(EpisodeRow {
             index: i,
-            input_index,
+            input_index: ep.input_index,
             length: n,
             data: data_at,
             from_index: start,
             videos,
-            split,
-            source: f.path.display().to_string(),
-            meta: e.meta.clone(),
+            split: ep.split,
+            source: ep.source,
+            meta: ep.meta,
             stats,
         });
         Ok(())
     }
 
-    fn finish(mut self, (w, h): (u32, u32)) -> Result<()> {
+    pub(super) fn finish(mut self) -> Result<()> {
+        let (w, h) = self.settings.size;
         self.close_data()?;
         for v in self.videos.iter_mut() {
             if let Some((f, _)) = v.take() {
@@ -366,16 +435,16 @@ impl<'a> Writer<'a> {
         write_episodes(
             &chunk_file(self.dir, "meta/episodes", (0, 0), "parquet"),
             &self.rows,
-            &self.opts.task,
+            &self.settings.task,
         )?;
-        write_tasks(&meta.join("tasks.parquet"), &self.opts.task)?;
+        write_tasks(&meta.join("tasks.parquet"), &self.settings.task)?;
         let stats = global_stats(&self.rows);
         std::fs::write(meta.join("stats.json"), serde_json::to_vec_pretty(&stats)?)?;
-        let info = info_json(&self.rows, self.frames, w, h, self.opts);
+        let info = info_json(&self.rows, self.frames, w, h, &self.settings);
         std::fs::write(meta.join("info.json"), serde_json::to_vec_pretty(&info)?)?;
         std::fs::write(
             self.dir.join("README.md"),
-            card(&self.rows, &info, self.opts),
+            card(&self.rows, &info, &self.settings),
         )?;
         Ok(())
     }
@@ -401,7 +470,7 @@ pub(super) fn write(dir: &Path, eps: &[(usize, &Found, &Episode)], opts: &BuildO
     let split = splits(&labels, opts.validation);
     let mut order: Vec<usize> = (0..eps.len()).collect();
     order.sort_by_key(|k| (split[*k], *k));
-    let mut out = Writer::new(dir, opts);
+    let mut out = Writer::new(dir, Settings::from_opts(opts, (w, h)));
     // Each worker holds one episode's clips (a few MB a minute at crf 30).
     let window = rayon::current_num_threads().max(1) * 2;
     for win in order.chunks(window) {
@@ -411,10 +480,21 @@ pub(super) fn write(dir: &Path, eps: &[(usize, &Found, &Episode)], opts: &BuildO
             .collect();
         for (k, r) in win.iter().zip(enc) {
             let (idx, f, e) = eps[*k];
-            out.append(idx, f, e, r?, split[*k])?;
+            let enc = r?;
+            let [h0, h1] = &enc.hist;
+            let [p0, p1] = enc.pixels;
+            out.append(Incoming {
+                input_index: idx,
+                source: f.path.display().to_string(),
+                rows: EpisodeView::from(e),
+                meta: e.meta.clone(),
+                clips: enc.clips,
+                cameras: [(p0, Quant::of_hist(h0)), (p1, Quant::of_hist(h1))],
+                split: split[*k],
+            })?;
         }
     }
-    out.finish((w, h))
+    out.finish()
 }
 
 /// Per-feature statistics in LeRobot's JSON form (population std; cameras as (3, 1, 1)).
@@ -520,6 +600,27 @@ fn write_episodes(path: &Path, rows: &[EpisodeRow], task: &str) -> Result<()> {
     cols.push(text("forceact/operator", &|r| r.meta.operator.clone()));
     cols.push(text("forceact/source", &|r| Some(r.source.clone())));
     cols.push(int("forceact/input_index", &|r| r.input_index));
+    // What `host merge` needs to recombine the statistics exactly: each camera's sum
+    // of squared deviations (std alone loses bits), and the recorded rates (the card).
+    for cam in CAMERAS {
+        let mut b = ListBuilder::new(Float64Builder::new());
+        for r in rows {
+            for v in &r.stats[cam].0.m2 {
+                b.values().append_value(*v);
+            }
+            b.append(true);
+        }
+        cols.push((format!("forceact/pixel_m2/{cam}"), Arc::new(b.finish())));
+    }
+    cols.push(text("forceact/rates", &|r| {
+        let m: serde_json::Map<String, serde_json::Value> = r
+            .meta
+            .rates
+            .iter()
+            .map(|(t, hz)| (t.clone(), json!(hz)))
+            .collect();
+        Some(serde_json::Value::Object(m).to_string())
+    }));
     if let Some(first) = rows.first() {
         for (name, (_, _, image)) in &first.stats {
             for stat in ["min", "max", "mean", "std", "count"]
@@ -641,7 +742,7 @@ fn info_json(
     frames: usize,
     w: u32,
     h: u32,
-    opts: &BuildOpts,
+    st: &Settings,
 ) -> serde_json::Value {
     let video = json!({
         "dtype": "video",
@@ -650,10 +751,10 @@ fn info_json(
         "info": {
             "video.height": h,
             "video.width": w,
-            "video.codec": opts.video.codec.canonical_name(),
+            "video.codec": st.forceact["video"]["codec"],
             "video.pix_fmt": PIX_FMT,
             "video.is_depth_map": false,
-            "video.fps": opts.fps,
+            "video.fps": st.fps,
             "video.channels": 3,
             "has_audio": false,
         },
@@ -674,14 +775,6 @@ fn info_json(
             splits.insert(s.as_str().into(), json!(format!("{a}:{}", b + 1)));
         }
     }
-    let mut prov = provenance(opts);
-    prov["video"] = json!({
-        "encoder": opts.video.codec.canonical_name(),
-        "crf": opts.video.crf,
-        "g": opts.video.gop,
-        "preset": opts.video.preset,
-    });
-    prov["validation_share"] = json!(opts.validation);
     json!({
         "codebase_version": "v3.0",
         "robot_type": "dvrk",
@@ -691,17 +784,17 @@ fn info_json(
         "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": DATA_FILE_MB,
         "video_files_size_in_mb": VIDEO_FILE_MB,
-        "fps": opts.fps,
+        "fps": st.fps,
         "splits": splits,
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
         "features": features,
-        "forceact": prov,
+        "forceact": st.forceact,
     })
 }
 
 /// The dataset card (`README.md`, Hugging Face's YAML header and LeRobot's sections).
-fn card(rows: &[EpisodeRow], info: &serde_json::Value, opts: &BuildOpts) -> String {
+fn card(rows: &[EpisodeRow], info: &serde_json::Value, st: &Settings) -> String {
     let set = |f: &dyn Fn(&EpisodeRow) -> Option<String>| -> String {
         let s: BTreeSet<String> = rows.iter().filter_map(f).collect();
         if s.is_empty() {
@@ -740,21 +833,21 @@ This dataset was made with [LeRobot](https://github.com/huggingface/lerobot)'s v
 - Action: {action}.\n\
 - Cameras: {codec} video, crf {crf}, GOP {gop}, {pix}.\n\n\
 ## Dataset structure\n\n[meta/info.json](meta/info.json):\n```json\n{info}\n```\n",
-        licence = opts.license,
-        task = opts.task,
+        licence = st.text("license"),
+        task = st.task,
         tissue = set(&|r| r.meta.tissue.clone()),
         operators = set(&|r| r.meta.operator.clone()),
         n = rows.len(),
         train = count(Split::Train),
         val = count(Split::Validation),
         fail = count(Split::Failure),
-        fps = opts.fps,
-        ft = opts.preprocess.ft_window.describe(),
-        stereo = opts.preprocess.stereo_tolerance_ns as f64 / 1e6,
-        action = schemas::preprocess::ACTION_CONVENTION,
-        codec = opts.video.codec.canonical_name(),
-        crf = opts.video.crf,
-        gop = opts.video.gop,
+        fps = st.fps,
+        ft = st.text("ft_window"),
+        stereo = st.forceact["stereo_tolerance_ns"].as_f64().unwrap_or(0.0) / 1e6,
+        action = st.text("action_convention"),
+        codec = st.forceact["video"]["codec"].as_str().unwrap_or(""),
+        crf = st.forceact["video"]["crf"],
+        gop = st.forceact["video"]["g"],
         pix = PIX_FMT,
         info = serde_json::to_string_pretty(info).unwrap_or_default(),
     )

@@ -34,12 +34,14 @@ mod episode;
 mod lerobot_features;
 pub mod lerobot_v21;
 pub mod lerobot_v3;
+mod merge;
 mod opts;
 mod stats;
 pub mod video;
 
 pub use episode::EpisodeView;
 use episode::{prepare, Episode};
+pub use merge::{merge, MergeSummary};
 pub use opts::{BuildOpts, Format, Vcodec, VideoOpts};
 pub use stats::Feat;
 

@@ -267,6 +267,91 @@ impl Drop for Open {
     }
 }
 
+/// The stream parameters an MP4 is written with: only codec, size, pixel format and
+/// sequence header, so a file is the same whether its clips came from the encoder or
+/// were read back from another file (a demuxer fills in more, e.g. profile and colour).
+fn canonical(p: &ff::codec::Parameters) -> ff::codec::Parameters {
+    let mut out = ff::codec::Parameters::new();
+    // SAFETY: both point to valid AVCodecParameters; the extradata copy is allocated
+    // with FFmpeg's allocator (padded as it requires) and owned by `out` afterwards.
+    unsafe {
+        let src = p.as_ptr();
+        let dst = out.as_mut_ptr();
+        (*dst).codec_type = (*src).codec_type;
+        (*dst).codec_id = (*src).codec_id;
+        (*dst).width = (*src).width;
+        (*dst).height = (*src).height;
+        (*dst).format = (*src).format;
+        let n = (*src).extradata_size.max(0) as usize;
+        if n > 0 && !(*src).extradata.is_null() {
+            let buf =
+                ff::ffi::av_mallocz(n + ff::ffi::AV_INPUT_BUFFER_PADDING_SIZE as usize) as *mut u8;
+            if !buf.is_null() {
+                std::ptr::copy_nonoverlapping((*src).extradata, buf, n);
+                (*dst).extradata = buf;
+                (*dst).extradata_size = n as i32;
+            }
+        }
+    }
+    out
+}
+
+/// Reads back the clips of an MP4 written by [`Mp4File`]: `spans` are (first frame,
+/// frames) of each clip, as LeRobot's `from_timestamp` and length give them.
+pub fn read_clips(path: &Path, fps: u32, spans: &[(usize, usize)]) -> Result<Vec<Clip>> {
+    init();
+    let mut input =
+        ff::format::input(&path).with_context(|| format!("{}: cannot open", path.display()))?;
+    let st = input
+        .streams()
+        .best(ff::media::Type::Video)
+        .ok_or_else(|| anyhow!("{}: no video stream", path.display()))?;
+    let (index, tb, params) = (st.index(), st.time_base(), st.parameters());
+    let frame_tb = ff::Rational(1, fps as i32);
+    let mut clips: Vec<Clip> = spans
+        .iter()
+        .map(|&(_, n)| Clip {
+            packets: Vec::with_capacity(n),
+            params: params.clone(),
+            frames: n,
+            bytes: 0,
+        })
+        .collect();
+    // Spans sorted by their first frame: a packet goes to the span its pts falls in.
+    let mut by_start: Vec<usize> = (0..spans.len()).collect();
+    by_start.sort_by_key(|k| spans[*k].0);
+    for (s, mut p) in input.packets() {
+        if s.index() != index {
+            continue;
+        }
+        p.rescale_ts(tb, frame_tb);
+        let Some(t) = p.pts().filter(|t| *t >= 0).map(|t| t as usize) else {
+            continue;
+        };
+        let at = by_start.partition_point(|k| spans[*k].0 <= t);
+        let Some(&k) = at.checked_sub(1).and_then(|i| by_start.get(i)) else {
+            continue;
+        };
+        let (from, n) = spans[k];
+        if t >= from + n {
+            continue;
+        }
+        p.set_pts(Some((t - from) as i64));
+        p.set_dts(p.dts().map(|d| d - from as i64));
+        clips[k].bytes += p.size();
+        clips[k].packets.push(p);
+    }
+    for (c, &(from, n)) in clips.iter().zip(spans) {
+        anyhow::ensure!(
+            c.packets.len() == n && c.packets.first().is_some_and(|p| p.is_key()),
+            "{}: frames {from}..{} are not one clip of {n} packets from a key frame",
+            path.display(),
+            from + n
+        );
+    }
+    Ok(clips)
+}
+
 /// One MP4 file of consecutive clips, written to `<name>.part` and renamed when finished.
 pub struct Mp4File {
     octx: ff::format::context::Output,
@@ -291,7 +376,7 @@ impl Mp4File {
             .with_context(|| format!("{}: cannot create", tmp.display()))?;
         {
             let mut st = octx.add_stream(ff::encoder::find(ff::codec::Id::None))?;
-            st.set_parameters(first.params.clone());
+            st.set_parameters(canonical(&first.params));
             st.set_time_base(ff::Rational(1, fps as i32));
             // Let the muxer choose the MP4 tag for the codec (av01 / avc1).
             unsafe {
@@ -314,14 +399,23 @@ impl Mp4File {
 
     /// Appends `clip` after the clips already written; returns the time of its first
     /// frame in this file (LeRobot's `from_timestamp`), in seconds.
-    pub fn append(&mut self, clip: &Clip) -> Result<f64> {
+    pub fn append(&mut self, clip: Clip) -> Result<f64> {
         let from = self.frames as i64;
-        for p in &clip.packets {
-            let mut p = p.clone();
+        for mut p in clip.packets {
             p.set_pts(p.pts().map(|t| t + from));
             p.set_dts(p.dts().map(|t| t + from));
             p.set_stream(0);
             p.set_position(-1);
+            // One frame each, and only the key-frame flag, whether the packet came from an
+            // encoder or a demuxer (SVT-AV1 flags non-reference frames disposable, which
+            // MP4 keeps in an optional `sdtp` box a demuxer does not give back).
+            p.set_duration(1);
+            let key = p.is_key();
+            p.set_flags(if key {
+                ff::codec::packet::Flags::KEY
+            } else {
+                ff::codec::packet::Flags::empty()
+            });
             p.rescale_ts(ff::Rational(1, self.fps), self.stream_tb);
             p.write_interleaved(&mut self.octx)
                 .with_context(|| format!("{}: cannot write", self.tmp.display()))?;
@@ -373,8 +467,9 @@ mod tests {
             clips.push(c);
         }
         let mut f = Mp4File::create(&path, &clips[0], 30).unwrap();
-        assert_eq!(f.append(&clips[0]).unwrap(), 0.0);
-        assert!((f.append(&clips[1]).unwrap() - 5.0 / 30.0).abs() < 1e-12);
+        let mut it = clips.into_iter();
+        assert_eq!(f.append(it.next().unwrap()).unwrap(), 0.0);
+        assert!((f.append(it.next().unwrap()).unwrap() - 5.0 / 30.0).abs() < 1e-12);
         f.finish().unwrap();
         let input = ff::format::input(&path).unwrap();
         let st = input.streams().best(ff::media::Type::Video).unwrap();
