@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use host::build::{BuildOpts, Format, Vcodec, VideoOpts};
 use host::check::Expect;
-use schemas::preprocess::{FtWindow, PreprocessConfig};
+use schemas::preprocess::{ActionConvention, FtWindow, PreprocessConfig};
 use schemas::recording::Label;
 
 /// The data engineer's tool for forceact recordings (MCAP, ros2 profile).
@@ -57,7 +57,7 @@ enum Cmd {
         force: bool,
     },
     /// Build training sets (ACT HDF5, LeRobot v3.0 or v2.1) from recordings.
-    Build(BuildArgs),
+    Build(Box<BuildArgs>),
     /// Merge the LeRobot v3.0 outputs of `host build --shard i/n` into one dataset
     /// (global episode indices and statistics; the same bytes as one build of the
     /// whole input).
@@ -143,6 +143,11 @@ struct BuildArgs {
     /// Stereo pairing tolerance, milliseconds.
     #[arg(long, default_value_t = 10.0)]
     stereo_tolerance_ms: f64,
+    /// What the action is: `next-measured` (the follower's measured joints at the next
+    /// frame; the paper's) or `setpoint` (the arms' setpoint_js at the frame: what they
+    /// were commanded, as ALOHA and most dVRK projects use).
+    #[arg(long, default_value = "next-measured", value_parser = ["next-measured", "setpoint"])]
+    action: String,
     /// Resize images to WIDTHxHEIGHT (default: keep the camera's size).
     #[arg(long)]
     resize: Option<String>,
@@ -242,7 +247,7 @@ fn run() -> Result<ExitCode> {
             json,
             force,
         } => recover(input, output, json, force),
-        Cmd::Build(args) => build(args),
+        Cmd::Build(args) => build(*args),
         Cmd::Merge { shards, out } => {
             let t0 = std::time::Instant::now();
             let s = host::build::merge(&shards, &out)?;
@@ -398,6 +403,7 @@ fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
             ft_window,
             stereo_tolerance_ns: (a.stereo_tolerance_ms * 1e6) as u64,
         },
+        action: ActionConvention::parse(&a.action).context("--action")?,
         resize,
         success_only: a.success_only,
         max_device_loss: a.max_device_loss / 100.0,

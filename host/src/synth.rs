@@ -117,6 +117,15 @@ pub fn joint_at(arm: usize, j: usize, tau: f64) -> f64 {
     0.1 * (jf + 1.0) * (tau * (0.7 + 0.1 * jf) + a).sin() + 0.01 * jf - 0.5 * a
 }
 
+/// How far the setpoint leads the measured joints, seconds (the arm follows it).
+pub const SETPOINT_LEAD_S: f64 = 0.2;
+
+/// Setpoint of joint `j` of arm `arm` (`/psmN/setpoint_js`): where [`joint_at`] will be
+/// [`SETPOINT_LEAD_S`] later.
+pub fn setpoint_at(arm: usize, j: usize, tau: f64) -> f64 {
+    joint_at(arm, j, tau + SETPOINT_LEAD_S)
+}
+
 /// Joint velocity (the analytic derivative of [`joint_at`]).
 pub fn joint_vel_at(arm: usize, j: usize, tau: f64) -> f64 {
     let a = arm as f64;
@@ -370,6 +379,8 @@ impl<W: Write + Seek> Out<W> {
             Topic::AtiWrench,
             Topic::Psm1MeasuredJs,
             Topic::Psm2MeasuredJs,
+            Topic::Psm1SetpointJs,
+            Topic::Psm2SetpointJs,
             Topic::CameraLeftCompressed,
             Topic::CameraRightCompressed,
             Topic::CameraLeftRaw,
@@ -436,6 +447,9 @@ fn merged(spec: &SynthSpec, times: &SynthTimes) -> Vec<(u64, u8, usize)> {
     evs.extend(times.ft.iter().enumerate().map(|(i, t)| (*t, 0, i)));
     evs.extend(times.psm1.iter().enumerate().map(|(i, t)| (*t, 1, i)));
     evs.extend(times.psm2.iter().enumerate().map(|(i, t)| (*t, 2, i)));
+    // The arms report their setpoints with their measured joints.
+    evs.extend(times.psm1.iter().enumerate().map(|(i, t)| (*t, 6, i)));
+    evs.extend(times.psm2.iter().enumerate().map(|(i, t)| (*t, 7, i)));
     evs.extend(times.right.iter().enumerate().map(|(i, t)| (*t, 3, i)));
     evs.extend(times.left.iter().enumerate().map(|(i, t)| (*t, 4, i)));
     evs.push((spec.t0_ns, 5, 0));
@@ -486,6 +500,22 @@ fn encode_sample(spec: &SynthSpec, t: u64, kind: u8, i: usize, buf: &mut Vec<u8>
                 Topic::Psm1MeasuredJs
             } else {
                 Topic::Psm2MeasuredJs
+            }
+        }
+        6 | 7 => {
+            let arm = (kind - 6) as usize;
+            let m = JointState {
+                header: header(t, ""),
+                name: PSM_JOINT_NAMES.iter().map(|s| s.to_string()).collect(),
+                position: (0..7).map(|j| setpoint_at(arm, j, tau)).collect(),
+                velocity: vec![],
+                effort: vec![],
+            };
+            schemas::cdr::encode(&m, buf)?;
+            if arm == 0 {
+                Topic::Psm1SetpointJs
+            } else {
+                Topic::Psm2SetpointJs
             }
         }
         3 | 4 => encode_frame(spec, t, (4 - kind) as usize, i, buf)?,

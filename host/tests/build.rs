@@ -62,6 +62,7 @@ fn opts(inputs: Vec<PathBuf>, out: &Path, w: FtWindow) -> BuildOpts {
         },
         validation: 0.0,
         license: "other".into(),
+        action: Default::default(),
         progress: false,
     }
 }
@@ -550,6 +551,68 @@ fn merged_shards_equal_a_single_build() {
     let twice = vec![shards[0].clone(), shards[0].clone()];
     let e = host::build::merge(&twice, &dir.path().join("twice")).unwrap_err();
     assert!(format!("{e:#}").contains("the same shard twice"), "{e:#}");
+}
+
+/// `--action setpoint`: the action column is the arms' recorded setpoint_js at each
+/// frame (not the next frame's measured joints), the convention is in the ACT and LeRobot
+/// metadata, and a recording without setpoints is refused by name.
+#[test]
+fn setpoint_actions_are_the_recorded_setpoints() {
+    let _g = no_spawn();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("ep.mcap");
+    let sp = spec(0, Label::Success);
+    synth::write_episode(&file, &sp).unwrap();
+    let out = dir.path().join("out");
+    let mut o = opts(vec![file.clone()], &out, FtWindow::Seconds(0.05));
+    o.action = schemas::preprocess::ActionConvention::Setpoint;
+    let s = build(&o).unwrap();
+    assert_eq!(s.converted, 1, "{:?}", s.outcomes);
+    let f = hdf5::File::open(out.join("act/episode_0.hdf5")).unwrap();
+    let action = read2(&f, "action");
+    let t_ns: Vec<u64> = f.dataset("observations/t_ns").unwrap().read_raw().unwrap();
+    assert_eq!(action.nrows(), t_ns.len());
+    let tm = sp.times();
+    let mut moved = 0.0f64;
+    for (k, &t) in t_ns.iter().enumerate() {
+        for (arm, ts) in [&tm.psm1, &tm.psm2].into_iter().enumerate() {
+            let i = ts.iter().rposition(|x| *x <= t).unwrap();
+            let tau = sp.tau(ts[i]);
+            for j in 0..7 {
+                let want = synth::setpoint_at(arm, j, tau);
+                close(action[[k, arm * 7 + j]], want, "setpoint action", k);
+                moved = moved.max((want - synth::joint_at(arm, j, tau)).abs());
+            }
+        }
+    }
+    // The setpoint is not the measured position (so the test tells them apart).
+    assert!(moved > 0.01, "{moved}");
+    let attr: hdf5::types::VarLenUnicode = f.attr("action").unwrap().read_scalar().unwrap();
+    assert_eq!(attr.as_str(), "setpoint");
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("lerobot/meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["forceact"]["action"], "setpoint");
+
+    let bare = dir.path().join("bare.mcap");
+    let no_sp = SynthSpec {
+        omit: vec![Topic::Psm2SetpointJs],
+        ..spec(1, Label::Success)
+    };
+    synth::write_episode(&bare, &no_sp).unwrap();
+    let mut o = opts(
+        vec![bare],
+        &dir.path().join("bare"),
+        FtWindow::Seconds(0.05),
+    );
+    o.action = schemas::preprocess::ActionConvention::Setpoint;
+    let s = build(&o).unwrap();
+    assert_eq!(s.converted, 0);
+    let e = s.outcomes[0].error.clone().unwrap();
+    assert!(
+        e.contains("/psm2/setpoint_js") && e.contains("bare.mcap"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -4,6 +4,7 @@
 //! the trivial predictor every loss is judged against (copy the current joints).
 
 use crate::stats::{ActionFrame, MeanStd, NormStats};
+use schemas::preprocess::ActionConvention;
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
@@ -26,6 +27,14 @@ pub enum DatasetError {
     },
     #[error("{file}: {0}", file = .1.display())]
     Shape(String, PathBuf),
+    #[error("{file}: action attribute {found:?} is not a convention this runner knows (next-measured, setpoint)")]
+    Convention { file: PathBuf, found: String },
+    #[error("{dir}: episodes of two action conventions ({a} and {b}); build the dataset with one --action")]
+    MixedConventions {
+        dir: PathBuf,
+        a: &'static str,
+        b: &'static str,
+    },
 }
 
 /// One episode: low-dimensional arrays in memory, images read from the file on demand.
@@ -39,12 +48,17 @@ pub struct Episode {
     file: hdf5::File,
     /// (height, width) of the stored images.
     pub image_hw: (usize, usize),
+    /// The file's `action` attribute (`host build --action`); files written before it
+    /// existed are next-measured, which they were.
+    pub convention: ActionConvention,
 }
 
 pub struct ActDataset {
     pub dir: PathBuf,
     pub cameras: Vec<String>,
     pub episodes: Vec<Episode>,
+    /// What every episode's action is.
+    pub convention: ActionConvention,
 }
 
 const STATE: usize = 14;
@@ -101,6 +115,16 @@ impl Episode {
             }
             image_hw = Some((s[1], s[2]));
         }
+        let convention = match file.attr("action") {
+            Err(_) => ActionConvention::NextMeasured,
+            Ok(a) => {
+                let v: hdf5::types::VarLenUnicode = h5(path, "attribute action", a.read_scalar())?;
+                ActionConvention::parse(v.as_str()).ok_or_else(|| DatasetError::Convention {
+                    file: path.to_owned(),
+                    found: v.as_str().to_owned(),
+                })?
+            }
+        };
         Ok(Episode {
             path: path.to_owned(),
             len,
@@ -109,6 +133,7 @@ impl Episode {
             force,
             file,
             image_hw: image_hw.unwrap_or((0, 0)),
+            convention,
         })
     }
 
@@ -159,10 +184,19 @@ impl ActDataset {
             .iter()
             .map(|(_, p)| Episode::open(p, cameras))
             .collect::<Result<Vec<_>, _>>()?;
+        let convention = episodes[0].convention;
+        if let Some(e) = episodes.iter().find(|e| e.convention != convention) {
+            return Err(DatasetError::MixedConventions {
+                dir: dir.to_owned(),
+                a: convention.as_str(),
+                b: e.convention.as_str(),
+            });
+        }
         Ok(ActDataset {
             dir: dir.to_owned(),
             cameras: cameras.to_vec(),
             episodes,
+            convention,
         })
     }
 
@@ -196,6 +230,7 @@ impl ActDataset {
             action,
             force: MeanStd::of(&cat(|e| &e.force), FORCE),
             action_frame: frame,
+            convention: self.convention,
         }
     }
 }

@@ -261,6 +261,13 @@ fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
                 let dir = policy::checkpoint::pick(&dir, a.last);
                 tracing::info!("policy checkpoint {}", dir.display());
                 let l = policy::checkpoint::load(&dir, device)?;
+                // Either convention is an absolute joint goal per arm, sent as servo_jp;
+                // which one the policy learnt is said where the operator sees it.
+                tracing::info!(
+                    "actions: {} ({})",
+                    l.stats.convention.as_str(),
+                    l.stats.convention.describe()
+                );
                 let (c, hw) = (
                     l.config.chunk_size as usize,
                     (l.config.image_width as u32, l.config.image_height as u32),

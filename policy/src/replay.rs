@@ -197,6 +197,7 @@ impl<'a> ReplayPolicy<'a> {
                 action: id(QPOS_DIM),
                 force: id(6),
                 action_frame: crate::stats::ActionFrame::Absolute,
+                convention: schemas::preprocess::ActionConvention::NextMeasured,
             },
         }
     }

@@ -79,6 +79,11 @@ pub struct NormStats {
     /// Missing in statistics written before it existed: absolute, which they were.
     #[serde(default)]
     pub action_frame: ActionFrame,
+    /// What the dataset's action was (`host build --action`): the runner sends either as
+    /// servo_jp joint goals, and says which in its record. Missing in statistics written
+    /// before it existed: next-measured, which those datasets were.
+    #[serde(default)]
+    pub convention: schemas::preprocess::ActionConvention,
 }
 
 impl NormStats {
@@ -94,6 +99,7 @@ impl NormStats {
             action: ms(state_dim),
             force: ms(force_dim),
             action_frame: ActionFrame::Absolute,
+            convention: Default::default(),
         }
     }
 
@@ -145,6 +151,7 @@ mod tests {
             action: ms(1.0, 2.0),
             force: ms(0.0, 1.0),
             action_frame: ActionFrame::Absolute,
+            convention: Default::default(),
         };
         let q = [10.0, 20.0];
         let mut a = [13.0, 19.0];

@@ -39,6 +39,7 @@ fn streamed_observations_equal_the_dataset_rows() {
         video: host::build::VideoOpts::default(),
         validation: 0.0,
         license: "other".into(),
+        action: Default::default(),
         progress: false,
     })
     .unwrap();

@@ -146,3 +146,40 @@ fn pretrained_weights_need_frozen_batch_norm() {
     let err = train(&o).err().unwrap().to_string();
     assert!(err.contains("frozen_batch"), "{err}");
 }
+
+/// The dataset's action convention (`host build --action`, the `action` attribute)
+/// reaches the checkpoint's statistics, which the runner reads; a dataset mixing two is
+/// refused, and files without the attribute are next-measured.
+#[test]
+fn the_action_convention_travels_from_the_dataset_to_the_checkpoint() {
+    use schemas::preprocess::ActionConvention;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let plain = policy::dataset::ActDataset::open(&data, &["left".into(), "right".into()]).unwrap();
+    assert_eq!(plain.convention, ActionConvention::NextMeasured);
+    drop(plain);
+    let mark = |e: usize, v: &str| {
+        let f = hdf5::File::open_rw(data.join(format!("episode_{e}.hdf5"))).unwrap();
+        let v: hdf5::types::VarLenUnicode = v.parse().unwrap();
+        f.new_attr::<hdf5::types::VarLenUnicode>()
+            .create("action")
+            .unwrap()
+            .write_scalar(&v)
+            .unwrap();
+    };
+    mark(0, "setpoint");
+    let e = policy::dataset::ActDataset::open(&data, &["left".into(), "right".into()])
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("two action conventions"), "{e}");
+    mark(1, "setpoint");
+    mark(2, "setpoint");
+    let out = tmp.path().join("ck");
+    train(&opts(&data, &out, true, 2)).unwrap();
+    let l = checkpoint::load(&out, Device::Cpu).unwrap();
+    assert_eq!(l.stats.convention, ActionConvention::Setpoint);
+    let stats = std::fs::read_to_string(out.join("stats.json")).unwrap();
+    assert!(stats.contains("\"convention\": \"setpoint\""), "{stats}");
+}

@@ -251,6 +251,11 @@ pub struct EpisodeInput<I> {
     pub psm2: Vec<JointsIn>,
     pub left: Vec<FrameIn<I>>,
     pub right: Vec<FrameIn<I>>,
+    /// The arms' own setpoints (`/psmN/setpoint_js`: the position each is servoing to,
+    /// the last `servo_jp` it accepted), for [`ActionConvention::Setpoint`]; empty when
+    /// the recording has none.
+    pub psm1_setpoint: Vec<JointsIn>,
+    pub psm2_setpoint: Vec<JointsIn>,
 }
 
 impl<I> Default for EpisodeInput<I> {
@@ -261,6 +266,53 @@ impl<I> Default for EpisodeInput<I> {
             psm2: Vec::new(),
             left: Vec::new(),
             right: Vec::new(),
+            psm1_setpoint: Vec::new(),
+            psm2_setpoint: Vec::new(),
+        }
+    }
+}
+
+/// What a dataset's action is (`host build --action`); also in a trained policy's
+/// statistics, so the runner knows what it commands.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionConvention {
+    /// The follower's measured joints at the next left-camera frame (the paper's, ACT's
+    /// `sim` datasets): [`ACTION_CONVENTION`].
+    #[default]
+    NextMeasured,
+    /// The arms' setpoints (`setpoint_js`, what they were commanded) at the frame itself:
+    /// ALOHA's and most dVRK learning projects' convention, [`SETPOINT_CONVENTION`].
+    Setpoint,
+}
+
+/// The setpoint convention written into dataset metadata.
+pub const SETPOINT_CONVENTION: &str =
+    "action[k] = the arms' setpoints (setpoint_js: the last servo_jp each \
+arm accepted; PSM1 1-6 + jaw, PSM2 1-6 + jaw), last sample at or before left-camera frame k";
+
+impl ActionConvention {
+    /// The name in dataset metadata and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ActionConvention::NextMeasured => "next-measured",
+            ActionConvention::Setpoint => "setpoint",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "next-measured" => Some(ActionConvention::NextMeasured),
+            "setpoint" => Some(ActionConvention::Setpoint),
+            _ => None,
+        }
+    }
+
+    /// The sentence that says exactly what the action is.
+    pub fn describe(self) -> &'static str {
+        match self {
+            ActionConvention::NextMeasured => ACTION_CONVENTION,
+            ActionConvention::Setpoint => SETPOINT_CONVENTION,
         }
     }
 }
@@ -273,23 +325,37 @@ pub struct AlignedEpisode<I> {
     pub stats: AlignStats,
 }
 
-/// The batch API: a whole recording to (observation, action) pairs.
+/// The batch API: a whole recording to (observation, action) pairs, the action being
+/// the next frame's measured joints ([`ActionConvention::NextMeasured`]).
 pub fn align_episode<I: Clone>(
+    input: EpisodeInput<I>,
+    cfg: &PreprocessConfig,
+) -> AlignedEpisode<I> {
+    align_episode_with(input, cfg, ActionConvention::NextMeasured)
+}
+
+/// [`align_episode`] with the action of `action`. A frame without an action (the last
+/// one for next-measured; one before the first setpoint of an arm for setpoint) is
+/// dropped and counted as `no_action`.
+pub fn align_episode_with<I: Clone>(
     mut input: EpisodeInput<I>,
     cfg: &PreprocessConfig,
+    action: ActionConvention,
 ) -> AlignedEpisode<I> {
     input.wrench.sort_by_key(|s| s.t_ns);
     input.psm1.sort_by_key(|s| s.t_ns);
     input.psm2.sort_by_key(|s| s.t_ns);
     input.left.sort_by_key(|s| s.t_ns);
     input.right.sort_by_key(|s| s.t_ns);
+    input.psm1_setpoint.sort_by_key(|s| s.t_ns);
+    input.psm2_setpoint.sort_by_key(|s| s.t_ns);
     let (obs, mut stats) = observations_batch(&input, cfg);
 
-    // qpos at every left frame (for the action of the previous one).
-    let qpos_at = |t: u64| -> Option<[f64; QPOS_DIM]> {
+    // The arms' joints (measured or setpoint) last sampled at or before t.
+    let joints_at = |arms: [&Vec<JointsIn>; 2], t: u64| -> Option<[f64; QPOS_DIM]> {
         let mut q = [0.0; QPOS_DIM];
         let mut v = [0.0; QPOS_DIM];
-        for (arm, js) in [&input.psm1, &input.psm2].into_iter().enumerate() {
+        for (arm, js) in arms.into_iter().enumerate() {
             let i = js.partition_point(|j| j.t_ns <= t);
             joints_into(&mut q, &mut v, arm, js.get(i.checked_sub(1)?)?);
         }
@@ -298,11 +364,17 @@ pub fn align_episode<I: Clone>(
     let mut observations = Vec::with_capacity(obs.len());
     let mut actions = Vec::with_capacity(obs.len());
     for o in obs {
-        match input
-            .left
-            .get(o.left_index + 1)
-            .and_then(|f| qpos_at(f.t_ns))
-        {
+        let a = match action {
+            ActionConvention::NextMeasured => input
+                .left
+                .get(o.left_index + 1)
+                .and_then(|f| joints_at([&input.psm1, &input.psm2], f.t_ns)),
+            ActionConvention::Setpoint => input
+                .left
+                .get(o.left_index)
+                .and_then(|f| joints_at([&input.psm1_setpoint, &input.psm2_setpoint], f.t_ns)),
+        };
+        match a {
             Some(a) => {
                 observations.push(o);
                 actions.push(a);

@@ -303,6 +303,13 @@ fn decode(
         Topic::Psm1MeasuredJs | Topic::Psm2MeasuredJs => {
             Some(decode_joints(topic, t, data, streams)?)
         }
+        // Kept for the setpoint action convention. They take no part in the recording
+        // checks (stamp None, a bad one is not an error), as before they were decoded:
+        // a build with `--action setpoint` finds out if they are missing.
+        Topic::Psm1SetpointJs | Topic::Psm2SetpointJs => {
+            let _ = decode_joints(topic, t, data, streams);
+            None
+        }
         Topic::CameraLeftCompressed | Topic::CameraRightCompressed => {
             let m: CompressedImage = crate::cdr::decode(data)?;
             let left = topic == Topic::CameraLeftCompressed;
@@ -367,10 +374,11 @@ fn decode_joints(
         if m.velocity.len() == PSM_JOINTS {
             j.velocity.copy_from_slice(&m.velocity);
         }
-        if topic == Topic::Psm1MeasuredJs {
-            st.input.psm1.push(j);
-        } else {
-            st.input.psm2.push(j);
+        match topic {
+            Topic::Psm1MeasuredJs => st.input.psm1.push(j),
+            Topic::Psm2MeasuredJs => st.input.psm2.push(j),
+            Topic::Psm1SetpointJs => st.input.psm1_setpoint.push(j),
+            _ => st.input.psm2_setpoint.push(j),
         }
     }
     Ok(m.header.stamp.to_ns())

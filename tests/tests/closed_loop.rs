@@ -69,6 +69,7 @@ fn model(start: [f64; 7], start2: [f64; 7]) -> NativePolicy {
             action: ms(&goal),
             force: ms(&[0.0; 6]),
             action_frame: policy::stats::ActionFrame::Absolute,
+            convention: Default::default(),
         },
         vs,
     }

@@ -60,6 +60,7 @@ fn a_daq_recording_streams_to_the_dataset_rows() {
         video: host::build::VideoOpts::default(),
         validation: 0.0,
         license: "other".into(),
+        action: Default::default(),
         progress: false,
     })
     .unwrap();

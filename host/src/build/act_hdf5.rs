@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use anyhow::Result;
-use schemas::preprocess::{ACTION_CONVENTION, OBSERVATION_CONVENTION, QPOS_DIM, WRENCH_DIM};
+use schemas::preprocess::{OBSERVATION_CONVENTION, QPOS_DIM, WRENCH_DIM};
 use schemas::read::Found;
 use serde_json::json;
 
@@ -69,7 +69,8 @@ fn write_attrs(f: &hdf5::File, source: &Path, opts: &BuildOpts) -> Result<()> {
     f.new_attr::<bool>()
         .create("sim")?
         .write_scalar(&opts.act_sim)?;
-    str_attr(f, "action_convention", ACTION_CONVENTION)?;
+    str_attr(f, "action_convention", opts.action.describe())?;
+    str_attr(f, "action", opts.action.as_str())?;
     str_attr(f, "observation_convention", OBSERVATION_CONVENTION)?;
     str_attr(f, "ft_window", &opts.preprocess.ft_window.describe())?;
     str_attr(

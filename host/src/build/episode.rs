@@ -7,7 +7,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use schemas::preprocess::{align_episode, AlignStats, AlignedEpisode, QPOS_DIM, WRENCH_DIM};
+use schemas::preprocess::{
+    align_episode_with, ActionConvention, AlignStats, AlignedEpisode, QPOS_DIM, WRENCH_DIM,
+};
 use schemas::read::{self, FrameData};
 use schemas::recording::{self as rec, Label};
 
@@ -122,7 +124,23 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
             .map(|c| (c.topic.clone(), c.rate_hz))
             .collect(),
     };
-    let aligned = align_episode(streams.input, &opts.preprocess);
+    if opts.action == ActionConvention::Setpoint {
+        for (what, n) in [
+            (
+                "PSM1 setpoints (/psm1/setpoint_js)",
+                streams.input.psm1_setpoint.len(),
+            ),
+            (
+                "PSM2 setpoints (/psm2/setpoint_js)",
+                streams.input.psm2_setpoint.len(),
+            ),
+        ] {
+            if n == 0 {
+                bail!("{}: no {what} for --action setpoint", path.display());
+            }
+        }
+    }
+    let aligned = align_episode_with(streams.input, &opts.preprocess, opts.action);
     if aligned.observations.is_empty() {
         bail!(
             "{}: no frames left after alignment ({:?})",

@@ -138,9 +138,10 @@ pub(super) fn fsl(v: &[f32], d: usize) -> Result<ArrayRef> {
 
 /// The `forceact` block of `info.json`: how the rows were made.
 pub(super) fn provenance(opts: &super::opts::BuildOpts) -> serde_json::Value {
-    use schemas::preprocess::{ACTION_CONVENTION, OBSERVATION_CONVENTION};
+    use schemas::preprocess::OBSERVATION_CONVENTION;
     json!({
-        "action_convention": ACTION_CONVENTION,
+        "action": opts.action.as_str(),
+        "action_convention": opts.action.describe(),
         "observation_convention": OBSERVATION_CONVENTION,
         "ft_window": opts.preprocess.ft_window.describe(),
         "stereo_tolerance_ns": opts.preprocess.stereo_tolerance_ns,

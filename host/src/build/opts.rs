@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use schemas::preprocess::PreprocessConfig;
+use schemas::preprocess::{ActionConvention, PreprocessConfig};
 use schemas::recording::Label;
 
 pub use super::video::{Vcodec, VideoOpts};
@@ -30,6 +30,8 @@ pub struct BuildOpts {
     pub out: PathBuf,
     pub format: Format,
     pub preprocess: PreprocessConfig,
+    /// What the action column is.
+    pub action: ActionConvention,
     /// Resize every image to (width, height); `None` keeps the camera's size.
     pub resize: Option<(u32, u32)>,
     pub success_only: bool,
