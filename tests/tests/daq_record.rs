@@ -256,8 +256,91 @@ fn two_sim_episodes_with_the_scripted_expert() {
         assert!(fmax > 0.3, "no contact force in episode {k}: {fmax}");
         assert!(cmds > 500, "expert commands not recorded: {cmds}");
         assert_monotonic(&scan);
+        if k == 0 {
+            setpoint_actions_are_commands_daq_sent(&dir.join(&e.file), &scan, &out.0);
+        }
     }
     remove_rings(&session);
+}
+
+/// `host build --action setpoint` of a recorded expert episode: every action row's PSM1
+/// joints (1-6 and jaw) are, exactly, the goals of a `servo_jp` command daq sent (and
+/// recorded) within half a second of the frame; the arm's setpoint_js that the
+/// action is read from is the last command the arm accepted.
+fn setpoint_actions_are_commands_daq_sent(file: &Path, scan: &recover::Scan, tmp: &Path) {
+    use host::build::{build, BuildOpts, Format};
+    let rows_matching = |action: schemas::preprocess::ActionConvention| -> (usize, usize) {
+        let out = tmp.join(format!("ds-{}", action.as_str()));
+        let o = BuildOpts {
+            inputs: vec![file.to_owned()],
+            out: out.clone(),
+            format: Format::Act,
+            preprocess: Default::default(),
+            action,
+            resize: Some((32, 24)),
+            success_only: false,
+            max_device_loss: 0.02,
+            sessions: vec![],
+            labels: vec![],
+            shard: None,
+            fps: 30,
+            task: "tissue retraction".into(),
+            act_sim: true,
+            video: Default::default(),
+            validation: 0.0,
+            license: "other".into(),
+            progress: false,
+        };
+        let s = build(&o).unwrap();
+        assert_eq!(s.converted, 1, "{:?}", s.outcomes);
+        let f = hdf5::File::open(out.join("act/episode_0.hdf5")).unwrap();
+        let action: Vec<f32> = f.dataset("action").unwrap().read_raw().unwrap();
+        let t_ns: Vec<u64> = f.dataset("observations/t_ns").unwrap().read_raw().unwrap();
+        let sent: Vec<(u64, Vec<f64>)> = scan
+            .messages
+            .iter()
+            .filter(|m| m.topic == "/psm1/servo_jp")
+            .map(|m| (m.log_time, decode::<CommandSent>(&m.data)))
+            // The 7 goals (PSM1 1-6 + jaw) of each servo_jp.
+            .filter(|(_, c)| c.command == "servo_jp" && c.position.len() == 7)
+            .map(|(t, c)| (t, c.position))
+            .collect();
+        assert!(sent.len() > 100, "{} servo_jp commands", sent.len());
+        let first_cmd = sent[0].0;
+        let (mut rows, mut matched) = (0, 0);
+        for (k, &t) in t_ns.iter().enumerate() {
+            // Before the expert's first command the setpoint is the arm's own (homing).
+            if t < first_cmd + 100_000_000 {
+                continue;
+            }
+            rows += 1;
+            let a = &action[k * 14..k * 14 + 7];
+            let hit = sent
+                .iter()
+                // The recorder logs a command when it drains the command ring, which can be
+                // after the arm's report of it: within half a second either way.
+                .filter(|(ts, _)| ts.abs_diff(t) < 500_000_000)
+                .any(|(_, p)| p.iter().zip(a).all(|(x, y)| *x as f32 == *y));
+            matched += hit as usize;
+            if !hit {
+                println!("row {k} at {t}: {a:?} is no command sent within 0.5 s");
+            }
+        }
+        (matched, rows)
+    };
+    use schemas::preprocess::ActionConvention::{NextMeasured, Setpoint};
+    let (matched, rows) = rows_matching(Setpoint);
+    println!("setpoint actions: {matched} of {rows} rows are exactly a servo_jp daq sent");
+    assert!(rows > 20, "{rows} rows");
+    assert_eq!(
+        matched, rows,
+        "setpoint actions that are no recorded command"
+    );
+    // The other convention of the same episode is not: the measured joints lag the
+    // commands (so this check can tell the two apart).
+    let (m2, r2) = rows_matching(NextMeasured);
+    println!("next-measured actions: {m2} of {r2} rows are a servo_jp daq sent");
+    assert!(m2 * 2 < r2, "{m2} of {r2}");
 }
 
 /// Sends one line on the control socket and returns the reply.

@@ -17,7 +17,8 @@
 //! statistics), `decode` (frames to pixels), `episode` (one episode read, aligned and
 //! its rows), `act_hdf5` (the ACT writer), `lerobot_features` (what the LeRobot writers
 //! share), `video` (MP4 through FFmpeg), `lerobot_v21` and `lerobot_v3` (the LeRobot
-//! writers).
+//! writers), `merge` (`host merge`: v3.0 shards into one dataset through the v3.0
+//! writer).
 
 use std::path::{Path, PathBuf};
 
