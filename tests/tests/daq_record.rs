@@ -322,9 +322,6 @@ fn setpoint_actions_are_commands_daq_sent(file: &Path, scan: &recover::Scan, tmp
                 .filter(|(ts, _)| ts.abs_diff(t) < 500_000_000)
                 .any(|(_, p)| p.iter().zip(a).all(|(x, y)| *x as f32 == *y));
             matched += hit as usize;
-            if !hit {
-                println!("row {k} at {t}: {a:?} is no command sent within 0.5 s");
-            }
         }
         (matched, rows)
     };
