@@ -65,6 +65,7 @@ enum Cmd {
     /// Shards are the build output folders (or their `lerobot/`), in any order; they
     /// must have been built with the same options. Writes OUT/lerobot.
     Merge {
+        /// The shards' output folders (`host build -o`), e.g. ds/shard*.
         #[arg(required = true)]
         shards: Vec<PathBuf>,
         /// Output folder (OUT/lerobot must not exist).
