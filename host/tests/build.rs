@@ -532,10 +532,17 @@ fn merged_shards_equal_a_single_build() {
     };
     let single = mk("single", None);
     let shards: Vec<PathBuf> = (0..3).map(|k| mk(&format!("s{k}"), Some((k, 3)))).collect();
+    // A shard in which nothing converted (here: nothing passed its filter) is no obstacle.
+    let empty = dir.path().join("empty");
+    let mut o = opts(vec![sess.clone()], &empty, FtWindow::Seconds(0.05));
+    o.format = Format::Lerobot;
+    o.labels = vec![Label::Discarded];
+    assert_eq!(build(&o).unwrap().converted, 0);
     let merged = dir.path().join("merged");
-    let rev: Vec<PathBuf> = shards.iter().rev().cloned().collect();
+    let mut rev: Vec<PathBuf> = shards.iter().rev().cloned().collect();
+    rev.insert(1, empty);
     let m = host::build::merge(&rev, &merged).unwrap();
-    assert_eq!((m.shards, m.episodes), (3, 5));
+    assert_eq!((m.shards, m.episodes), (4, 5));
     let (a, b) = (tree(&single.join("lerobot")), tree(&merged.join("lerobot")));
     assert_eq!(
         a.iter().map(|x| &x.0).collect::<Vec<_>>(),

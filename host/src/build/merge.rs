@@ -247,6 +247,10 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<MergeSummary> {
                 info["codebase_version"]
             );
         }
+        // A shard all of whose episodes failed to convert holds none (and no frame size).
+        if info["total_episodes"].as_u64() == Some(0) {
+            continue;
+        }
         let task = read_parquet(&d.join("meta/tasks.parquet"))?
             .first()
             .and_then(|b| text(b, "task", 0).ok().flatten())
@@ -263,7 +267,7 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<MergeSummary> {
         }
         episodes.extend(shard_episodes(d, k).with_context(|| format!("{}", d.display()))?);
     }
-    let settings = settings.expect("one shard or more");
+    let settings = settings.context("no shard holds an episode")?;
     episodes.sort_by_key(|e| e.input_index);
     for w in episodes.windows(2) {
         if w[0].input_index == w[1].input_index {
