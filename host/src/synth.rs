@@ -486,36 +486,34 @@ fn encode_sample(spec: &SynthSpec, t: u64, kind: u8, i: usize, buf: &mut Vec<u8>
             schemas::cdr::encode(&m, buf)?;
             Topic::AtiWrench
         }
-        1 | 2 => {
-            let arm = (kind - 1) as usize;
+        // Measured joints (1, 2) and setpoints (6, 7) of PSM1 and PSM2.
+        1 | 2 | 6 | 7 => {
+            let setpoint = kind >= 6;
+            let arm = ((kind - 1) % 5) as usize;
+            let pos = |j| {
+                if setpoint {
+                    setpoint_at(arm, j, tau)
+                } else {
+                    joint_at(arm, j, tau)
+                }
+            };
             let m = JointState {
                 header: header(t, ""),
                 name: PSM_JOINT_NAMES.iter().map(|s| s.to_string()).collect(),
-                position: (0..7).map(|j| joint_at(arm, j, tau)).collect(),
-                velocity: (0..7).map(|j| joint_vel_at(arm, j, tau)).collect(),
-                effort: vec![0.0; 7],
+                position: (0..7).map(pos).collect(),
+                velocity: if setpoint {
+                    vec![]
+                } else {
+                    (0..7).map(|j| joint_vel_at(arm, j, tau)).collect()
+                },
+                effort: if setpoint { vec![] } else { vec![0.0; 7] },
             };
             schemas::cdr::encode(&m, buf)?;
-            if arm == 0 {
-                Topic::Psm1MeasuredJs
-            } else {
-                Topic::Psm2MeasuredJs
-            }
-        }
-        6 | 7 => {
-            let arm = (kind - 6) as usize;
-            let m = JointState {
-                header: header(t, ""),
-                name: PSM_JOINT_NAMES.iter().map(|s| s.to_string()).collect(),
-                position: (0..7).map(|j| setpoint_at(arm, j, tau)).collect(),
-                velocity: vec![],
-                effort: vec![],
-            };
-            schemas::cdr::encode(&m, buf)?;
-            if arm == 0 {
-                Topic::Psm1SetpointJs
-            } else {
-                Topic::Psm2SetpointJs
+            match (arm, setpoint) {
+                (0, false) => Topic::Psm1MeasuredJs,
+                (_, false) => Topic::Psm2MeasuredJs,
+                (0, true) => Topic::Psm1SetpointJs,
+                (_, true) => Topic::Psm2SetpointJs,
             }
         }
         3 | 4 => encode_frame(spec, t, (4 - kind) as usize, i, buf)?,

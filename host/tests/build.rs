@@ -262,6 +262,18 @@ fn streaming_equals_batch_on_a_recording() {
     }
 }
 
+/// Runs a Python check; its stdout and stderr, after asserting that it exited 0.
+fn run_python(cmd: &mut std::process::Command) -> String {
+    let o = cmd.output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{text}");
+    text
+}
+
 fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_owned()];
@@ -391,19 +403,13 @@ fn python_opens_act_and_lerobot_v21() {
     // ACT files too (v2.1 is written alone by its format).
     o.format = Format::Act;
     build(&o).unwrap();
-    let o = std::process::Command::new(py)
-        .arg(root.join("tests/python/check_datasets.py"))
-        .arg(out.join("act"))
-        .arg(out.join("lerobot"))
-        .arg("4")
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
+    let text = run_python(
+        std::process::Command::new(&py)
+            .arg(root.join("tests/python/check_datasets.py"))
+            .arg(out.join("act"))
+            .arg(out.join("lerobot"))
+            .arg("4"),
     );
-    assert!(o.status.success(), "{text}");
     assert!(text.contains("check_datasets: ok"), "{text}");
 }
 
@@ -461,39 +467,27 @@ fn lerobot_itself_loads_v3_with_video() {
     let card = std::fs::read_to_string(out.join("lerobot/README.md")).unwrap();
     assert!(card.starts_with("---\nlicense: other\n"), "{card}");
     assert!(card.contains("3 train, 1 validation, 1 failure"), "{card}");
-    let o = std::process::Command::new(&py)
-        .arg(root.join("tests/python/check_lerobot_v3.py"))
-        .arg(out.join("lerobot"))
-        .arg(out.join("act"))
-        .arg("5")
-        .env("SVT_LOG", "2")
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
+    let text = run_python(
+        std::process::Command::new(&py)
+            .arg(root.join("tests/python/check_lerobot_v3.py"))
+            .arg(out.join("lerobot"))
+            .arg(out.join("act"))
+            .arg("5")
+            .env("SVT_LOG", "2"),
     );
-    assert!(o.status.success(), "{text}");
     assert!(text.contains("check_lerobot_v3: ok"), "{text}");
     for l in text.lines().filter(|l| l.starts_with("lerobot ")) {
         println!("{l}");
     }
     // LeRobot's own ACT, built from the dataset's features as lerobot-train builds it,
     // takes the F/T as its env-state token and trains (a few CPU steps).
-    let o = std::process::Command::new(&py)
-        .arg(root.join("tests/python/lerobot_act_trains.py"))
-        .arg(out.join("lerobot"))
-        .arg(dir.path().join("lerobot-act"))
-        .arg("2")
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
+    let text = run_python(
+        std::process::Command::new(&py)
+            .arg(root.join("tests/python/lerobot_act_trains.py"))
+            .arg(out.join("lerobot"))
+            .arg(dir.path().join("lerobot-act"))
+            .arg("2"),
     );
-    assert!(o.status.success(), "{text}");
     assert!(text.contains("lerobot_act_trains: ok"), "{text}");
     for l in text.lines().filter(|l| l.starts_with("lerobot ACT")) {
         println!("{l}");

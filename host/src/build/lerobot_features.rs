@@ -148,3 +148,24 @@ pub(super) fn provenance(opts: &super::opts::BuildOpts) -> serde_json::Value {
         "timestamp": "frame_index / fps (LeRobot requires 1/fps spacing); camera times are in the ACT files (/observations/t_ns)",
     })
 }
+
+/// The one frame size of `eps` ((0, 0) when there are none): LeRobot keeps one shape per
+/// camera, so an episode of another size is refused by name.
+pub(super) fn one_size(
+    eps: &[(usize, &schemas::read::Found, &super::episode::Episode)],
+) -> Result<(u32, u32)> {
+    let (w, h) = eps.first().map_or((0, 0), |e| (e.2.width, e.2.height));
+    for (_, f, e) in eps {
+        if (e.width, e.height) != (w, h) {
+            anyhow::bail!(
+                "{}: frames are {}x{}, other episodes {}x{}: LeRobot needs one size (use --resize)",
+                f.path.display(),
+                e.width,
+                e.height,
+                w,
+                h
+            );
+        }
+    }
+    Ok((w, h))
+}

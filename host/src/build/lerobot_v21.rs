@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use arrow_array::builder::{BinaryBuilder, StringBuilder};
 use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StructArray};
 use arrow_schema::{DataType, Field, Fields, Schema};
@@ -29,7 +29,7 @@ use serde_json::json;
 
 use super::episode::{prepare, Episode, EpisodeView};
 use super::lerobot_features::{
-    fsl, hf_features, info_features, numeric_fields, provenance, vector_rows, CAMERAS,
+    fsl, hf_features, info_features, numeric_fields, one_size, provenance, vector_rows, CAMERAS,
     INDEX_COLUMNS, VECTORS,
 };
 use super::opts::BuildOpts;
@@ -49,19 +49,7 @@ fn stat_features() -> impl Iterator<Item = (&'static str, bool)> {
 /// Writes the LeRobot dataset of the converted episodes `eps` (in episode order) under
 /// `dir`: every episode's parquet file, then `meta/`.
 pub(super) fn write(dir: &Path, eps: &[(usize, &Found, &Episode)], opts: &BuildOpts) -> Result<()> {
-    let (w, h) = eps.first().map_or((0, 0), |e| (e.2.width, e.2.height));
-    for (_, f, e) in eps {
-        if (e.width, e.height) != (w, h) {
-            bail!(
-                "{}: frames are {}x{}, other episodes {}x{}: LeRobot needs one size (use --resize)",
-                f.path.display(),
-                e.width,
-                e.height,
-                w,
-                h
-            );
-        }
-    }
+    let (w, h) = one_size(eps)?;
     let per_ep = write_episodes(dir, eps, (w, h), opts);
     write_meta(dir, eps, per_ep, (w, h), opts)
 }

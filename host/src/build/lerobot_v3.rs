@@ -35,7 +35,7 @@ use serde_json::json;
 
 use super::episode::{prepare, Episode, EpisodeView};
 use super::lerobot_features::{
-    fsl, hf_features, info_features, numeric_fields, provenance, vector_rows, CAMERAS,
+    fsl, hf_features, info_features, numeric_fields, one_size, provenance, vector_rows, CAMERAS,
     INDEX_COLUMNS, VECTORS,
 };
 use super::opts::BuildOpts;
@@ -453,19 +453,7 @@ impl<'a> Writer<'a> {
 /// Writes the LeRobot v3.0 dataset of the converted episodes `eps` (in input order)
 /// under `dir`.
 pub(super) fn write(dir: &Path, eps: &[(usize, &Found, &Episode)], opts: &BuildOpts) -> Result<()> {
-    let (w, h) = eps.first().map_or((0, 0), |e| (e.2.width, e.2.height));
-    for (_, f, e) in eps {
-        if (e.width, e.height) != (w, h) {
-            bail!(
-                "{}: frames are {}x{}, other episodes {}x{}: LeRobot needs one size (use --resize)",
-                f.path.display(),
-                e.width,
-                e.height,
-                w,
-                h
-            );
-        }
-    }
+    let (w, h) = one_size(eps)?;
     let labels: Vec<Label> = eps.iter().map(|e| e.2.meta.label).collect();
     let split = splits(&labels, opts.validation);
     let mut order: Vec<usize> = (0..eps.len()).collect();
