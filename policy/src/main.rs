@@ -155,6 +155,10 @@ enum Cmd {
         /// Hold when |F| exceeds this, N.
         #[arg(long, default_value_t = 5.0)]
         force_limit: f64,
+        /// How long a stream may stay past its age limit, or the loop stay late, before the
+        /// gate holds, ms.
+        #[arg(long, default_value_t = 100.0, value_name = "MS")]
+        stale_grace: f64,
         /// SCHED_FIFO priority of the control thread (0 = normal scheduler).
         #[arg(long, default_value_t = 50)]
         rt_priority: i32,
@@ -234,6 +238,11 @@ struct PolicyArgs {
     /// Hold when |F| exceeds this, N.
     #[arg(long, default_value_t = 5.0)]
     force_limit: f64,
+    /// How long a stream may stay past its age limit, or the 100 Hz loop stay late, before
+    /// the gate holds, ms; a late stream meanwhile sends nothing (the arm keeps its last
+    /// setpoint). 0: hold at the limit, on the first late tick.
+    #[arg(long, default_value_t = 100.0, value_name = "MS")]
+    stale_grace: f64,
     #[arg(long, default_value = "auto")]
     device: String,
     /// CPU threads for libtorch (1 is best for the tiny preset on a machine that also
@@ -306,6 +315,7 @@ fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
     };
     cfg.command_hz = a.command_hz;
     cfg.safety.force_limit_n = a.force_limit;
+    policy::runner::set_grace(&mut cfg, a.stale_grace);
     cfg.rt_priority = a.rt_priority;
     Ok((policy, chunk, cfg))
 }
@@ -430,6 +440,7 @@ fn main() -> Result<()> {
             k,
             command_hz,
             force_limit,
+            stale_grace,
             rt_priority,
             quit_daq,
         } => {
@@ -444,6 +455,7 @@ fn main() -> Result<()> {
             };
             cfg.command_hz = command_hz;
             cfg.safety.force_limit_n = force_limit;
+            policy::runner::set_grace(&mut cfg, stale_grace);
             cfg.rt_priority = rt_priority;
             let opts = policy::replay::ReplayOptions {
                 session_dir: session_dir.clone(),

@@ -69,7 +69,8 @@ pub struct RunConfig {
     pub max_steps: u64,
     /// Give up if the rings have not all delivered within this time.
     pub warmup_timeout: Duration,
-    /// Late control ticks in a row tolerated before holding.
+    /// Late control ticks in a row tolerated before holding (`set_grace` derives it from
+    /// the gate's stale grace: a loop late for longer than that cannot keep its rate).
     pub deadline_grace: u32,
     /// Start only from setpoints stamped at or after this (`CLOCK_MONOTONIC` ns): a
     /// rollout begun right after a simulator reset must not start from the previous
@@ -90,6 +91,11 @@ pub struct RunSummary {
     pub commands: u64,
     pub ticks: u64,
     pub deadline_misses: u64,
+    /// Ticks passed over after a late wake: the loop resumes on the period's grid instead
+    /// of firing the missed ticks back to back.
+    pub ticks_skipped: u64,
+    /// Ticks that sent nothing because a stream was late (the gate waited).
+    pub waits: u64,
     pub clamped: u64,
     pub held: Option<String>,
     pub inference_ms_p50: f64,
@@ -645,6 +651,13 @@ fn control_loop(
         if late_ms > 0.0 {
             sum.deadline_misses += 1;
             out.misses_since += 1;
+            // One stall is one miss: the ticks it swallowed are gone, and firing them now
+            // would send a burst of commands and count the same stall again and again.
+            let behind = (now - t_start) / period_ns;
+            if behind > tick {
+                sum.ticks_skipped += behind - tick;
+                tick = behind;
+            }
         }
         sum.ticks += 1;
         out.commands.beat(now);
@@ -668,6 +681,7 @@ fn control_loop(
                     out.send(arm, CommandKind::ServoJp, &goal, follow.last_inference);
                     sum.commands += 1;
                 }
+                Verdict::Wait { .. } => sum.waits += 1,
                 Verdict::Hold { reason, first } => {
                     if first {
                         out.send(arm, CommandKind::Hold, &[0.0; 7], follow.last_inference);
@@ -831,10 +845,21 @@ pub fn default_config(session: &str, ring_dir: &Path, image_hw: (u32, u32)) -> R
         safety: SafetyConfig::default(),
         max_steps: 0,
         warmup_timeout: Duration::from_secs(10),
-        deadline_grace: 2,
+        deadline_grace: 10,
         not_before_ns: 0,
         rt_priority: 0,
     }
+}
+
+/// How long a late stream or a late control loop is tolerated before the gate holds,
+/// ms (`--stale-grace`): streams past their age limit by up to this make the gate wait,
+/// and this many ms of late ticks in a row (at `cfg.command_hz`) are let through.
+/// Stalls of the whole machine come in clusters — on the 2-core VM pauses of 13–68 ms,
+/// several within half a second, every 120 s (docs/experiment/replay.md) — so a grace
+/// of two ticks ended rollouts that no sensor or arm had failed.
+pub fn set_grace(cfg: &mut RunConfig, grace_ms: f64) {
+    cfg.safety.stale_grace_ms = grace_ms;
+    cfg.deadline_grace = (grace_ms.max(0.0) * cfg.command_hz / 1000.0).ceil() as u32;
 }
 
 #[cfg(test)]

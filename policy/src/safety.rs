@@ -7,6 +7,13 @@
 //! non-finite policy output turns the gate to *hold*: the runner sends `hold` once and
 //! nothing else until the operator resets. Holding is latched on purpose — a rollout
 //! that lost a sensor or pushed too hard is over.
+//!
+//! A stream only just past its age limit is late, not lost: the gate then *waits* — no
+//! command that tick, so the arm keeps its last setpoint — and holds only once the
+//! stream stays stale for `stale_grace_ms` more. A stall of the whole computer (on the
+//! 2-core VM every process, `SCHED_FIFO` ones included, stops for 20–50 ms about once a
+//! minute; docs/experiment/replay.md) then costs a few commands, not the rollout, and
+//! nothing is ever commanded on stale data.
 
 use schemas::PSM_JOINTS;
 use serde::{Deserialize, Serialize};
@@ -28,6 +35,9 @@ pub struct SafetyConfig {
     pub stale_force_ms: f64,
     /// Hold when the newest policy output is older than this, ms (inference stalled).
     pub stale_target_ms: f64,
+    /// How long past its limit a stream may stay stale before the gate holds, ms; until
+    /// then the gate waits (sends nothing). 0 holds at the limit itself.
+    pub stale_grace_ms: f64,
 }
 
 impl Default for SafetyConfig {
@@ -45,6 +55,7 @@ impl Default for SafetyConfig {
             stale_camera_ms: 120.0,
             stale_force_ms: 20.0,
             stale_target_ms: 100.0,
+            stale_grace_ms: 100.0,
         }
     }
 }
@@ -102,8 +113,28 @@ pub enum Verdict {
         goal: [f64; PSM_JOINTS],
         limited: bool,
     },
+    /// Send nothing this tick: a stream is late (past its limit, within the grace).
+    Wait { reason: HoldReason },
     /// Send `hold` (the first time; the runner sends nothing more while held).
     Hold { reason: HoldReason, first: bool },
+}
+
+/// How a stream's age compares with its limit.
+enum Age {
+    Fresh,
+    Late,
+    /// Past the limit and the grace, or unreadable (NaN, no sample yet).
+    Lost,
+}
+
+fn age(age_ms: f64, limit_ms: f64, grace_ms: f64) -> Age {
+    if within(age_ms, limit_ms) {
+        Age::Fresh
+    } else if within(age_ms, limit_ms + grace_ms) {
+        Age::Late
+    } else {
+        Age::Lost
+    }
 }
 
 /// `value <= limit`, false for NaN: an unreadable input is never "within".
@@ -169,25 +200,45 @@ impl SafetyGate {
                 newtons: inputs.force_n,
             });
         }
-        if !within(inputs.joints_age_ms, c.stale_joints_ms) {
-            return self.trip(HoldReason::StaleJoints {
-                age_ms: inputs.joints_age_ms,
-            });
-        }
-        if !within(inputs.camera_age_ms, c.stale_camera_ms) {
-            return self.trip(HoldReason::StaleCamera {
-                age_ms: inputs.camera_age_ms,
-            });
-        }
-        if !within(inputs.force_age_ms, c.stale_force_ms) {
-            return self.trip(HoldReason::StaleForce {
-                age_ms: inputs.force_age_ms,
-            });
-        }
-        if !within(inputs.target_age_ms, c.stale_target_ms) {
-            return self.trip(HoldReason::StaleTarget {
-                age_ms: inputs.target_age_ms,
-            });
+        let streams = [
+            (
+                inputs.joints_age_ms,
+                c.stale_joints_ms,
+                HoldReason::StaleJoints {
+                    age_ms: inputs.joints_age_ms,
+                },
+            ),
+            (
+                inputs.camera_age_ms,
+                c.stale_camera_ms,
+                HoldReason::StaleCamera {
+                    age_ms: inputs.camera_age_ms,
+                },
+            ),
+            (
+                inputs.force_age_ms,
+                c.stale_force_ms,
+                HoldReason::StaleForce {
+                    age_ms: inputs.force_age_ms,
+                },
+            ),
+            (
+                inputs.target_age_ms,
+                c.stale_target_ms,
+                HoldReason::StaleTarget {
+                    age_ms: inputs.target_age_ms,
+                },
+            ),
+        ];
+        let mut late = None;
+        for (age_ms, limit_ms, reason) in streams {
+            match age(age_ms, limit_ms, c.stale_grace_ms) {
+                Age::Fresh => {}
+                Age::Late => {
+                    late.get_or_insert(reason);
+                }
+                Age::Lost => return self.trip(reason),
+            }
         }
         if inputs.late_ms > 0.0 {
             self.misses_in_a_row += 1;
@@ -201,6 +252,9 @@ impl SafetyGate {
         }
         if goal.iter().any(|v| !v.is_finite()) {
             return self.trip(HoldReason::NonFinite);
+        }
+        if let Some(reason) = late {
+            return Verdict::Wait { reason };
         }
         let mut out = *goal;
         let mut limited = false;
@@ -302,7 +356,14 @@ mod tests {
             ),
             (
                 Inputs {
-                    joints_age_ms: 100.0,
+                    force_age_ms: f64::NAN,
+                    ..ok()
+                },
+                HOME,
+            ),
+            (
+                Inputs {
+                    joints_age_ms: 141.0, // past 40 ms + the 100 ms grace
                     ..ok()
                 },
                 HOME,
@@ -360,5 +421,68 @@ mod tests {
         assert!(matches!(g.check(&HOME, &ok()), Verdict::Move { .. }));
         assert!(matches!(g.check(&HOME, &late), Verdict::Move { .. }));
         assert!(matches!(g.check(&HOME, &late), Verdict::Hold { .. }));
+    }
+
+    #[test]
+    fn a_late_stream_waits_then_holds_once_past_the_grace() {
+        let mut g = SafetyGate::new(SafetyConfig::default(), Some(HOME));
+        let mut goal = HOME;
+        goal[0] = 0.004;
+        let ft_late = |age_ms| Inputs {
+            force_age_ms: age_ms,
+            ..ok()
+        };
+        // 20 ms limit: 21 and 120 ms old wait (nothing sent), as does a late target.
+        for inputs in [
+            ft_late(21.0),
+            ft_late(120.0),
+            Inputs {
+                target_age_ms: 150.0,
+                ..ok()
+            },
+        ] {
+            assert!(
+                matches!(g.check(&goal, &inputs), Verdict::Wait { .. }),
+                "{inputs:?}"
+            );
+        }
+        assert_eq!(g.held(), None);
+        // Fresh again: the next step starts from the last command sent, not from a goal
+        // skipped while waiting.
+        match g.check(&goal, &ok()) {
+            Verdict::Move { goal: out, .. } => assert_eq!(out[0], 0.004),
+            v => panic!("{v:?}"),
+        }
+        // A force over the limit holds even while its stream is late.
+        let mut f = SafetyGate::new(SafetyConfig::default(), Some(HOME));
+        let spike = Inputs {
+            force_n: 9.0,
+            ..ft_late(30.0)
+        };
+        assert!(matches!(f.check(&HOME, &spike), Verdict::Hold { .. }));
+        // Past the limit and the grace: held, latched.
+        assert_eq!(
+            g.check(&goal, &ft_late(120.5)),
+            Verdict::Hold {
+                reason: HoldReason::StaleForce { age_ms: 120.5 },
+                first: true
+            }
+        );
+        assert!(matches!(
+            g.check(&goal, &ok()),
+            Verdict::Hold { first: false, .. }
+        ));
+        // No grace: the limit itself holds.
+        let mut strict = SafetyGate::new(
+            SafetyConfig {
+                stale_grace_ms: 0.0,
+                ..SafetyConfig::default()
+            },
+            Some(HOME),
+        );
+        assert!(matches!(
+            strict.check(&goal, &ft_late(21.0)),
+            Verdict::Hold { .. }
+        ));
     }
 }
