@@ -12,4 +12,5 @@ pub mod phases;
 pub use schemas::read;
 pub mod recover;
 pub mod report;
+pub mod rosbag;
 pub mod synth;

@@ -74,6 +74,18 @@ enum Cmd {
     },
     /// Rollouts to the paper's Tables I/II and Figures 3/4 (PNG, SVG, Markdown, CSV).
     Report(host::report::ReportArgs),
+    /// Write rosbag2's metadata.yaml into a session folder, so `ros2 bag info` and
+    /// `ros2 bag play` (and rosbag2 readers such as `rosbags`) open it as one bag.
+    ///
+    /// daq writes it while recording; run this after `host recover`, or for a session
+    /// recorded before daq did. Unfinished files are left out and named.
+    Rosbag {
+        /// The session folder (the one holding session.json and the MCAP files).
+        dir: PathBuf,
+        /// Replace a metadata.yaml that forceact did not write.
+        #[arg(long)]
+        force: bool,
+    },
     /// Write a synthetic session (values are known functions of time), for tests and
     /// benchmarks.
     Synth {
@@ -270,6 +282,19 @@ fn run() -> Result<ExitCode> {
             size,
             textured,
         } => synth(&out, &session, episodes, duration, &size, textured),
+        Cmd::Rosbag { dir, force } => {
+            let s = host::rosbag::write_metadata(&dir, force)?;
+            for (f, why) in &s.skipped {
+                eprintln!("left out {f}: {why}");
+            }
+            println!(
+                "{}: {} files, {} messages",
+                s.metadata.display(),
+                s.files.len(),
+                s.messages
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Cmd::Report(args) => {
             host::report::run(&args)?;
             Ok(ExitCode::SUCCESS)

@@ -344,6 +344,7 @@ pub fn write_episode_to<W: Write + Seek>(w: W, spec: &SynthSpec) -> Result<Episo
         stop_ns: times.stop_ns,
         duration_s: (times.stop_ns - spec.t0_ns) as f64 * 1e-9,
         messages: out.counts,
+        log_span_ns: None,
         dropped: BTreeMap::new(),
         device_lost: spec
             .device_lost

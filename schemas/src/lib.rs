@@ -20,6 +20,7 @@ pub mod read;
 pub mod recording;
 pub mod rings;
 pub mod ros2msg;
+pub mod rosbag2;
 pub mod sim_api;
 pub mod topics;
 

@@ -141,6 +141,10 @@ pub struct EpisodeEntry {
     pub duration_s: f64,
     /// Messages written per topic name.
     pub messages: BTreeMap<String, u64>,
+    /// Wall-clock nanoseconds of the file's first and last message (log_time); samples
+    /// drained after the stop event may come a little after `stop_ns`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_span_ns: Option<[u64; 2]>,
     /// Samples the recorder lost per topic name (it fell behind a ring).
     #[serde(default)]
     pub dropped: BTreeMap<String, u64>,

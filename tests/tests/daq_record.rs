@@ -260,7 +260,77 @@ fn two_sim_episodes_with_the_scripted_expert() {
             setpoint_actions_are_commands_daq_sent(&dir.join(&e.file), &scan, &out.0);
         }
     }
+    the_session_folder_is_a_rosbag2_bag(&dir, &idx);
     remove_rings(&session);
+}
+
+/// The session folder opens as one rosbag2 bag in `rosbags` (an independent reader from
+/// PyPI, tests/python/check_rosbag.py): with the metadata.yaml daq wrote while recording,
+/// and with the one `host rosbag` writes from the files. Both declare, per topic, the
+/// messages session.json counts, and the reader finds exactly those in the files.
+fn the_session_folder_is_a_rosbag2_bag(dir: &Path, idx: &SessionIndex) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let py = root.join(".venv/bin/python");
+    if !py.exists() {
+        println!(
+            "SKIPPED the rosbags check: {} is absent (run scripts/setup)",
+            py.display()
+        );
+        return;
+    }
+    let mut want: BTreeMap<String, u64> = BTreeMap::new();
+    for e in &idx.episodes {
+        for (t, n) in &e.messages {
+            if *n > 0 {
+                *want.entry(t.clone()).or_default() += n;
+            }
+        }
+    }
+    let files: Vec<String> = idx.episodes.iter().map(|e| e.file.clone()).collect();
+    let meta = dir.join(schemas::rosbag2::METADATA_FILE);
+    let check = |what: &str| {
+        let o = Command::new(&py)
+            .arg(root.join("tests/python/check_rosbag.py"))
+            .arg(dir)
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(
+            o.status.success(),
+            "{what}: rosbags refused the bag: {text}"
+        );
+        let got: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+        let topics: BTreeMap<String, u64> = serde_json::from_value(got["topics"].clone()).unwrap();
+        assert_eq!(topics, want, "{what}: declared vs session.json");
+        let listed: Vec<String> = serde_json::from_value(got["files"].clone()).unwrap();
+        assert_eq!(listed, files, "{what}: the episodes, in order");
+        println!(
+            "{what}: rosbags read {} messages on {} topics from {} files",
+            topics.values().sum::<u64>(),
+            topics.len(),
+            listed.len()
+        );
+    };
+    let by_daq = std::fs::read_to_string(&meta).expect("daq writes metadata.yaml");
+    assert!(by_daq.starts_with(schemas::rosbag2::MARKER));
+    check("daq's metadata.yaml");
+    let s = host::rosbag::write_metadata(dir, false).unwrap();
+    assert!(s.skipped.is_empty(), "{:?}", s.skipped);
+    assert_eq!(s.messages, want.values().sum::<u64>());
+    check("host rosbag's metadata.yaml");
+    // A metadata.yaml that forceact did not write is kept.
+    std::fs::write(&meta, "rosbag2_bagfile_information:\n  version: 9\n").unwrap();
+    let e = host::rosbag::write_metadata(dir, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--force"), "{e}");
+    assert!(std::fs::read_to_string(&meta)
+        .unwrap()
+        .contains("version: 9"));
 }
 
 /// `host build --action setpoint` of a recorded expert episode: every action row's PSM1

@@ -99,6 +99,9 @@ pub struct EpisodeWriter<W: Write + Seek> {
     channels: [u16; Topic::ALL.len()],
     seq: [u32; Topic::ALL.len()],
     pub counts: [u64; Topic::ALL.len()],
+    /// Smallest and largest `log_time` written (wall ns): the file's span, which the
+    /// rings drained after the stop event may extend past it.
+    pub log_span: Option<(u64, u64)>,
     buf: Vec<u8>,
     /// The first error; later writes are skipped.
     pub failed: Option<String>,
@@ -160,6 +163,7 @@ impl<W: Write + Seek> EpisodeWriter<W> {
             channels,
             seq: [0; Topic::ALL.len()],
             counts: [0; Topic::ALL.len()],
+            log_span: None,
             buf: Vec::with_capacity(4096),
             failed: None,
         })
@@ -220,6 +224,10 @@ impl<W: Write + Seek> EpisodeWriter<W> {
         match w.write_to_known_channel(&header, &self.buf) {
             Ok(()) => {
                 self.counts[i] += 1;
+                self.log_span = Some(match self.log_span {
+                    Some((a, b)) => (a.min(log_time), b.max(log_time)),
+                    None => (log_time, log_time),
+                });
                 Ok(())
             }
             Err(source) => {

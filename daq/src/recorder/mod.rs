@@ -77,6 +77,8 @@ pub enum Event {
         start_mono_ns: u64,
         stop_mono_ns: u64,
         messages: BTreeMap<String, u64>,
+        /// Wall ns of the file's first and last message.
+        log_span_ns: Option<[u64; 2]>,
         dropped: BTreeMap<String, u64>,
         /// Per stream: `[p50, p99, max]` arrival jitter, µs.
         jitter_us: BTreeMap<String, [f64; 3]>,
@@ -609,6 +611,7 @@ impl Worker {
         }
         meta.extend(std::mem::take(&mut o.extra));
         let messages = o.w.message_counts();
+        let log_span_ns = o.w.log_span.map(|(a, b)| [a, b]);
         let file =
             o.w.path()
                 .file_name()
@@ -631,6 +634,7 @@ impl Worker {
             start_mono_ns: o.start,
             stop_mono_ns: stop,
             messages,
+            log_span_ns,
             dropped,
             jitter_us: jitter,
             device_lost,

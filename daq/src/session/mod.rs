@@ -435,7 +435,7 @@ impl Controller<'_> {
         let ep = e.episode;
         self.idx.log_lines_dropped = crate::logging::dropped_lines();
         if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
-            return Reply::error(format!("cannot rewrite session.json: {err}"));
+            return Reply::error(format!("cannot rewrite the session index: {err}"));
         }
         Reply {
             label: Some(l),
@@ -667,6 +667,7 @@ impl Controller<'_> {
             start_mono_ns,
             stop_mono_ns,
             messages,
+            log_span_ns,
             dropped,
             jitter_us,
             device_lost,
@@ -693,6 +694,7 @@ impl Controller<'_> {
             stop_ns: self.wall.to_wall_ns(stop_mono_ns),
             duration_s: stop_mono_ns.saturating_sub(start_mono_ns) as f64 / 1e9,
             messages: messages.clone(),
+            log_span_ns,
             dropped: dropped.clone(),
             device_lost: device_lost.clone(),
             streams,
@@ -725,7 +727,7 @@ impl Controller<'_> {
         self.idx.log_lines_dropped = crate::logging::dropped_lines();
         if let Err(err) = index::write_atomic(&self.opts.dir, self.idx) {
             let m = format!(
-                "cannot rewrite {}/session.json: {err}{}; the previous index and every \
+                "cannot rewrite the index of {}: {err}{}; the previous index and every \
                  episode file are kept, and the index is rewritten at the next change",
                 self.opts.dir.display(),
                 crate::recorder::episode::io_hint(&err)
