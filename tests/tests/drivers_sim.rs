@@ -15,7 +15,7 @@ use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, OnceLock};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// One simulator at a time: the tests measure rates on a 2-core machine.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -577,6 +577,24 @@ fn dvrk_joints_at_100_hz_and_commands_move_the_arms() {
         "servo_jp + jaw/servo_jp + move_jp + jaw/move_jp"
     );
     assert_eq!(st["dvrk_malformed"].as_u64().unwrap(), 0);
+    // One sequence for both arms: PSM1's 1 then 3 is no gap (2 was PSM2's); a real hole
+    // in the ring's numbering (5 after 3) is one, for each arm's driver.
+    for (seq, arm) in [(3, Arm::Psm1), (5, Arm::Psm2)] {
+        runner.push(&CommandSample {
+            seq,
+            arm: arm as u32,
+            t_mono_ns: mono_now_ns(),
+            ..if arm == Arm::Psm1 { cmd1 } else { cmd2 }
+        });
+    }
+    let deadline = Instant::now() + Duration::from_secs(5);
+    for d in &drivers {
+        while d.stats().snapshot().commands_read < 4 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let s = d.stats().snapshot();
+        assert_eq!((s.commands_read, s.command_seq_gaps), (4, 1), "{s:?}");
+    }
     for d in drivers {
         d.stop().unwrap();
     }

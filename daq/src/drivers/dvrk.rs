@@ -940,6 +940,15 @@ fn command_loop(
                 inc(&stats.commands_lost, r.lost_before);
             }
             let c = r.sample;
+            // The producer numbers the ring's commands for both arms in one sequence: a
+            // gap is judged over all of them, before the other arm's are passed over
+            // (judged per arm, every command of a two-arm runner looked like a gap).
+            if let Some(prev) = last_seq {
+                if c.seq > prev.wrapping_add(1) {
+                    inc(&stats.command_seq_gaps, c.seq - prev - 1);
+                }
+            }
+            last_seq = Some(c.seq);
             match c.arm() {
                 Some(a) if a == cfg.arm => {}
                 Some(_) => {
@@ -951,12 +960,6 @@ fn command_loop(
                     continue;
                 }
             }
-            if let Some(prev) = last_seq {
-                if c.seq > prev.wrapping_add(1) {
-                    inc(&stats.command_seq_gaps, c.seq - prev - 1);
-                }
-            }
-            last_seq = Some(c.seq);
             let Some(kind) = c.kind() else {
                 inc(&stats.commands_rejected, 1);
                 continue;
