@@ -12,6 +12,7 @@ use crate::drivers::ati::serial::AtiSerialConfig;
 use crate::drivers::ati::{
     force_unit_to_newton, torque_unit_to_newton_metre, Calibration, TransportConfig,
 };
+use schemas::latency::{Latencies, Source};
 use serde::{Deserialize, Serialize};
 use std::net::{IpAddr, SocketAddr};
 use std::path::{Path, PathBuf};
@@ -185,6 +186,9 @@ pub struct AtiSection {
     pub frame_id: String,
     /// Ring capacity, samples (power of two).
     pub ring_capacity: usize,
+    /// How long after the force acts its sample reaches daq, ms (measured by the lab;
+    /// 0: none known). Taken off every arrival stamp; see `schemas::latency`.
+    pub latency_ms: f64,
 }
 
 /// `ati.transport` and the keys that belong to it.
@@ -316,6 +320,7 @@ impl Default for AtiSection {
             bias_samples: 100,
             frame_id: "ati_ft".into(),
             ring_capacity: 1 << 16,
+            latency_ms: 0.0,
         }
     }
 }
@@ -380,6 +385,8 @@ pub struct RawAtiSection {
     pub frame_id: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ring_capacity: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub latency_ms: Option<f64>,
 }
 
 impl TryFrom<RawAtiSection> for AtiSection {
@@ -480,6 +487,7 @@ impl TryFrom<RawAtiSection> for AtiSection {
             bias_samples: r.bias_samples.unwrap_or(d.bias_samples),
             frame_id: r.frame_id.unwrap_or(d.frame_id),
             ring_capacity: r.ring_capacity.unwrap_or(d.ring_capacity),
+            latency_ms: r.latency_ms.unwrap_or(d.latency_ms),
         })
     }
 }
@@ -498,6 +506,7 @@ impl From<AtiSection> for RawAtiSection {
             bias_samples: Some(a.bias_samples),
             frame_id: Some(a.frame_id),
             ring_capacity: Some(a.ring_capacity),
+            latency_ms: Some(a.latency_ms),
             ..Default::default()
         };
         match a.transport {
@@ -701,6 +710,10 @@ pub struct PsmSection {
     /// Forward commands from the runner's command ring to this arm.
     pub forward_commands: bool,
     pub ring_capacity: usize,
+    /// How long after the arm is where its telemetry says that telemetry reaches daq,
+    /// ms (0: none known). Taken off the arrival stamps of its joints, setpoints and
+    /// operating state; see `schemas::latency`.
+    pub latency_ms: f64,
 }
 
 impl Default for PsmSection {
@@ -714,6 +727,7 @@ impl Default for PsmSection {
             silence_ms: 200,
             forward_commands: true,
             ring_capacity: 1 << 12,
+            latency_ms: 0.0,
         }
     }
 }
@@ -734,6 +748,10 @@ pub struct CameraSection {
     pub max_frame_kib: usize,
     /// Frame pool slots per eye.
     pub slots: usize,
+    /// How long after the scene is as a frame shows it that the whole frame reaches
+    /// daq (exposure, encoding, the capture card), ms (0: none known). Taken off both
+    /// eyes' arrival stamps; see `schemas::latency`.
+    pub latency_ms: f64,
 }
 
 impl Default for CameraSection {
@@ -747,6 +765,7 @@ impl Default for CameraSection {
             height: 480,
             max_frame_kib: 1024,
             slots: 64,
+            latency_ms: 0.0,
         }
     }
 }
@@ -779,6 +798,38 @@ pub struct PsmResolved {
 }
 
 impl RigConfig {
+    /// Each device's latency offset (`latency_ms` of `[ati]`, each `[[psm]]` and
+    /// `[camera]`), checked: what the rig's rings take off the arrival stamps and what
+    /// every episode records.
+    pub fn latencies(&self) -> Result<Latencies, String> {
+        let mut l = Latencies::default();
+        let mut put = |key: &str, s: Source, ms: f64| {
+            let ns = schemas::latency::ms_to_ns(s, ms).map_err(|_| {
+                format!(
+                    "{key} = {ms} must be a number of milliseconds from 0 to {}",
+                    schemas::latency::MAX_LATENCY_MS
+                )
+            })?;
+            l.set(s, ns);
+            Ok::<(), String>(())
+        };
+        if let Some(a) = &self.ati {
+            put("ati.latency_ms", Source::Ft, a.latency_ms)?;
+        }
+        for p in &self.psm {
+            let s = match p.arm.as_str() {
+                "PSM1" => Source::Psm1,
+                "PSM2" => Source::Psm2,
+                _ => continue, // refused by name in `check`
+            };
+            put(&format!("psm.latency_ms ({})", p.arm), s, p.latency_ms)?;
+        }
+        if let Some(c) = &self.camera {
+            put("camera.latency_ms", Source::Camera, c.latency_ms)?;
+        }
+        Ok(l)
+    }
+
     /// Reads and checks a rig file.
     pub fn load(path: &Path) -> Result<(RigConfig, String), ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
@@ -941,6 +992,7 @@ impl RigConfig {
                 )));
             }
         }
+        self.latencies().map_err(invalid)?;
         check_capacity("commands.ring_capacity", self.commands.ring_capacity).map_err(invalid)?;
         let r = &self.recorder;
         if r.compression_level > 22 {

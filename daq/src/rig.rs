@@ -22,6 +22,7 @@ use crate::drivers::ati::{AtiDriver, AtiError, AtiStats, Calibration, TransportC
 use crate::drivers::dvrk::{PsmCommands, PsmConfig, PsmDriver, PsmRings, PsmStats};
 use crate::drivers::DriverError;
 use crate::ring::{Producer, ProducerStatus, Reader, RingError, RingHandle, ShmAccess, Start};
+use schemas::latency::{Latencies, Source};
 use schemas::rings::{ArmStream, Stream};
 use schemas::{Arm, ArmStateSample, CommandSample, EpisodeEvent, JointSample, WrenchSample};
 use std::net::SocketAddr;
@@ -126,6 +127,9 @@ pub struct Rig {
     pub relay_stats: Arc<RelayStats>,
     /// Every ring this rig created: (stream, path).
     pub rings: Vec<(Stream, PathBuf)>,
+    /// The latency offsets its rings take off the arrival stamps (the rig file's
+    /// `latency_ms`), recorded in every episode.
+    pub latency: Latencies,
     // Field order is drop order: drivers before the relay, the simulator last.
     cams: Vec<crate::drivers::camera::CameraThread>,
     ati: Option<AtiDriver>,
@@ -141,6 +145,7 @@ struct Builder<'a> {
     session: &'a str,
     access: ShmAccess,
     rings: Vec<(Stream, PathBuf)>,
+    latency: Latencies,
 }
 
 impl Builder<'_> {
@@ -150,13 +155,28 @@ impl Builder<'_> {
         capacity: usize,
     ) -> Result<Producer<T>, RigError> {
         let path = stream.path(self.dir, self.session);
-        let p =
+        let mut p =
             Producer::create(&path, capacity, self.access).map_err(|source| RigError::Ring {
                 path: path.clone(),
                 source,
             })?;
+        p.set_latency(self.latency_of(stream));
         self.rings.push((stream, path));
         Ok(p)
+    }
+
+    /// The offset a stream's ring takes off: its device's; none for what daq or the
+    /// runner stamps itself (commands sent, episode events).
+    fn latency_of(&self, stream: Stream) -> u64 {
+        let source = match stream {
+            Stream::Wrench => Source::Ft,
+            Stream::Arm(_, ArmStream::Sent) => return 0,
+            Stream::Arm(schemas::Arm::Psm1, _) => Source::Psm1,
+            Stream::Arm(schemas::Arm::Psm2, _) => Source::Psm2,
+            Stream::Camera(_) => Source::Camera,
+            _ => return 0,
+        };
+        self.latency.get(source)
     }
 
     /// One arm's rings and its driver, forwarding the relayed commands when `plan` says.
@@ -214,7 +234,7 @@ impl Builder<'_> {
     ) -> Result<(CameraStream, crate::drivers::camera::CameraThread), RigError> {
         use crate::drivers::camera as cam;
         let path = Stream::Camera(eye).path(self.dir, self.session);
-        let pool = crate::ring::FrameProducer::<schemas::FrameMeta>::create(
+        let mut pool = crate::ring::FrameProducer::<schemas::FrameMeta>::create(
             &path,
             c.slots,
             c.max_frame_kib * 1024,
@@ -224,6 +244,7 @@ impl Builder<'_> {
             path: path.clone(),
             source,
         })?;
+        pool.set_latency(self.latency_of(Stream::Camera(eye)));
         self.rings.push((Stream::Camera(eye), path.clone()));
         let t = match c.driver.as_str() {
             "v4l2" => {
@@ -350,11 +371,18 @@ impl Rig {
         >,
     ) -> Result<Rig, RigError> {
         let dir = cfg.session.ring_dir.as_path();
+        let latency = cfg.latencies().map_err(|msg| {
+            RigError::Config(crate::config::ConfigError::Invalid {
+                path: PathBuf::from(&cfg.name),
+                msg,
+            })
+        })?;
         let mut b = Builder {
             dir,
             session,
             access: cfg.session.ring_access(),
             rings: Vec::new(),
+            latency,
         };
         let cap = cfg.commands.ring_capacity;
         let episode = b.create::<EpisodeEvent>(Stream::Episode, 256)?;
@@ -421,6 +449,7 @@ impl Rig {
             command_ring,
             relay_stats,
             rings: b.rings,
+            latency,
             cams,
             ati,
             psms,

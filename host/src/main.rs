@@ -7,6 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use host::build::{BuildOpts, Format, Vcodec, VideoOpts};
 use host::check::Expect;
+use schemas::latency::Source;
 use schemas::preprocess::{ActionConvention, FtWindow, PreprocessConfig};
 use schemas::recording::Label;
 
@@ -161,6 +162,12 @@ struct BuildArgs {
     /// were commanded, as ALOHA and most dVRK projects use).
     #[arg(long, default_value = "next-measured", value_parser = ["next-measured", "setpoint"])]
     action: String,
+    /// A device's latency, SOURCE=MS (SOURCE: ft, psm1, psm2 or camera; repeat for
+    /// more), used instead of the one the recording says daq took off its stamps (the
+    /// rig file's `latency_ms`): the device's samples move by the difference before
+    /// they are aligned. For a latency measured after the recording.
+    #[arg(long, value_name = "SOURCE=MS", value_parser = parse_latency)]
+    latency: Vec<(Source, u64)>,
     /// Resize images to WIDTHxHEIGHT (default: keep the camera's size).
     #[arg(long)]
     resize: Option<String>,
@@ -402,6 +409,11 @@ fn recover(input: PathBuf, output: Option<PathBuf>, json: bool, force: bool) -> 
     })
 }
 
+/// `--latency SOURCE=MS`.
+fn parse_latency(s: &str) -> std::result::Result<(Source, u64), String> {
+    schemas::latency::parse_override(s).map_err(|e| e.to_string())
+}
+
 /// The build's options from its arguments.
 fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
     let ft_window = FtWindow::parse(&a.ft_window)
@@ -430,6 +442,7 @@ fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
             stereo_tolerance_ns: (a.stereo_tolerance_ms * 1e6) as u64,
         },
         action: ActionConvention::parse(&a.action).context("--action")?,
+        latency: a.latency,
         resize,
         success_only: a.success_only,
         max_device_loss: a.max_device_loss / 100.0,

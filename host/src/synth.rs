@@ -63,6 +63,9 @@ pub struct SynthSpec {
     pub device_lost: Vec<(Topic, u64)>,
     /// What ended the episode (written as `ended_by`).
     pub ended_by: rec::EndedBy,
+    /// The `forceact.latency` record: the offsets daq would have taken off the stamps
+    /// (the stamps written are the spec's times whatever this says).
+    pub latency: schemas::latency::Latencies,
 }
 
 impl Default for SynthSpec {
@@ -93,6 +96,7 @@ impl Default for SynthSpec {
             raw_encoding: None,
             device_lost: Vec::new(),
             ended_by: rec::EndedBy::Operator,
+            latency: Default::default(),
         }
     }
 }
@@ -413,6 +417,10 @@ impl<W: Write + Seek> Out<W> {
                     "CLOCK_MONOTONIC+offset".into(),
                 ),
             ]),
+        })?;
+        out.write_metadata(&mcap::records::Metadata {
+            name: schemas::latency::META_LATENCY.into(),
+            metadata: spec.latency.to_metadata(),
         })?;
         Ok(Out {
             mcap: out,

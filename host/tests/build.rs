@@ -38,32 +38,18 @@ fn spec(ep: u32, label: Label) -> SynthSpec {
 
 fn opts(inputs: Vec<PathBuf>, out: &Path, w: FtWindow) -> BuildOpts {
     BuildOpts {
-        inputs,
-        out: out.to_owned(),
-        format: Format::Both,
         preprocess: PreprocessConfig {
             ft_window: w,
             stereo_tolerance_ns: 10_000_000,
         },
-        resize: None,
-        success_only: false,
-        max_device_loss: 0.02,
-        sessions: vec![],
-        labels: vec![],
-        shard: None,
-        fps: 30,
-        task: "tissue retraction".into(),
-        act_sim: true,
         // The synthetic frames are 32x24, under SVT-AV1's 64x64 minimum: H.264 here, AV1
         // in the LeRobot load test (64x64 frames).
         video: host::build::VideoOpts {
             codec: host::build::Vcodec::H264,
             ..Default::default()
         },
-        validation: 0.0,
-        license: "other".into(),
-        action: Default::default(),
         progress: false,
+        ..BuildOpts::new(inputs, out.to_owned())
     }
 }
 
@@ -78,15 +64,37 @@ struct Row {
     action: [f64; 14],
 }
 
+/// How far each device's stamps move before alignment (ns, + later): what a latency
+/// different from the recorded one does.
+#[derive(Clone, Copy, Default)]
+struct Moves {
+    ft: i64,
+    psm1: i64,
+    psm2: i64,
+    camera: i64,
+}
+
 fn expected(s: &SynthSpec, w: FtWindow, tol: u64) -> Vec<Row> {
+    expected_moved(s, w, tol, Moves::default())
+}
+
+/// [`expected`] with the streams' stamps moved by `m`: samples are picked by their
+/// moved stamps, and carry the values of their original times.
+fn expected_moved(s: &SynthSpec, w: FtWindow, tol: u64, m: Moves) -> Vec<Row> {
     let tm = s.times();
+    let mv = |v: &[u64], d: i64| -> Vec<u64> { v.iter().map(|t| (*t as i64 + d) as u64).collect() };
+    let (ft, psm1, psm2) = (mv(&tm.ft, m.ft), mv(&tm.psm1, m.psm1), mv(&tm.psm2, m.psm2));
+    let (left, right) = (mv(&tm.left, m.camera), mv(&tm.right, m.camera));
     let last_le = |v: &[u64], t: u64| v.iter().rposition(|x| *x <= t);
     let joints = |t: u64| -> Option<([f64; 14], [f64; 14])> {
         let mut q = [0.0; 14];
         let mut v = [0.0; 14];
-        for (arm, ts) in [&tm.psm1, &tm.psm2].into_iter().enumerate() {
+        for (arm, (ts, orig)) in [(&psm1, &tm.psm1), (&psm2, &tm.psm2)]
+            .into_iter()
+            .enumerate()
+        {
             let i = last_le(ts, t)?;
-            let tau = s.tau(ts[i]);
+            let tau = s.tau(orig[i]);
             for j in 0..7 {
                 q[arm * 7 + j] = synth::joint_at(arm, j, tau);
                 v[arm * 7 + j] = synth::joint_vel_at(arm, j, tau);
@@ -95,8 +103,8 @@ fn expected(s: &SynthSpec, w: FtWindow, tol: u64) -> Vec<Row> {
         Some((q, v))
     };
     let mut rows = Vec::new();
-    for (li, &t) in tm.left.iter().enumerate() {
-        let Some(fi) = last_le(&tm.ft, t) else {
+    for (li, &t) in left.iter().enumerate() {
+        let Some(fi) = last_le(&ft, t) else {
             continue;
         };
         let Some((qpos, qvel)) = joints(t) else {
@@ -106,7 +114,7 @@ fn expected(s: &SynthSpec, w: FtWindow, tol: u64) -> Vec<Row> {
         let idx: Vec<usize> = (0..=fi)
             .filter(|&i| match w {
                 FtWindow::Samples(n) => fi - i < n,
-                FtWindow::Seconds(sec) => tm.ft[fi] - tm.ft[i] < (sec * 1e9).round() as u64,
+                FtWindow::Seconds(sec) => ft[fi] - ft[i] < (sec * 1e9).round() as u64,
             })
             .collect();
         let mut force = [0.0; 6];
@@ -117,8 +125,7 @@ fn expected(s: &SynthSpec, w: FtWindow, tol: u64) -> Vec<Row> {
             }
         }
         // nearest right frame
-        let (ri, d) = tm
-            .right
+        let (ri, d) = right
             .iter()
             .enumerate()
             .map(|(i, r)| (i, r.abs_diff(t)))
@@ -127,7 +134,7 @@ fn expected(s: &SynthSpec, w: FtWindow, tol: u64) -> Vec<Row> {
         if d > tol {
             continue;
         }
-        let Some(&tn) = tm.left.get(li + 1) else {
+        let Some(&tn) = left.get(li + 1) else {
             continue;
         };
         let (action, _) = joints(tn).unwrap();
@@ -156,6 +163,62 @@ fn read2(f: &hdf5::File, name: &str) -> ndarray::Array2<f32> {
     f.dataset(name).unwrap().read_2d::<f32>().unwrap()
 }
 
+/// Checks every row of an ACT episode file against `rows` (times, joints, forces,
+/// actions and which frames); returns its qpos.
+fn assert_rows(file: &Path, rows: &[Row]) -> ndarray::Array2<f32> {
+    let f = hdf5::File::open(file).unwrap();
+    let qpos = read2(&f, "observations/qpos");
+    let qvel = read2(&f, "observations/qvel");
+    let force = read2(&f, "observations/force");
+    let action = read2(&f, "action");
+    let t_ns = f
+        .dataset("observations/t_ns")
+        .unwrap()
+        .read_1d::<u64>()
+        .unwrap();
+    let left = f
+        .dataset("observations/images/left")
+        .unwrap()
+        .read_dyn::<u8>()
+        .unwrap();
+    let right = f
+        .dataset("observations/images/right")
+        .unwrap()
+        .read_dyn::<u8>()
+        .unwrap();
+    assert!(rows.len() > 40, "{}", rows.len());
+    assert_eq!(qpos.nrows(), rows.len());
+    assert_eq!(left.shape(), &[rows.len(), 24, 32, 3]);
+    for (k, r) in rows.iter().enumerate() {
+        assert_eq!(t_ns[k], r.t, "row {k} time");
+        for i in 0..14 {
+            close(qpos[[k, i]], r.qpos[i], "qpos", k);
+            close(qvel[[k, i]], r.qvel[i], "qvel", k);
+            close(action[[k, i]], r.action[i], "action", k);
+        }
+        for i in 0..6 {
+            close(force[[k, i]], r.force[i], "force", k);
+        }
+        let lc = synth::frame_colour(0, r.left_index);
+        let rc = synth::frame_colour(1, r.right_index);
+        for c in 0..3 {
+            let lp = left[[k, 12, 16, c]] as i32;
+            let rp = right[[k, 12, 16, c]] as i32;
+            assert!(
+                (lp - lc[c] as i32).abs() <= 4,
+                "row {k} left colour {lp} vs {}",
+                lc[c]
+            );
+            assert!(
+                (rp - rc[c] as i32).abs() <= 4,
+                "row {k} right colour {rp} vs {}",
+                rc[c]
+            );
+        }
+    }
+    qpos
+}
+
 #[test]
 fn every_row_matches_the_formula() {
     let _g = no_spawn();
@@ -170,59 +233,10 @@ fn every_row_matches_the_formula() {
         let sum = build(&opts(vec![file.clone()], &out, w)).unwrap();
         assert_eq!(sum.converted, 1, "{:?}", sum.outcomes);
         let rows = expected(&s, w, 10_000_000);
-        let f = hdf5::File::open(out.join("act/episode_0.hdf5")).unwrap();
-        let qpos = read2(&f, "observations/qpos");
-        let qvel = read2(&f, "observations/qvel");
-        let force = read2(&f, "observations/force");
-        let action = read2(&f, "action");
-        let t_ns = f
-            .dataset("observations/t_ns")
-            .unwrap()
-            .read_1d::<u64>()
-            .unwrap();
-        let left = f
-            .dataset("observations/images/left")
-            .unwrap()
-            .read_dyn::<u8>()
-            .unwrap();
-        let right = f
-            .dataset("observations/images/right")
-            .unwrap()
-            .read_dyn::<u8>()
-            .unwrap();
-        assert!(rows.len() > 40, "{}", rows.len());
-        assert_eq!(qpos.nrows(), rows.len());
-        assert_eq!(left.shape(), &[rows.len(), 24, 32, 3]);
+        let qpos = assert_rows(&out.join("act/episode_0.hdf5"), &rows);
         let stats = sum.outcomes[0].align.unwrap();
         assert!(stats.unpaired >= 7, "{stats:?}");
         assert_eq!(stats.no_action, 1);
-        for (k, r) in rows.iter().enumerate() {
-            assert_eq!(t_ns[k], r.t, "row {k} time");
-            for i in 0..14 {
-                close(qpos[[k, i]], r.qpos[i], "qpos", k);
-                close(qvel[[k, i]], r.qvel[i], "qvel", k);
-                close(action[[k, i]], r.action[i], "action", k);
-            }
-            for i in 0..6 {
-                close(force[[k, i]], r.force[i], "force", k);
-            }
-            let lc = synth::frame_colour(0, r.left_index);
-            let rc = synth::frame_colour(1, r.right_index);
-            for c in 0..3 {
-                let lp = left[[k, 12, 16, c]] as i32;
-                let rp = right[[k, 12, 16, c]] as i32;
-                assert!(
-                    (lp - lc[c] as i32).abs() <= 4,
-                    "row {k} left colour {lp} vs {}",
-                    lc[c]
-                );
-                assert!(
-                    (rp - rc[c] as i32).abs() <= 4,
-                    "row {k} right colour {rp} vs {}",
-                    rc[c]
-                );
-            }
-        }
         // LeRobot stats sanity: state mean equals the HDF5 mean.
         let st: serde_json::Value =
             serde_json::from_slice(&std::fs::read(out.join("lerobot/meta/stats.json")).unwrap())
@@ -231,6 +245,78 @@ fn every_row_matches_the_formula() {
         let col: f64 = qpos.column(0).iter().map(|v| *v as f64).sum::<f64>() / qpos.nrows() as f64;
         assert!((m0 - col).abs() < 1e-9, "{m0} vs {col}");
     }
+}
+
+/// The recording says daq took 20 ms off PSM1's stamps and 5 ms off the camera's (the
+/// rig file's `latency_ms`). Built as recorded, nothing moves; built with latencies
+/// measured later (`--latency psm1=0 camera=12.5 ft=7.5`), each device's samples move by
+/// exactly the difference, and every row is the formula's at the moved stamps.
+#[test]
+fn a_latency_offset_moves_the_alignment_by_exactly_that() {
+    use schemas::latency::Source;
+    let _g = no_spawn();
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = spec(0, Label::Success);
+    s.latency.set(Source::Psm1, 20_000_000);
+    s.latency.set(Source::Camera, 5_000_000);
+    let file = dir.path().join("ep.mcap");
+    synth::write_episode(&file, &s).unwrap();
+    let w = FtWindow::Seconds(0.05);
+    let attr = |out: &Path| -> serde_json::Value {
+        let f = hdf5::File::open(out.join("act/episode_0.hdf5")).unwrap();
+        let a = f.attr("latency_ns").unwrap();
+        let v: hdf5::types::VarLenUnicode = a.read_scalar().unwrap();
+        serde_json::from_str(v.as_str()).unwrap()
+    };
+
+    let as_recorded = dir.path().join("as-recorded");
+    let sum = build(&BuildOpts {
+        format: Format::Act,
+        ..opts(vec![file.clone()], &as_recorded, w)
+    })
+    .unwrap();
+    assert_eq!(sum.converted, 1, "{:?}", sum.outcomes);
+    let unmoved = expected(&s, w, 10_000_000);
+    let q0 = assert_rows(&as_recorded.join("act/episode_0.hdf5"), &unmoved);
+    assert_eq!(
+        attr(&as_recorded),
+        serde_json::json!({"ft": 0, "psm1": 20_000_000, "psm2": 0, "camera": 5_000_000})
+    );
+
+    let remeasured = dir.path().join("remeasured");
+    let sum = build(&BuildOpts {
+        format: Format::Act,
+        latency: vec![
+            (Source::Psm1, 0),
+            (Source::Camera, 12_500_000),
+            (Source::Ft, 7_500_000),
+        ],
+        ..opts(vec![file.clone()], &remeasured, w)
+    })
+    .unwrap();
+    assert_eq!(sum.converted, 1, "{:?}", sum.outcomes);
+    let moved = expected_moved(
+        &s,
+        w,
+        10_000_000,
+        Moves {
+            ft: -7_500_000,
+            psm1: 20_000_000,
+            psm2: 0,
+            camera: 5_000_000 - 12_500_000,
+        },
+    );
+    let q1 = assert_rows(&remeasured.join("act/episode_0.hdf5"), &moved);
+    let want = serde_json::json!({"ft": 7_500_000, "psm1": 0, "psm2": 0, "camera": 12_500_000});
+    assert_eq!(attr(&remeasured), want);
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(remeasured.join("build_report.json")).unwrap())
+            .unwrap();
+    assert_eq!(report["outcomes"][0]["latency_ns"], want, "{report}");
+    // The move is visible in the data: PSM1's joints differ in (nearly) every row.
+    let n = q0.nrows().min(q1.nrows());
+    let differ = (0..n).filter(|&k| q0[[k, 0]] != q1[[k, 0]]).count();
+    assert!(differ * 10 >= n * 9, "{differ} of {n} rows differ");
 }
 
 #[test]

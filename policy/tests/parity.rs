@@ -23,24 +23,12 @@ fn streamed_observations_equal_the_dataset_rows() {
     let out = tmp.path().join("ds");
     let pre = PreprocessConfig::default();
     build(&BuildOpts {
-        inputs: vec![rec.clone()],
-        out: out.clone(),
         format: Format::Act,
         preprocess: pre,
         resize: Some(hw),
-        success_only: false,
-        max_device_loss: 0.02,
-        sessions: vec![],
-        labels: vec![],
-        shard: None,
-        fps: 30,
         task: "retract".into(),
-        act_sim: true,
-        video: host::build::VideoOpts::default(),
-        validation: 0.0,
-        license: "other".into(),
-        action: Default::default(),
         progress: false,
+        ..BuildOpts::new(vec![rec.clone()], out.clone())
     })
     .unwrap();
     let rep = policy::parity::check(&rec, &out.join("act/episode_0.hdf5"), pre, hw).unwrap();

@@ -11,6 +11,7 @@ pub mod control;
 pub mod convert;
 #[cfg(feature = "frames")]
 pub mod frames;
+pub mod latency;
 #[cfg(feature = "mcap_bounds")]
 pub mod mcap_bounds;
 pub mod msgs;

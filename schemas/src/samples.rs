@@ -18,6 +18,13 @@ pub trait Sample: Pod + Send + Sync + 'static {
     const TYPE_ID: u32;
     /// Human-readable name, used in error messages.
     const NAME: &'static str;
+
+    /// The arrival stamp a rig's latency offset is taken off when the record enters its
+    /// ring (`schemas::latency`); `None` for records their producer stamps itself
+    /// (commands, episode events), which no device delays.
+    fn arrival_stamp_mut(&mut self) -> Option<&mut u64> {
+        None
+    }
 }
 
 // Written beside the joint limits in `psm`; the records are sized by them.
@@ -44,6 +51,10 @@ pub struct WrenchSample {
 impl Sample for WrenchSample {
     const TYPE_ID: u32 = 0x0001_0001;
     const NAME: &'static str = "WrenchSample";
+
+    fn arrival_stamp_mut(&mut self) -> Option<&mut u64> {
+        Some(&mut self.t_mono_ns)
+    }
 }
 
 /// Which of a PSM's joint streams a [`JointSample`] carries.
@@ -87,6 +98,10 @@ impl JointSample {
 impl Sample for JointSample {
     const TYPE_ID: u32 = 0x0002_0001;
     const NAME: &'static str = "JointSample";
+
+    fn arrival_stamp_mut(&mut self) -> Option<&mut u64> {
+        Some(&mut self.t_mono_ns)
+    }
 }
 
 /// The dVRK arm's CRTK operating state.
@@ -147,6 +162,10 @@ impl ArmStateSample {
 impl Sample for ArmStateSample {
     const TYPE_ID: u32 = 0x0002_0002;
     const NAME: &'static str = "ArmStateSample";
+
+    fn arrival_stamp_mut(&mut self) -> Option<&mut u64> {
+        Some(&mut self.t_mono_ns)
+    }
 }
 
 /// Which eye of the stereo endoscope a frame comes from.
@@ -209,6 +228,10 @@ impl FrameMeta {
 impl Sample for FrameMeta {
     const TYPE_ID: u32 = 0x0003_0001;
     const NAME: &'static str = "FrameMeta";
+
+    fn arrival_stamp_mut(&mut self) -> Option<&mut u64> {
+        Some(&mut self.t_mono_ns)
+    }
 }
 
 /// What the operator (or a pedal, or a script) did to the episode.

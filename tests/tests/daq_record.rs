@@ -177,6 +177,15 @@ fn two_sim_episodes_with_the_scripted_expert() {
             assert!(s.contains_key(key), "{key}");
         }
         assert!(scan.metadata(rec::META_RIG).unwrap()[rec::KEY_RIG_TOML].contains("sim"));
+        // The built-in rig has no latency to take off; the record says so for every device.
+        let lat = scan
+            .metadata(schemas::latency::META_LATENCY)
+            .expect("latency metadata");
+        assert_eq!(
+            schemas::latency::Latencies::from_metadata(lat),
+            Ok(Default::default())
+        );
+        assert_eq!(lat.len(), 4, "{lat:?}");
         let cal = scan.metadata(rec::META_CALIBRATION).expect("calibration");
         assert_eq!(cal[rec::KEY_CALIBRATION_SOURCE], "netftapi2.xml");
         let em = scan.metadata(rec::META_EPISODE).expect("episode metadata");
@@ -342,24 +351,11 @@ fn setpoint_actions_are_commands_daq_sent(file: &Path, scan: &recover::Scan, tmp
     let rows_matching = |action: schemas::preprocess::ActionConvention| -> (usize, usize) {
         let out = tmp.join(format!("ds-{}", action.as_str()));
         let o = BuildOpts {
-            inputs: vec![file.to_owned()],
-            out: out.clone(),
             format: Format::Act,
-            preprocess: Default::default(),
             action,
             resize: Some((32, 24)),
-            success_only: false,
-            max_device_loss: 0.02,
-            sessions: vec![],
-            labels: vec![],
-            shard: None,
-            fps: 30,
-            task: "tissue retraction".into(),
-            act_sim: true,
-            video: Default::default(),
-            validation: 0.0,
-            license: "other".into(),
             progress: false,
+            ..BuildOpts::new(vec![file.to_owned()], out.clone())
         };
         let s = build(&o).unwrap();
         assert_eq!(s.converted, 1, "{:?}", s.outcomes);

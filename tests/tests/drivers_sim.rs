@@ -599,3 +599,65 @@ fn dvrk_joints_at_100_hz_and_commands_move_the_arms() {
         d.stop().unwrap();
     }
 }
+
+/// A rig file's `latency_ms` through `Rig::start`, the way `daq record --rig` starts the
+/// drivers: PSM1's ring stamps are its arrival stamps less 25 ms, PSM2's (no offset) are
+/// not. Both streamers stamp their telemetry with one simulator clock, so the arrival
+/// stamp minus that device time is the same for both arms but for the offset.
+#[test]
+fn a_rig_files_latency_moves_the_arms_ring_stamps_by_exactly_that() {
+    use daq::config::RigConfig;
+    use daq::rig::Rig;
+    use schemas::latency::Source;
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = TempDir::new("latency");
+    let rig_path = dir.0.join("latency.toml");
+    // A rig file names each arm's port (it refuses two arms on port 0): two free ones.
+    let free: Vec<u16> = (0..2)
+        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
+        .collect::<Vec<_>>()
+        .iter()
+        .map(|s| s.local_addr().unwrap().port())
+        .collect();
+    let psm = |n: u32, extra: &str| {
+        format!(
+            "[[psm]]\narm = \"PSM{n}\"\nlocal = \"127.0.0.1:{}\"\nstreamer_ip = \"127.0.0.1\"\n{extra}",
+            free[n as usize - 1]
+        )
+    };
+    std::fs::write(
+        &rig_path,
+        format!(
+            "name = \"latency\"\n{}{}[commands]\nenabled = false\n",
+            psm(1, "latency_ms = 25.0\n"),
+            psm(2, "")
+        ),
+    )
+    .unwrap();
+    let (cfg, _) = RigConfig::load(&rig_path).unwrap();
+    let session = format!("latency-{}", std::process::id());
+    let rig = Rig::start(&cfg, &rig_path, &session).unwrap();
+    assert_eq!(rig.latency.get(Source::Psm1), 25_000_000);
+    assert_eq!(rig.latency.get(Source::Psm2), 0);
+    let _sim = Sim::start(Some([rig.arms[0].local, rig.arms[1].local]), "");
+    let mut offsets = Vec::new();
+    for a in &rig.arms {
+        let mut r = a.measured.reader(Start::Next);
+        let v = collect(&mut r, 10, |v| v.len() >= 200);
+        let mut d: Vec<i64> = v
+            .iter()
+            .map(|j| j.t_mono_ns as i64 - (j.device_time_s * 1e9).round() as i64)
+            .collect();
+        d.sort_unstable();
+        offsets.push(d[d.len() / 2]);
+    }
+    let moved = offsets[1] - offsets[0];
+    println!(
+        "PSM2 - PSM1 median (ring stamp - device time): {:.3} ms",
+        moved as f64 / 1e6
+    );
+    assert!(
+        (moved - 25_000_000).abs() < 2_000_000,
+        "PSM1's stamps moved {moved} ns against PSM2's, not 25 ms"
+    );
+}

@@ -44,24 +44,12 @@ fn a_daq_recording_streams_to_the_dataset_rows() {
     let pre = PreprocessConfig::default();
     let ds = out.path().join("ds");
     build(&BuildOpts {
-        inputs: vec![rec.clone()],
-        out: ds.clone(),
         format: Format::Act,
         preprocess: pre,
         resize: Some(hw),
-        success_only: false,
-        max_device_loss: 0.02,
-        sessions: vec![],
-        labels: vec![],
-        shard: None,
-        fps: 30,
         task: "retract".into(),
-        act_sim: true,
-        video: host::build::VideoOpts::default(),
-        validation: 0.0,
-        license: "other".into(),
-        action: Default::default(),
         progress: false,
+        ..BuildOpts::new(vec![rec.clone()], ds.clone())
     })
     .unwrap();
     let rep = policy::parity::check(&rec, &ds.join("act/episode_0.hdf5"), pre, hw).unwrap();

@@ -44,7 +44,8 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 /// How long after the stop stamp the recorder keeps reading, so samples stamped before
-/// the stop that were still in flight make it into the file.
+/// the stop that were still in flight make it into the file; the rig's largest latency
+/// offset is added (a frame stamped before the stop arrives that much later).
 const STOP_GRACE_NS: u64 = 30_000_000;
 
 /// What the session asks of the recorder.
@@ -180,6 +181,7 @@ impl Recorder {
                 at_start: DriverCounts::default(),
             });
         }
+        let stop_grace_ns = STOP_GRACE_NS + rig.latency.max_ns();
         let thread = {
             let bytes = bytes.clone();
             std::thread::Builder::new()
@@ -187,6 +189,7 @@ impl Recorder {
                 .spawn(move || {
                     let mut w = Worker {
                         cfg,
+                        stop_grace_ns,
                         wall,
                         out_dir,
                         inputs,
@@ -353,6 +356,8 @@ struct Open {
 
 struct Worker {
     cfg: RecorderConfig,
+    /// [`STOP_GRACE_NS`] plus the rig's largest latency offset.
+    stop_grace_ns: u64,
     wall: WallOffset,
     out_dir: PathBuf,
     inputs: Inputs,
@@ -432,7 +437,7 @@ impl Worker {
                     o.ended_by = rec::EndedBy::WriteError;
                     o.stop = Some((now, rec::Label::Unlabelled));
                 }
-                if o.stop.is_some_and(|(s, _)| now >= s + STOP_GRACE_NS) || failed {
+                if o.stop.is_some_and(|(s, _)| now >= s + self.stop_grace_ns) || failed {
                     self.close();
                 }
             }

@@ -42,6 +42,8 @@ pub struct FrameTooLarge {
 pub struct FrameProducer<M: Sample> {
     core: Arc<Core>,
     next: u64,
+    /// Taken off every frame's arrival stamp ([`FrameProducer::set_latency`]).
+    latency_ns: u64,
     #[cfg(not(loom))]
     path: Option<PathBuf>,
     _m: PhantomData<fn(M)>,
@@ -75,6 +77,7 @@ impl<M: Sample> FrameProducer<M> {
         FrameProducer {
             core: Arc::new(Core::new(Arc::new(region), geo)),
             next: 0,
+            latency_ns: 0,
             #[cfg(not(loom))]
             path: None,
             _m: PhantomData,
@@ -97,10 +100,12 @@ impl<M: Sample> FrameProducer<M> {
             });
         }
         let meta_words = words_for(size_of::<M>());
+        let mut meta = *meta;
+        super::take_latency(&mut meta, self.latency_ns);
         let n = self.next;
         self.core.publish(n, |w| {
             w[0].store(frame.len() as u64, Ordering::Relaxed);
-            store_bytes(&w[1..1 + meta_words], bytemuck::bytes_of(meta));
+            store_bytes(&w[1..1 + meta_words], bytemuck::bytes_of(&meta));
             store_bytes(&w[1 + meta_words..], frame);
         });
         self.next = n + 1;
@@ -109,6 +114,12 @@ impl<M: Sample> FrameProducer<M> {
 
     pub fn beat(&self, now_ns: u64) {
         self.core.beat(now_ns);
+    }
+
+    /// The camera's latency, as [`super::Producer::set_latency`]: every frame's arrival
+    /// stamp is published `ns` earlier.
+    pub fn set_latency(&mut self, ns: u64) {
+        self.latency_ns = ns;
     }
 
     pub fn published(&self) -> u64 {

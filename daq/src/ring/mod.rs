@@ -91,6 +91,8 @@ fn sample_geometry<T: Sample>(capacity: u64) -> Result<Geometry, RingError> {
 pub struct Producer<T: Sample> {
     core: Arc<Core>,
     next: u64,
+    /// Taken off every arrival stamp as it is published ([`Producer::set_latency`]).
+    latency_ns: u64,
     #[cfg(not(loom))]
     path: Option<PathBuf>,
     _t: PhantomData<fn(T)>,
@@ -125,6 +127,7 @@ impl<T: Sample> Producer<T> {
         Producer {
             core: Arc::new(Core::new(Arc::new(region), geo)),
             next: 0,
+            latency_ns: 0,
             #[cfg(not(loom))]
             path: None,
             _t: PhantomData,
@@ -134,10 +137,28 @@ impl<T: Sample> Producer<T> {
     /// Publishes one sample, overwriting the oldest. Wait-free; no allocation.
     #[inline]
     pub fn push(&mut self, sample: &T) {
+        if self.latency_ns != 0 {
+            let mut s = *sample;
+            take_latency(&mut s, self.latency_ns);
+            return self.publish(&s);
+        }
+        self.publish(sample)
+    }
+
+    #[inline]
+    fn publish(&mut self, sample: &T) {
         let n = self.next;
         self.core
             .publish(n, |words| store_bytes(words, bytemuck::bytes_of(sample)));
         self.next = n + 1;
+    }
+
+    /// The device's latency (the rig file's `latency_ms`): from now on every sample's
+    /// arrival stamp is published `ns` earlier, as the time of what it shows, so every
+    /// reader (recorder, runner, monitor) sees the same corrected stamp. Records without
+    /// an arrival stamp ([`Sample::arrival_stamp_mut`]) are published unchanged.
+    pub fn set_latency(&mut self, ns: u64) {
+        self.latency_ns = ns;
     }
 
     /// Records that the producer is alive at `now_ns` (monotonic); call it on every
@@ -162,6 +183,14 @@ impl<T: Sample> Producer<T> {
             core: self.core.clone(),
             _t: PhantomData,
         }
+    }
+}
+
+/// Moves `s`'s arrival stamp `ns` earlier (not below 0).
+#[inline]
+pub(crate) fn take_latency<T: Sample>(s: &mut T, ns: u64) {
+    if let Some(t) = s.arrival_stamp_mut() {
+        *t = t.saturating_sub(ns);
     }
 }
 

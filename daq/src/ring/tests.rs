@@ -210,6 +210,49 @@ fn frames_round_trip_with_metadata() {
 }
 
 #[test]
+fn a_latency_is_taken_off_arrival_stamps_only() {
+    let mut p = Producer::<schemas::WrenchSample>::heap(8).unwrap();
+    let mut r = p.handle().reader(Start::Oldest);
+    let w = |t| schemas::WrenchSample {
+        t_mono_ns: t,
+        rdt_sequence: 3,
+        ..Default::default()
+    };
+    p.push(&w(1_000_000));
+    p.set_latency(250_000);
+    p.push(&w(1_000_000));
+    p.push(&w(100)); // earlier than the latency: clamped at 0, not wrapped
+    let got: Vec<_> = std::iter::from_fn(|| r.try_next().map(|x| x.sample)).collect();
+    assert_eq!(got, vec![w(1_000_000), w(750_000), w(0)]);
+    // A record stamped by its producer (an episode event) is left as it is.
+    let mut e = Producer::<schemas::EpisodeEvent>::heap(8).unwrap();
+    let mut re = e.handle().reader(Start::Oldest);
+    e.set_latency(250_000);
+    let ev = schemas::EpisodeEvent {
+        t_mono_ns: 1_000_000,
+        ..Default::default()
+    };
+    e.push(&ev);
+    assert_eq!(re.try_next().unwrap().sample, ev);
+    // Frames: the metadata's stamp moves, the pixels do not.
+    let mut f = FrameProducer::<schemas::FrameMeta>::heap(4, 16).unwrap();
+    let mut rf = f.reader(Start::Oldest);
+    f.set_latency(40_000_000);
+    let meta = schemas::FrameMeta {
+        t_mono_ns: 100_000_000,
+        device_time_ns: 7,
+        ..Default::default()
+    };
+    f.push(&meta, &[1, 2, 3]).unwrap();
+    let mut buf = Vec::new();
+    let got = rf.try_next(&mut buf).unwrap();
+    assert_eq!(
+        (got.meta.t_mono_ns, got.meta.device_time_ns, buf),
+        (60_000_000, 7, vec![1, 2, 3])
+    );
+}
+
+#[test]
 fn frames_lapped_are_counted() {
     let mut p = FrameProducer::<Other>::heap(2, 16).unwrap();
     let mut r = p.reader(Start::Oldest);

@@ -506,6 +506,12 @@ impl Controller<'_> {
                 name: rec::META_RIG.into(),
                 metadata: BTreeMap::from([(rec::KEY_RIG_TOML.into(), self.opts.rig_toml.clone())]),
             },
+            // The offsets already taken off this file's stamps, so that host can replace
+            // them with better-measured ones (`host build --latency`).
+            Metadata {
+                name: schemas::latency::META_LATENCY.into(),
+                metadata: self.rig.latency.to_metadata(),
+            },
         ];
         if self.world.is_some() {
             // The simulated world this episode is recorded in, so that a replay or a

@@ -37,6 +37,8 @@ pub(super) fn write_act(
         // pixels), which fixes the file's bytes.
         let f = hdf5::File::create(&tmp)?;
         write_attrs(&f, source, opts)?;
+        // The device latencies the rows were aligned with, ns per source.
+        str_attr(&f, "latency_ns", &serde_json::to_string(&p.meta.latency)?)?;
         let obs = f.create_group("observations")?;
         write_observations(&obs, ep)?;
         let images = image_datasets(&obs, ep)?;

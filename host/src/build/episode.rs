@@ -7,6 +7,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
+use schemas::latency::{self, Latencies};
 use schemas::preprocess::{
     align_episode_with, ActionConvention, AlignStats, AlignedEpisode, QPOS_DIM, WRENCH_DIM,
 };
@@ -40,6 +41,8 @@ pub(super) struct EpisodeMeta {
     pub(super) operator: Option<String>,
     /// Mean rate of each recorded topic, Hz.
     pub(super) rates: Vec<(String, f64)>,
+    /// The device latencies the streams were aligned with.
+    pub(super) latency: Latencies,
 }
 
 /// The borrowed rows of an episode the LeRobot writer takes (images are streamed).
@@ -107,6 +110,16 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
             bail!("{}: no {what} messages", path.display());
         }
     }
+    // The offsets daq already took off the stamps, and the ones to align with.
+    let recorded = match scan.metadata.get(latency::META_LATENCY) {
+        Some(m) => {
+            Latencies::from_metadata(m).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+        }
+        None => Latencies::default(),
+    };
+    let wanted = recorded.with(&opts.latency);
+    let mut streams = streams;
+    latency::restamp(&mut streams.input, &recorded, &wanted);
     let meta = EpisodeMeta {
         label: read::label_of(&scan, Some(&streams)),
         outcome: scan
@@ -123,6 +136,7 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
             .values()
             .map(|c| (c.topic.clone(), c.rate_hz))
             .collect(),
+        latency: wanted,
     };
     if opts.action == ActionConvention::Setpoint {
         for (what, n) in [

@@ -586,6 +586,9 @@ fn write_episodes(path: &Path, rows: &[EpisodeRow], task: &str) -> Result<()> {
     cols.push(text("forceact/outcome", &|r| r.meta.outcome.clone()));
     cols.push(text("forceact/tissue", &|r| r.meta.tissue.clone()));
     cols.push(text("forceact/operator", &|r| r.meta.operator.clone()));
+    cols.push(text("forceact/latency_ns", &|r| {
+        serde_json::to_string(&r.meta.latency).ok()
+    }));
     cols.push(text("forceact/source", &|r| Some(r.source.clone())));
     cols.push(int("forceact/input_index", &|r| r.input_index));
     // What `host merge` needs to recombine the statistics exactly: each camera's sum

@@ -181,6 +181,11 @@ fn shard_episodes(dir: &Path, shard: usize) -> Result<Vec<ShardEpisode>> {
                             tissue: text(&b, "forceact/tissue", r)?,
                             operator: text(&b, "forceact/operator", r)?,
                             rates: rates.into_iter().collect(),
+                            latency: match text(&b, "forceact/latency_ns", r)? {
+                                Some(j) => serde_json::from_str(&j)
+                                    .with_context(|| format!("forceact/latency_ns {j:?}"))?,
+                                None => Default::default(),
+                            },
                         },
                         cameras: [cam(0)?, cam(1)?],
                     })

@@ -53,6 +53,9 @@ pub struct Outcome {
     pub episode_index: Option<usize>,
     pub frames: usize,
     pub align: Option<AlignStats>,
+    /// The device latencies its stamps were aligned with, ns per source (the recorded
+    /// ones, or `--latency`'s).
+    pub latency_ns: Option<schemas::latency::Latencies>,
     pub error: Option<String>,
 }
 
@@ -203,6 +206,7 @@ fn outcomes(
                     episode_index: Some(*idx),
                     frames: ep.frames,
                     align: Some(ep.align),
+                    latency_ns: Some(ep.meta.latency),
                     error: None,
                 });
                 ok.push((*idx, f, ep));
@@ -212,6 +216,7 @@ fn outcomes(
                 episode_index: None,
                 frames: 0,
                 align: None,
+                latency_ns: None,
                 error: Some(format!("{e:#}")),
             }),
         }

@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 
+use schemas::latency::Source;
 use schemas::preprocess::{ActionConvention, PreprocessConfig};
 use schemas::recording::Label;
 
@@ -32,6 +33,9 @@ pub struct BuildOpts {
     pub preprocess: PreprocessConfig,
     /// What the action column is.
     pub action: ActionConvention,
+    /// Device latencies to use instead of the recorded ones (`--latency`); the last
+    /// given for a source wins.
+    pub latency: Vec<(Source, u64)>,
     /// Resize every image to (width, height); `None` keeps the camera's size.
     pub resize: Option<(u32, u32)>,
     pub success_only: bool,
@@ -53,4 +57,31 @@ pub struct BuildOpts {
     pub license: String,
     pub act_sim: bool,
     pub progress: bool,
+}
+
+impl BuildOpts {
+    /// `host build INPUTS -o OUT` with every other option at the command line's default.
+    pub fn new(inputs: Vec<PathBuf>, out: PathBuf) -> Self {
+        BuildOpts {
+            inputs,
+            out,
+            format: Format::Both,
+            preprocess: PreprocessConfig::default(),
+            action: ActionConvention::default(),
+            latency: Vec::new(),
+            resize: None,
+            success_only: false,
+            max_device_loss: 0.02,
+            sessions: Vec::new(),
+            labels: Vec::new(),
+            shard: None,
+            fps: 30,
+            task: "tissue retraction".into(),
+            video: VideoOpts::default(),
+            validation: 0.0,
+            license: "other".into(),
+            act_sim: true,
+            progress: true,
+        }
+    }
 }
