@@ -149,6 +149,26 @@ pub struct Outcome {
     /// Where each tool tip (PSM1, PSM2) ended, in the board's frame, mm.
     #[serde(default)]
     pub final_tip_mm: [[f64; 3]; 2],
+    /// Where the tip was when the jaws first closed on air: why that grasp missed.
+    #[serde(default)]
+    pub first_air_grasp: Option<AirGrasp>,
+}
+
+/// A jaw closing that caught nothing, and which of the grasp's conditions it missed (a
+/// grasp needs the tip within the grasp radius of the resting flap's tip, in x and y,
+/// pressing on the pad, with the flap flat).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct AirGrasp {
+    /// Episode time, s.
+    pub t_s: f64,
+    /// Tip to the grasp point in the board's x-y plane, mm (the radius is 4 mm).
+    pub lateral_mm: f64,
+    /// Tip height above the resting flap's tip, mm (negative: pressed into the pad).
+    pub above_mm: f64,
+    /// The tip pressed on the tissue or the board.
+    pub pressing: bool,
+    /// It pressed on the pad (not the board beside it).
+    pub on_pad: bool,
 }
 
 /// How far an attempt got, in the order the task is done: each phase implies the ones

@@ -49,6 +49,8 @@ pub struct Tally {
     pub releases_after_uncover: u32,
     /// How far each tool got: where a failed attempt stopped.
     pub tools: [ToolTrack; 2],
+    /// The first jaw closing on air, and where the tip was.
+    pub first_air_grasp: Option<schemas::sim_api::AirGrasp>,
 }
 
 /// One tool's path over the episode, in board coordinates (what a failed rollout's
@@ -175,6 +177,7 @@ impl Tally {
                 .map(|m| m * 1e3),
             max_travel_mm: t0.max_travel.max(t1.max_travel) * 1e3,
             final_tip_mm: [mm(t0.last), mm(t1.last)],
+            first_air_grasp: self.first_air_grasp,
         }
     }
 }

@@ -239,6 +239,15 @@ impl World {
                 self.tally.grasps += 1;
             } else {
                 self.tally.air_grasps += 1;
+                if self.tally.first_air_grasp.is_none() {
+                    self.tally.first_air_grasp = Some(schemas::sim_api::AirGrasp {
+                        t_s: (self.tick + 1) as f64 * self.dt,
+                        lateral_mm: (dx * dx + dy * dy).sqrt() * 1e3,
+                        above_mm: (tip_b[2] - ft[2]) * 1e3,
+                        pressing: contact.pen > 0.0,
+                        on_pad: contact.on_pad,
+                    });
+                }
             }
         }
         if self.grasped_by() == Some(i) && jaw > self.cfg.jaw_release_rad {
@@ -362,6 +371,27 @@ mod tests {
         assert!(!w.arm(0).is_busy());
         assert_eq!(w.arm(0).state, OpState::Enabled);
         assert!((w.arm(0).measured[0] - 0.3).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_closing_above_the_pad_is_an_air_grasp_and_says_where() {
+        let mut w = World::new(
+            &WorldConfig::default(),
+            &EpisodeSpec::default(),
+            &JudgeConfig::default(),
+        );
+        // Open, then close the jaws with the arm at its start, well above the tissue.
+        for goal in [0.6, 0.0] {
+            w.command(0, ArmCommand::JawMoveJp(goal));
+            for _ in 0..3000 {
+                w.step();
+            }
+        }
+        let o = w.outcome();
+        assert_eq!((o.grasps, o.air_grasps), (0, 1), "{o:?}");
+        let a = o.first_air_grasp.expect("the air grasp is recorded");
+        assert!(!a.pressing && a.above_mm > 5.0, "{a:?}");
+        assert!(a.t_s > 0.0 && a.lateral_mm.is_finite(), "{a:?}");
     }
 
     #[test]
