@@ -62,6 +62,13 @@ struct RecordArgs {
     /// With --sim: do not drive episodes with the scripted expert.
     #[arg(long, requires = "sim")]
     no_expert: bool,
+    /// With --sim: the fraction of episodes (0 to 1) in which the scripted expert shows a
+    /// recovery: it closes the jaws on air just above the flap, opens them and goes on
+    /// down to the grasp (the episode still ends in a success). Demonstrations for a
+    /// policy that must learn to try again after a missed grasp.
+    #[arg(long, default_value_t = 0.0, value_name = "FRACTION", requires = "sim",
+          conflicts_with = "no_expert", value_parser = fraction)]
+    expert_recoveries: f64,
     /// With --sim: RDT rate of the simulated F/T sensor, Hz (up to 7000).
     #[arg(long, default_value_t = 800.0, requires = "sim")]
     sim_rate: f64,
@@ -209,6 +216,14 @@ fn parse_range(option: &str, text: &str) -> anyhow::Result<[f64; 2]> {
         );
     }
     Ok(r)
+}
+
+/// A fraction, 0 to 1 (`--expert-recoveries`).
+fn fraction(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s}: a fraction from 0 to 1 (e.g. 0.25)")),
+    }
 }
 
 /// The session's ranges: the preset, then each axis given on the command line.
@@ -478,8 +493,11 @@ fn start_simulated(
         camera: !a.no_camera,
     };
     let rig = crate::simulated::start(cfg, session, &opts)?;
-    let hooks =
-        crate::simulated::SimEpisodes::new(&rig, !a.no_expert).map_err(anyhow::Error::msg)?;
+    let hooks = crate::simulated::SimEpisodes::new(
+        &rig,
+        (!a.no_expert).then(|| crate::simulated::expert::config(a.expert_recoveries)),
+    )
+    .map_err(anyhow::Error::msg)?;
     Ok((rig, Some(Box::new(hooks))))
 }
 

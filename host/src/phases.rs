@@ -4,7 +4,7 @@
 //! record on the simulated rig. A rollout without one (a real rig, an older recording)
 //! counts as "not judged".
 
-use schemas::sim_api::{Outcome, Phase};
+use schemas::sim_api::{AirGrasp, Outcome, Phase};
 use serde::Serialize;
 
 /// What the table needs of one rollout.
@@ -123,6 +123,125 @@ pub fn csv(rows: &[PhaseRow]) -> String {
     s
 }
 
+/// Why the rollouts that never grasped missed, per policy and tissue: where the jaws
+/// first closed on air (the judge's `first_air_grasp`), against two of the grasp's
+/// conditions — pressing on the tissue, and within the grasp radius of the grasp point.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct MissRow {
+    pub policy: String,
+    pub tissue: String,
+    /// Judged rollouts with no grasp at all.
+    pub never_grasped: usize,
+    /// Of those, the jaws never closed.
+    pub never_closed: usize,
+    /// Closed above the tissue, within the radius: the height was wrong.
+    pub above_near: usize,
+    /// Closed above the tissue, outside the radius.
+    pub above_wide: usize,
+    /// Pressed on the tissue, outside the radius: the aim was wrong.
+    pub pressing_wide: usize,
+    /// Pressed within the radius, and still no grasp (on the board, or the flap not flat).
+    pub pressing_near: usize,
+    /// Closed on air, but the recording predates `first_air_grasp`.
+    pub not_recorded: usize,
+    /// Medians over the recorded first air grasps.
+    pub median_lateral_mm: Option<f64>,
+    pub median_above_mm: Option<f64>,
+    pub median_t_s: Option<f64>,
+}
+
+/// The miss rows, grouped as [`rows`] groups (rows with no never-grasped rollout kept:
+/// a zero is a result).
+pub fn misses(policies: &[(String, Vec<Judged<'_>>)], split_tissue: bool) -> Vec<MissRow> {
+    rows(policies, split_tissue)
+        .into_iter()
+        .map(|row| {
+            let (_, rs) = policies
+                .iter()
+                .find(|(p, _)| *p == row.policy)
+                .expect("rows come from these policies");
+            let missed: Vec<&Outcome> = rs
+                .iter()
+                .filter(|r| !split_tissue || r.tissue == row.tissue)
+                .filter_map(|r| r.outcome)
+                .filter(|o| o.grasps == 0)
+                .collect();
+            let firsts: Vec<&AirGrasp> = missed
+                .iter()
+                .filter_map(|o| o.first_air_grasp.as_ref())
+                .collect();
+            let count = |f: &dyn Fn(&AirGrasp) -> bool| firsts.iter().filter(|a| f(a)).count();
+            let median = |f: &dyn Fn(&AirGrasp) -> f64| {
+                let mut v: Vec<f64> = firsts.iter().map(|a| f(a)).collect();
+                v.sort_by(f64::total_cmp);
+                (!v.is_empty()).then(|| {
+                    let m = v.len() / 2;
+                    if v.len() % 2 == 1 {
+                        v[m]
+                    } else {
+                        (v[m - 1] + v[m]) / 2.0
+                    }
+                })
+            };
+            MissRow {
+                never_grasped: missed.len(),
+                never_closed: missed.iter().filter(|o| o.air_grasps == 0).count(),
+                above_near: count(&|a| !a.pressing && a.near),
+                above_wide: count(&|a| !a.pressing && !a.near),
+                pressing_wide: count(&|a| a.pressing && !a.near),
+                pressing_near: count(&|a| a.pressing && a.near),
+                not_recorded: missed
+                    .iter()
+                    .filter(|o| o.air_grasps > 0 && o.first_air_grasp.is_none())
+                    .count(),
+                median_lateral_mm: median(&|a| a.lateral_mm),
+                median_above_mm: median(&|a| a.above_mm),
+                median_t_s: median(&|a| a.t_s),
+                policy: row.policy,
+                tissue: row.tissue,
+            }
+        })
+        .collect()
+}
+
+/// The miss table as Markdown.
+pub fn misses_markdown(rows: &[MissRow]) -> String {
+    let mut s = String::from(
+        "### Why the grasps missed
+
+For the rollouts that never grasped: where the jaws first \
+         closed on air. Above: the tip was not pressing on the tissue; near: within the \
+         judge's grasp radius of the grasp point in x and y. Medians over those first \
+         closings: distance to the grasp point in x-y, height above the resting flap's tip, \
+         episode time.\n\n| Policy | Tissue | never grasped | never closed | above, near | \
+         above, wide | pressing, wide | pressing, near | not recorded | lateral (mm) | \
+         above (mm) | time (s) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let f = |v: Option<f64>| v.map_or("–".to_owned(), |v| format!("{v:.1}"));
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r.policy,
+            if r.tissue.is_empty() {
+                "all"
+            } else {
+                &r.tissue
+            },
+            r.never_grasped,
+            r.never_closed,
+            r.above_near,
+            r.above_wide,
+            r.pressing_wide,
+            r.pressing_near,
+            r.not_recorded,
+            f(r.median_lateral_mm),
+            f(r.median_above_mm),
+            f(r.median_t_s),
+        );
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -170,5 +289,72 @@ mod tests {
             "{md}"
         );
         assert!(csv(&r).starts_with("policy,tissue,rollouts,never_moved,moved,"));
+    }
+
+    #[test]
+    fn a_miss_is_filed_by_where_the_jaws_first_closed_on_air() {
+        let air = |pressing, near, lateral_mm, above_mm| Outcome {
+            air_grasps: 1,
+            first_air_grasp: Some(AirGrasp {
+                t_s: 5.0,
+                lateral_mm,
+                near,
+                above_mm,
+                pressing,
+                on_pad: pressing,
+            }),
+            ..Default::default()
+        };
+        let high = air(false, true, 1.0, 3.0);
+        let higher = air(false, true, 2.0, 5.0);
+        let wide = air(true, false, 6.0, -0.5);
+        let never = Outcome::default();
+        let old = Outcome {
+            air_grasps: 2,
+            ..Default::default()
+        };
+        let grasped = Outcome {
+            grasps: 1,
+            air_grasps: 1,
+            ..Default::default()
+        };
+        let j = |outcome| Judged {
+            tissue: "seen",
+            success: false,
+            outcome: Some(outcome),
+        };
+        let policies = vec![(
+            "force".to_owned(),
+            vec![
+                j(&high),
+                j(&higher),
+                j(&wide),
+                j(&never),
+                j(&old),
+                j(&grasped),
+            ],
+        )];
+        let m = misses(&policies, true);
+        assert_eq!(m.len(), 1);
+        let r = &m[0];
+        assert_eq!(
+            (
+                r.never_grasped,
+                r.never_closed,
+                r.above_near,
+                r.above_wide,
+                r.pressing_wide,
+                r.pressing_near,
+                r.not_recorded
+            ),
+            (5, 1, 2, 0, 1, 0, 1)
+        );
+        assert_eq!(r.median_lateral_mm, Some(2.0));
+        assert_eq!(r.median_above_mm, Some(3.0));
+        let md = misses_markdown(&m);
+        assert!(
+            md.contains("| force | seen | 5 | 1 | 2 | 0 | 1 | 0 | 1 | 2.0 | 3.0 | 5.0 |"),
+            "{md}"
+        );
     }
 }

@@ -709,6 +709,11 @@ pub fn write_outputs(
     std::fs::write(out.join("phases.md"), &phases_md)?;
     std::fs::write(out.join("phases.csv"), crate::phases::csv(&phases))?;
     md += &phases_md;
+    let misses = crate::phases::misses(&judged, split_tissue);
+    let misses_md = crate::phases::misses_markdown(&misses);
+    std::fs::write(out.join("misses.md"), &misses_md)?;
+    md.push('\n');
+    md += &misses_md;
     std::fs::write(out.join("tables.md"), md)?;
     let mut by_policy = BTreeMap::new();
     for (n, rs) in policies {
@@ -720,7 +725,7 @@ pub fn write_outputs(
     std::fs::write(
         out.join("report.json"),
         serde_json::to_vec_pretty(
-            &serde_json::json!({"tables": tables, "phases": phases, "rollouts": by_policy, "reference": reference}),
+            &serde_json::json!({"tables": tables, "phases": phases, "misses": misses, "rollouts": by_policy, "reference": reference}),
         )?,
     )?;
     Ok(())

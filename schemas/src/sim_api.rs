@@ -163,6 +163,9 @@ pub struct AirGrasp {
     pub t_s: f64,
     /// Tip to the grasp point in the board's x-y plane, mm (the radius is 4 mm).
     pub lateral_mm: f64,
+    /// Within the judge's grasp radius of the grasp point (in x and y).
+    #[serde(default)]
+    pub near: bool,
     /// Tip height above the resting flap's tip, mm (negative: pressed into the pad).
     pub above_mm: f64,
     /// The tip pressed on the tissue or the board.

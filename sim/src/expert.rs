@@ -104,6 +104,12 @@ pub struct ExpertConfig {
     pub hold_s: [f64; 2],
     /// Pauses between phases, s.
     pub pause_s: [f64; 2],
+    /// Fraction of episodes (0–1) in which the expert shows a recovery: it closes the
+    /// jaws on air above the flap, opens them again and goes on down to the contact. A
+    /// policy trained only on clean grasps has never seen what to do after a missed one.
+    pub recoveries: f64,
+    /// Height above the flap tip of that closing on air, mm.
+    pub air_close_mm: [f64; 2],
 }
 
 impl Default for ExpertConfig {
@@ -121,6 +127,8 @@ impl Default for ExpertConfig {
             lift_deg: [60.0, 80.0],
             hold_s: [2.5, 4.0],
             pause_s: [0.2, 0.8],
+            recoveries: 0.0,
+            air_close_mm: [2.0, 6.0],
         }
     }
 }
@@ -138,6 +146,9 @@ pub struct ExpertReport {
     pub contact_force_n: Option<f64>,
     /// Duration of the whole script, s.
     pub duration_s: f64,
+    /// The episode showed a recovery (a closing on air, then the grasp).
+    #[serde(default)]
+    pub recovered: bool,
 }
 
 fn minjerk(t: f64) -> f64 {
@@ -211,6 +222,8 @@ struct Plan {
     lift: f64,
     t_hold: f64,
     pauses: [f64; 3],
+    /// Height above the flap tip at which to close on air first, m (a recovery shown).
+    air_close: Option<f64>,
 }
 
 impl Plan {
@@ -234,6 +247,10 @@ impl Plan {
         let lift = u(cfg.lift_deg).to_radians();
         let t_hold = u(cfg.hold_s);
         let pauses = [u(cfg.pause_s), u(cfg.pause_s), u(cfg.pause_s)];
+        // Drawn last and always, so the draws above keep their meaning for a seed.
+        let air_close = u(cfg.air_close_mm) * 1e-3;
+        let coin = rng.random::<f64>();
+        let air_close = (coin < cfg.recoveries).then_some(air_close);
         Plan {
             rate,
             v_app,
@@ -245,6 +262,7 @@ impl Plan {
             lift,
             t_hold,
             pauses,
+            air_close,
         }
     }
 }
@@ -277,6 +295,7 @@ pub fn run_expert<R: RigIo>(
         contact_t: None,
         contact_force_n: None,
         duration_s: 0.0,
+        recovered: false,
     };
     let result = d.retract(&scene, &plan, cfg.contact_n, t_start, &mut report);
     report.duration_s = d.t - t_start;
@@ -306,9 +325,26 @@ impl<R: RigIo> Driver<'_, R> {
         self.approach(target, plan.v_app, plan.jaw_open)?;
         // 2. Pause and note the resting force.
         let base = self.resting_force(plan.pauses[0] + 0.2)?;
-        // 3. Descend until the force says contact.
         let floor = scene.flap_tip[2] - 0.004;
-        let df = self.descend_to_contact(floor, plan.v_down, base, contact_n)?;
+        // 2b. A recovery shown: down to just above the flap, close on air, open again.
+        if let Some(h) = plan.air_close {
+            let stop = Some(scene.flap_tip[2] + h);
+            if self
+                .descend(floor, stop, plan.v_down, base, contact_n)?
+                .is_none()
+            {
+                let (pa, jo) = (self.p, self.jaw);
+                self.go(plan.t_close, |s| (pa, lerp(jo, -0.1, s)))?;
+                self.stay(plan.pauses[1])?;
+                self.go(plan.t_close, |s| (pa, lerp(-0.1, jo, s)))?;
+                self.stay(plan.pauses[2])?;
+                report.recovered = true;
+            }
+        }
+        // 3. Descend until the force says contact.
+        let df = self
+            .descend(floor, None, plan.v_down, base, contact_n)?
+            .ok_or_else(|| SimError::Protocol("the descent stopped short of contact".into()))?;
         report.contact_t = Some(self.t - t_start);
         report.contact_force_n = Some(df);
         // 4. Close the jaws in place.
@@ -364,16 +400,21 @@ impl<R: RigIo> Driver<'_, R> {
     }
 
     /// Descends at `v_down` until the force departs from `base` by more than `contact_n`
-    /// three readings in a row (an error below `floor`); returns that departure.
-    fn descend_to_contact(
+    /// three readings in a row, and returns that departure; or, with `stop`, returns
+    /// `None` on reaching that height first. An error below `floor`.
+    fn descend(
         &mut self,
         floor: f64,
+        stop: Option<f64>,
         v_down: f64,
         base: [f64; 3],
         contact_n: f64,
-    ) -> Result<f64, SimError> {
+    ) -> Result<Option<f64>, SimError> {
         let mut hits = 0;
         loop {
+            if stop.is_some_and(|z| self.p[2] - v_down * self.period < z) {
+                return Ok(None);
+            }
             self.p[2] -= v_down * self.period;
             if self.p[2] < floor {
                 return Err(SimError::Protocol("no contact felt".into()));
@@ -384,7 +425,7 @@ impl<R: RigIo> Driver<'_, R> {
             if df > contact_n {
                 hits += 1;
                 if hits >= 3 {
-                    return Ok(df);
+                    return Ok(Some(df));
                 }
             } else {
                 hits = 0;

@@ -19,24 +19,29 @@ pub struct SimEpisodes {
     /// The expert's rig while it is not running an episode.
     idle: Option<RingIo>,
     running: Option<JoinHandle<(RingIo, Result<String, String>)>>,
+    /// The expert's ranges.
+    expert: sim::expert::ExpertConfig,
 }
 
 impl SimEpisodes {
     /// Hooks on the simulator serving `rig`; with `expert`, the scripted expert drives
-    /// every episode through the rig's rings.
-    pub fn new(rig: &Rig, expert: bool) -> Result<SimEpisodes, String> {
+    /// every episode through the rig's rings with that configuration.
+    pub fn new(
+        rig: &Rig,
+        expert: Option<sim::expert::ExpertConfig>,
+    ) -> Result<SimEpisodes, String> {
         let control = rig
             .sim_control()
             .ok_or("the rig is not simulated: no simulator control endpoint")?;
-        let idle = if expert {
-            Some(expert::ring_io(rig, control)?)
-        } else {
-            None
+        let idle = match expert {
+            Some(_) => Some(expert::ring_io(rig, control)?),
+            None => None,
         };
         Ok(SimEpisodes {
             control,
             idle,
             running: None,
+            expert: expert.unwrap_or_default(),
         })
     }
 
@@ -68,11 +73,12 @@ impl EpisodeHooks for SimEpisodes {
             return;
         };
         let seed = spec.seed;
+        let cfg = self.expert.clone();
         io.reset_clock();
         let thread = std::thread::Builder::new()
             .name("expert".into())
             .spawn(move || {
-                let r = sim::expert::run_expert(&mut io, seed, &expert::config())
+                let r = sim::expert::run_expert(&mut io, seed, &cfg)
                     .map_err(|e| e.to_string())
                     .map(|r| serde_json::to_string(&r).unwrap_or_default());
                 (io, r)

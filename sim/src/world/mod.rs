@@ -243,6 +243,7 @@ impl World {
                     self.tally.first_air_grasp = Some(schemas::sim_api::AirGrasp {
                         t_s: (self.tick + 1) as f64 * self.dt,
                         lateral_mm: (dx * dx + dy * dy).sqrt() * 1e3,
+                        near,
                         above_mm: (tip_b[2] - ft[2]) * 1e3,
                         pressing: contact.pen > 0.0,
                         on_pad: contact.on_pad,
