@@ -66,9 +66,14 @@ struct RecordArgs {
     /// recovery: it closes the jaws on air just above the flap, opens them and goes on
     /// down to the grasp (the episode still ends in a success). Demonstrations for a
     /// policy that must learn to try again after a missed grasp.
-    #[arg(long, default_value_t = 0.0, value_name = "FRACTION", requires = "sim",
+    #[arg(long, default_value_t = 0.0, value_name = "FRACTION",
           conflicts_with = "no_expert", value_parser = fraction)]
     expert_recoveries: f64,
+    /// With --sim: how far the scripted expert goes on pressing into the tissue after it
+    /// feels the contact, before it closes the jaws, mm, as MIN,MAX or one value (0 to 3;
+    /// default 0: it closes at the first felt contact).
+    #[arg(long, value_name = "MIN,MAX", conflicts_with = "no_expert")]
+    expert_press_mm: Option<String>,
     /// With --sim: RDT rate of the simulated F/T sensor, Hz (up to 7000).
     #[arg(long, default_value_t = 800.0, requires = "sim")]
     sim_rate: f64,
@@ -229,6 +234,12 @@ fn fraction(s: &str) -> Result<f64, String> {
 /// The session's ranges: the preset, then each axis given on the command line.
 fn sim_ranges(a: &RecordArgs) -> anyhow::Result<Ranges> {
     let given = [&a.sim_x_mm, &a.sim_y_mm, &a.sim_yaw_deg, &a.sim_height_mm];
+    if !a.sim && (a.expert_recoveries != 0.0 || a.expert_press_mm.is_some()) {
+        anyhow::bail!(
+            "--expert-recoveries and --expert-press-mm shape the simulated rig's scripted \
+             expert; they go with --sim, not with a rig file"
+        );
+    }
     if !a.sim && (a.sim_ranges.is_some() || given.iter().any(|g| g.is_some())) {
         // Checked here, not by clap: `requires = "sim"` is met by the flag's default.
         anyhow::bail!(
@@ -493,9 +504,19 @@ fn start_simulated(
         camera: !a.no_camera,
     };
     let rig = crate::simulated::start(cfg, session, &opts)?;
+    let press_mm = match &a.expert_press_mm {
+        Some(text) => {
+            let r = parse_range("--expert-press-mm", text)?;
+            if r[0] < 0.0 || r[1] > 3.0 {
+                anyhow::bail!("--expert-press-mm {text:?}: give millimetres from 0 to 3");
+            }
+            r
+        }
+        None => [0.0, 0.0],
+    };
     let hooks = crate::simulated::SimEpisodes::new(
         &rig,
-        (!a.no_expert).then(|| crate::simulated::expert::config(a.expert_recoveries)),
+        (!a.no_expert).then(|| crate::simulated::expert::config(a.expert_recoveries, press_mm)),
     )
     .map_err(anyhow::Error::msg)?;
     Ok((rig, Some(Box::new(hooks))))

@@ -110,6 +110,11 @@ pub struct ExpertConfig {
     pub recoveries: f64,
     /// Height above the flap tip of that closing on air, mm.
     pub air_close_mm: [f64; 2],
+    /// How far the expert goes on pressing after it feels the contact, before it closes
+    /// the jaws, mm (0: it closes at the first felt contact). A surgeon presses the
+    /// tissue a little before grasping; the margin keeps a policy's small height error
+    /// on the tissue instead of just above it.
+    pub press_mm: [f64; 2],
 }
 
 impl Default for ExpertConfig {
@@ -129,6 +134,7 @@ impl Default for ExpertConfig {
             pause_s: [0.2, 0.8],
             recoveries: 0.0,
             air_close_mm: [2.0, 6.0],
+            press_mm: [0.0, 0.0],
         }
     }
 }
@@ -224,6 +230,8 @@ struct Plan {
     pauses: [f64; 3],
     /// Height above the flap tip at which to close on air first, m (a recovery shown).
     air_close: Option<f64>,
+    /// Press past the felt contact before closing, m.
+    press: f64,
 }
 
 impl Plan {
@@ -251,6 +259,14 @@ impl Plan {
         let air_close = u(cfg.air_close_mm) * 1e-3;
         let coin = rng.random::<f64>();
         let air_close = (coin < cfg.recoveries).then_some(air_close);
+        // A fixed range ([0, 0] by default) draws nothing: older seeds are unchanged.
+        let [lo, hi] = cfg.press_mm;
+        let press = if hi > lo {
+            rng.random_range(lo..hi)
+        } else {
+            lo
+        };
+        let press = press.clamp(0.0, 3.0) * 1e-3;
         Plan {
             rate,
             v_app,
@@ -263,6 +279,7 @@ impl Plan {
             t_hold,
             pauses,
             air_close,
+            press,
         }
     }
 }
@@ -347,6 +364,13 @@ impl<R: RigIo> Driver<'_, R> {
             .ok_or_else(|| SimError::Protocol("the descent stopped short of contact".into()))?;
         report.contact_t = Some(self.t - t_start);
         report.contact_force_n = Some(df);
+        // 3b. Press a little further into the tissue.
+        if plan.press > 0.0 {
+            let (p0, j) = (self.p, self.jaw);
+            self.go((plan.press / plan.v_down).max(0.1), |s| {
+                ([p0[0], p0[1], p0[2] - plan.press * s], j)
+            })?;
+        }
         // 4. Close the jaws in place.
         let pc = self.p;
         let jo = self.jaw;

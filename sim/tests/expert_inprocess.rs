@@ -1,7 +1,7 @@
 //! Expert success over seeded episodes, in-process (world stepped faster than real time).
 
 use sim::config::AtiConfig;
-use sim::expert::{run_expert, ExpertConfig, LocalRig};
+use sim::expert::{run_expert, ExpertConfig, LocalRig, RigIo};
 use sim::world::{EpisodeSpec, JudgeConfig, Material, Ranges, World, WorldConfig};
 
 fn success_rate(material: Material) -> (usize, usize, Vec<String>) {
@@ -75,4 +75,75 @@ fn a_shown_recovery_closes_on_air_once_then_grasps() {
         ok += usize::from(rec.success);
     }
     assert!(ok >= 9, "{ok}/10 recovering episodes succeeded");
+}
+
+/// Records where the expert commands the tip when it first commands the jaws shut.
+struct Watch {
+    rig: LocalRig,
+    rcm: [f64; 3],
+    closed_at: Option<[f64; 3]>,
+}
+
+impl RigIo for Watch {
+    fn now(&mut self) -> f64 {
+        self.rig.now()
+    }
+    fn wait_until(&mut self, t: f64) -> Result<(), sim::SimError> {
+        self.rig.wait_until(t)
+    }
+    fn force(&mut self) -> Option<[f64; 3]> {
+        self.rig.force()
+    }
+    fn arm_fault(&mut self, arm: usize) -> bool {
+        self.rig.arm_fault(arm)
+    }
+    fn servo(&mut self, arm: usize, q: [f64; 6], jaw: f64) -> Result<(), sim::SimError> {
+        if jaw < 0.0 && self.closed_at.is_none() {
+            self.closed_at = Some(sim::world::forward_kinematics(self.rcm, &q));
+        }
+        self.rig.servo(arm, q, jaw)
+    }
+    fn scene(&mut self) -> Result<sim::expert::Scene, sim::SimError> {
+        let s = self.rig.scene()?;
+        self.rcm = s.rcm[0];
+        Ok(s)
+    }
+}
+
+/// `press_mm` moves the closing that much deeper than the felt contact, and the
+/// retraction still succeeds; the default presses nothing.
+#[test]
+fn the_expert_presses_past_the_contact_by_press_mm_before_closing() {
+    let pressing = ExpertConfig {
+        press_mm: [2.0, 2.0],
+        ..ExpertConfig::default()
+    };
+    let mut ok = 0;
+    for seed in 0..10u64 {
+        let spec = EpisodeSpec {
+            seed,
+            material: Material::Seen,
+            ranges: Ranges::default(),
+        };
+        let mut z = Vec::new();
+        for cfg in [&ExpertConfig::default(), &pressing] {
+            let world = World::new(&WorldConfig::default(), &spec, &JudgeConfig::default());
+            let mut w = Watch {
+                rig: LocalRig::new(world, &AtiConfig::default()),
+                rcm: [0.0; 3],
+                closed_at: None,
+            };
+            run_expert(&mut w, seed, cfg).unwrap();
+            z.push(w.closed_at.expect("the jaws were closed")[2]);
+            if cfg.press_mm[1] > 0.0 {
+                ok += usize::from(w.rig.world.outcome().success);
+            }
+        }
+        let deeper_mm = (z[0] - z[1]) * 1e3;
+        assert!(
+            (deeper_mm - 2.0).abs() < 0.05,
+            "seed {seed}: {deeper_mm} mm deeper"
+        );
+    }
+    assert!(ok >= 9, "{ok}/10 pressing episodes succeeded");
 }
