@@ -107,7 +107,11 @@ fn finished_file_is_lossless_and_metadata_survives() {
     let rep = recover_bytes(&full, &mut out).unwrap();
     assert!(rep.lossless(), "{rep:?}");
     // Every metadata record of the input (session, latency, episode, as daq writes them).
-    let written = mcap::Summary::read(&full).unwrap().unwrap().metadata_indexes.len();
+    let written = mcap::Summary::read(&full)
+        .unwrap()
+        .unwrap()
+        .metadata_indexes
+        .len();
     assert_eq!(written, 3);
     assert_eq!(rep.metadata_kept, written as u64);
     let out = out.into_inner();

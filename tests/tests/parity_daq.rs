@@ -43,7 +43,7 @@ fn a_daq_recording_streams_to_the_dataset_rows() {
     let hw = (64u32, 48u32);
     let pre = PreprocessConfig::default();
     let ds = out.path().join("ds");
-    build(&BuildOpts {
+    let built = build(&BuildOpts {
         format: Format::Act,
         preprocess: pre,
         resize: Some(hw),
@@ -52,6 +52,12 @@ fn a_daq_recording_streams_to_the_dataset_rows() {
         ..BuildOpts::new(vec![rec.clone()], ds.clone())
     })
     .unwrap();
+    // A refused recording (on a loaded machine: a device lost too much) says why.
+    assert_eq!(
+        built.converted, 1,
+        "the recording was not converted: {:?}",
+        built.outcomes
+    );
     let rep = policy::parity::check(&rec, &ds.join("act/episode_0.hdf5"), pre, hw).unwrap();
     assert!(rep.rows >= 10, "{rep:?}");
     assert!(rep.holds(1e-6), "{rep:?}");
