@@ -28,8 +28,19 @@ pub struct PhaseRow {
     pub not_judged: usize,
 }
 
-/// The rows: every policy, per tissue (in sorted order) unless `split_tissue` is off.
-pub fn rows(policies: &[(String, Vec<Judged<'_>>)], split_tissue: bool) -> Vec<PhaseRow> {
+/// One group of a table: a policy's rollouts on one tissue ("" when not split).
+struct Group<'p, 'o> {
+    policy: &'p str,
+    tissue: String,
+    rollouts: Vec<&'p Judged<'o>>,
+}
+
+/// Every policy, per tissue (in sorted order) unless `split_tissue` is off; empty groups
+/// left out. Both tables are made of these.
+fn groups<'p, 'o>(
+    policies: &'p [(String, Vec<Judged<'o>>)],
+    split_tissue: bool,
+) -> Vec<Group<'p, 'o>> {
     let mut tissues: Vec<String> = if split_tissue {
         policies
             .iter()
@@ -43,13 +54,37 @@ pub fn rows(policies: &[(String, Vec<Judged<'_>>)], split_tissue: bool) -> Vec<P
     let mut out = Vec::new();
     for tissue in &tissues {
         for (policy, rs) in policies {
-            let sel: Vec<&Judged> = rs
+            let rollouts: Vec<&Judged> = rs
                 .iter()
                 .filter(|r| !split_tissue || r.tissue == tissue)
                 .collect();
-            if sel.is_empty() {
-                continue;
+            if !rollouts.is_empty() {
+                out.push(Group {
+                    policy,
+                    tissue: tissue.clone(),
+                    rollouts,
+                });
             }
+        }
+    }
+    out
+}
+
+/// The tissue column's text.
+fn tissue_label(tissue: &str) -> &str {
+    if tissue.is_empty() {
+        "all"
+    } else {
+        tissue
+    }
+}
+
+/// The rows: every policy, per tissue (in sorted order) unless `split_tissue` is off.
+pub fn rows(policies: &[(String, Vec<Judged<'_>>)], split_tissue: bool) -> Vec<PhaseRow> {
+    groups(policies, split_tissue)
+        .into_iter()
+        .map(|g| {
+            let sel = &g.rollouts;
             let reached = Phase::ALL
                 .iter()
                 .map(|p| {
@@ -60,17 +95,16 @@ pub fn rows(policies: &[(String, Vec<Judged<'_>>)], split_tissue: bool) -> Vec<P
                     (*p, n)
                 })
                 .collect();
-            out.push(PhaseRow {
-                policy: policy.clone(),
-                tissue: tissue.clone(),
+            PhaseRow {
+                policy: g.policy.to_owned(),
                 rollouts: sel.len(),
                 reached,
                 successes: sel.iter().filter(|r| r.success).count(),
                 not_judged: sel.iter().filter(|r| r.outcome.is_none()).count(),
-            });
-        }
-    }
-    out
+                tissue: g.tissue,
+            }
+        })
+        .collect()
 }
 
 /// The table as Markdown.
@@ -91,11 +125,7 @@ pub fn markdown(rows: &[PhaseRow]) -> String {
         s += &format!(
             "| {} | {} | {} |",
             r.policy,
-            if r.tissue.is_empty() {
-                "all"
-            } else {
-                &r.tissue
-            },
+            tissue_label(&r.tissue),
             r.rollouts
         );
         for (_, n) in &r.reached {
@@ -153,16 +183,12 @@ pub struct MissRow {
 /// The miss rows, grouped as [`rows`] groups (rows with no never-grasped rollout kept:
 /// a zero is a result).
 pub fn misses(policies: &[(String, Vec<Judged<'_>>)], split_tissue: bool) -> Vec<MissRow> {
-    rows(policies, split_tissue)
+    groups(policies, split_tissue)
         .into_iter()
-        .map(|row| {
-            let (_, rs) = policies
+        .map(|g| {
+            let missed: Vec<&Outcome> = g
+                .rollouts
                 .iter()
-                .find(|(p, _)| *p == row.policy)
-                .expect("rows come from these policies");
-            let missed: Vec<&Outcome> = rs
-                .iter()
-                .filter(|r| !split_tissue || r.tissue == row.tissue)
                 .filter_map(|r| r.outcome)
                 .filter(|o| o.grasps == 0)
                 .collect();
@@ -197,8 +223,8 @@ pub fn misses(policies: &[(String, Vec<Judged<'_>>)], split_tissue: bool) -> Vec
                 median_lateral_mm: median(&|a| a.lateral_mm),
                 median_above_mm: median(&|a| a.above_mm),
                 median_t_s: median(&|a| a.t_s),
-                policy: row.policy,
-                tissue: row.tissue,
+                policy: g.policy.to_owned(),
+                tissue: g.tissue,
             }
         })
         .collect()
@@ -222,11 +248,7 @@ For the rollouts that never grasped: where the jaws first \
         s += &format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.policy,
-            if r.tissue.is_empty() {
-                "all"
-            } else {
-                &r.tissue
-            },
+            tissue_label(&r.tissue),
             r.never_grasped,
             r.never_closed,
             r.above_near,

@@ -4,17 +4,22 @@ use sim::config::AtiConfig;
 use sim::expert::{run_expert, ExpertConfig, LocalRig, RigIo};
 use sim::world::{EpisodeSpec, JudgeConfig, Material, Ranges, World, WorldConfig};
 
+/// A fresh world for the episode of `seed` on `material` (the paper's ranges), in process.
+fn seeded_rig(seed: u64, material: Material) -> LocalRig {
+    let spec = EpisodeSpec {
+        seed,
+        material,
+        ranges: Ranges::default(),
+    };
+    let world = World::new(&WorldConfig::default(), &spec, &JudgeConfig::default());
+    LocalRig::new(world, &AtiConfig::default())
+}
+
 fn success_rate(material: Material) -> (usize, usize, Vec<String>) {
     let mut ok = 0;
     let mut lines = Vec::new();
     for seed in 0..20u64 {
-        let spec = EpisodeSpec {
-            seed,
-            material,
-            ranges: Ranges::default(),
-        };
-        let world = World::new(&WorldConfig::default(), &spec, &JudgeConfig::default());
-        let mut rig = LocalRig::new(world, &AtiConfig::default());
+        let mut rig = seeded_rig(seed, material);
         let report = run_expert(&mut rig, seed, &ExpertConfig::default()).unwrap();
         let o = rig.world.outcome();
         if o.success {
@@ -46,15 +51,9 @@ fn a_shown_recovery_closes_on_air_once_then_grasps() {
     };
     let mut ok = 0;
     for seed in 0..10u64 {
-        let spec = EpisodeSpec {
-            seed,
-            material: Material::Seen,
-            ranges: Ranges::default(),
-        };
         let mut outcomes = Vec::new();
         for cfg in [&ExpertConfig::default(), &recovering] {
-            let world = World::new(&WorldConfig::default(), &spec, &JudgeConfig::default());
-            let mut rig = LocalRig::new(world, &AtiConfig::default());
+            let mut rig = seeded_rig(seed, Material::Seen);
             let report = run_expert(&mut rig, seed, cfg).unwrap();
             outcomes.push((report, rig.world.outcome()));
         }
@@ -120,16 +119,10 @@ fn the_expert_presses_past_the_contact_by_press_mm_before_closing() {
     };
     let mut ok = 0;
     for seed in 0..10u64 {
-        let spec = EpisodeSpec {
-            seed,
-            material: Material::Seen,
-            ranges: Ranges::default(),
-        };
         let mut z = Vec::new();
         for cfg in [&ExpertConfig::default(), &pressing] {
-            let world = World::new(&WorldConfig::default(), &spec, &JudgeConfig::default());
             let mut w = Watch {
-                rig: LocalRig::new(world, &AtiConfig::default()),
+                rig: seeded_rig(seed, Material::Seen),
                 rcm: [0.0; 3],
                 closed_at: None,
             };
