@@ -74,6 +74,11 @@ struct RecordArgs {
     /// default 0: it closes at the first felt contact).
     #[arg(long, value_name = "MIN,MAX", conflicts_with = "no_expert")]
     expert_press_mm: Option<String>,
+    /// With --sim: how long the scripted expert holds the flap up at the end, s, as
+    /// MIN,MAX or one value (1 to 30; default 2.5,4). Demonstrations as long as the
+    /// rollouts show a policy what to do until the end.
+    #[arg(long, value_name = "MIN,MAX", conflicts_with = "no_expert")]
+    expert_hold_s: Option<String>,
     /// With --sim: RDT rate of the simulated F/T sensor, Hz (up to 7000).
     #[arg(long, default_value_t = 800.0, requires = "sim")]
     sim_rate: f64,
@@ -234,10 +239,12 @@ fn fraction(s: &str) -> Result<f64, String> {
 /// The session's ranges: the preset, then each axis given on the command line.
 fn sim_ranges(a: &RecordArgs) -> anyhow::Result<Ranges> {
     let given = [&a.sim_x_mm, &a.sim_y_mm, &a.sim_yaw_deg, &a.sim_height_mm];
-    if !a.sim && (a.expert_recoveries != 0.0 || a.expert_press_mm.is_some()) {
+    if !a.sim
+        && (a.expert_recoveries != 0.0 || a.expert_press_mm.is_some() || a.expert_hold_s.is_some())
+    {
         anyhow::bail!(
-            "--expert-recoveries and --expert-press-mm shape the simulated rig's scripted \
-             expert; they go with --sim, not with a rig file"
+            "--expert-recoveries, --expert-press-mm and --expert-hold-s shape the simulated \
+             rig's scripted expert; they go with --sim, not with a rig file"
         );
     }
     if !a.sim && (a.sim_ranges.is_some() || given.iter().any(|g| g.is_some())) {
@@ -514,9 +521,20 @@ fn start_simulated(
         }
         None => [0.0, 0.0],
     };
+    let hold_s = match &a.expert_hold_s {
+        Some(text) => {
+            let r = parse_range("--expert-hold-s", text)?;
+            if r[0] < 1.0 || r[1] > 30.0 {
+                anyhow::bail!("--expert-hold-s {text:?}: give seconds from 1 to 30");
+            }
+            Some(r)
+        }
+        None => None,
+    };
     let hooks = crate::simulated::SimEpisodes::new(
         &rig,
-        (!a.no_expert).then(|| crate::simulated::expert::config(a.expert_recoveries, press_mm)),
+        (!a.no_expert)
+            .then(|| crate::simulated::expert::config(a.expert_recoveries, press_mm, hold_s)),
     )
     .map_err(anyhow::Error::msg)?;
     Ok((rig, Some(Box::new(hooks))))

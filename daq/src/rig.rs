@@ -481,6 +481,51 @@ impl Rig {
         Ok(true)
     }
 
+    /// Waits until every stream has delivered within `fresh` of now, at most `timeout`:
+    /// an episode started before a device streams (a camera pipeline still starting,
+    /// an arm not yet publishing) would begin with a hole that host's validation
+    /// refuses. On timeout, the silent streams are named.
+    pub fn wait_streaming(
+        &self,
+        fresh: std::time::Duration,
+        timeout: std::time::Duration,
+    ) -> Result<(), String> {
+        let deadline = std::time::Instant::now() + timeout;
+        let fresh = fresh.as_nanos() as u64;
+        loop {
+            let now = schemas::clock::mono_now_ns();
+            let silent = |last: u64| last == 0 || now.saturating_sub(last) > fresh;
+            let mut quiet = Vec::new();
+            if let Some(w) = &self.wrench {
+                if silent(w.stats.last_arrival_ns.load(Ordering::Acquire)) {
+                    quiet.push("the F/T sensor".to_string());
+                }
+            }
+            for a in &self.arms {
+                if silent(a.stats.last_arrival_ns.load(Ordering::Acquire)) {
+                    quiet.push(a.arm.name().to_string());
+                }
+            }
+            for c in &self.cameras {
+                if silent(c.stats.last_frame_ns.load(Ordering::Acquire)) {
+                    quiet.push(format!("the {:?} camera", c.eye).to_lowercase());
+                }
+            }
+            if quiet.is_empty() {
+                return Ok(());
+            }
+            if std::time::Instant::now() >= deadline {
+                return Err(format!(
+                    "{} delivered nothing in the last {} ms (waited {timeout:?}); is it \
+                     connected and streaming?",
+                    quiet.join(", "),
+                    fresh / 1_000_000
+                ));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    }
+
     /// The simulated world's control endpoint, when the rig is simulated.
     pub fn sim_control(&self) -> Option<SocketAddr> {
         self.world.as_ref().map(|w| w.control)

@@ -253,7 +253,15 @@ impl Plan {
         let t_close = u(cfg.close_s);
         let w_lift = u(cfg.lift_deg_s).to_radians();
         let lift = u(cfg.lift_deg).to_radians();
-        let t_hold = u(cfg.hold_s);
+        // A fixed hold still takes its draw, so that the draws after it keep their
+        // meaning for a seed whatever hold is asked for.
+        let t_hold = match cfg.hold_s {
+            [lo, hi] if hi > lo => u([lo, hi]),
+            [lo, _] => {
+                u([0.0, 1.0]);
+                lo
+            }
+        };
         let pauses = [u(cfg.pause_s), u(cfg.pause_s), u(cfg.pause_s)];
         // Drawn last and always, so the draws above keep their meaning for a seed.
         let air_close = u(cfg.air_close_mm) * 1e-3;
@@ -843,5 +851,44 @@ impl RigIo for NetRig {
                 arm(1)["jaw"].as_f64().ok_or_else(bad)?,
             ],
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The draws a plan makes besides its hold, to compare two plans of one seed.
+    fn others(p: &Plan) -> Vec<f64> {
+        let mut v = vec![
+            p.rate, p.v_app, p.hover, p.v_down, p.jaw_open, p.t_close, p.w_lift, p.lift,
+        ];
+        v.extend(p.pauses);
+        v.push(p.air_close.unwrap_or(-1.0));
+        v.push(p.press);
+        v
+    }
+
+    #[test]
+    fn the_hold_asked_for_leaves_a_seeds_other_draws_as_they_were() {
+        let base = ExpertConfig {
+            recoveries: 0.5,
+            press_mm: [1.0, 2.0],
+            ..Default::default()
+        };
+        for seed in 0..20 {
+            let a = Plan::draw(&base, seed);
+            for hold in [[6.0, 6.0], [6.0, 9.0]] {
+                let b = Plan::draw(
+                    &ExpertConfig {
+                        hold_s: hold,
+                        ..base.clone()
+                    },
+                    seed,
+                );
+                assert_eq!(others(&a), others(&b), "seed {seed}, hold {hold:?}");
+                assert!(b.t_hold >= hold[0] && b.t_hold <= hold[1], "{}", b.t_hold);
+            }
+        }
     }
 }

@@ -565,6 +565,11 @@ impl Controller<'_> {
                 return Reply::error(format!("episode not started: {e}"));
             }
         }
+        // Every device streams before the episode starts (a camera pipeline can take a
+        // moment after daq starts, longer on a loaded machine).
+        if let Err(e) = self.rig.wait_streaming(STREAMING_FRESH, STREAMING_TIMEOUT) {
+            return Reply::error(format!("episode not started: {e}"));
+        }
         // After the world's reset (the tool is off the tissue) and before the episode
         // starts: whoever drives the arms starts on our reply, after the tare.
         if let Err(e) = self.rig.bias_for_episode(Duration::from_secs(2)) {
@@ -758,6 +763,12 @@ impl Controller<'_> {
 
 /// How long an unattended episode may run past `--duration` while the expert works.
 pub const EXPERT_GRACE_S: f64 = 20.0;
+
+/// A stream counts as streaming when its newest sample is this recent (several periods
+/// of the slowest stream, the 30 Hz camera).
+const STREAMING_FRESH: Duration = Duration::from_millis(200);
+/// How long an episode's start waits for every stream.
+const STREAMING_TIMEOUT: Duration = Duration::from_secs(5);
 
 fn label_of(cmd: Command) -> Label {
     match cmd {

@@ -129,13 +129,19 @@ impl RigIo for RingIo {
 /// in free space and shorter pauses; descent, grasp, lift and hold as in `sim expert`.
 /// `recoveries`: the fraction of episodes that show a recovery from a closing on air;
 /// `press_mm`: how far it presses past the felt contact before closing (MIN, MAX).
-pub fn config(recoveries: f64, press_mm: [f64; 2]) -> sim::expert::ExpertConfig {
+pub fn config(
+    recoveries: f64,
+    press_mm: [f64; 2],
+    hold_s: Option<[f64; 2]>,
+) -> sim::expert::ExpertConfig {
+    let d = sim::expert::ExpertConfig::default();
     sim::expert::ExpertConfig {
         approach_mm_s: [25.0, 35.0],
         pause_s: [0.1, 0.3],
         recoveries,
         press_mm,
-        ..Default::default()
+        hold_s: hold_s.unwrap_or(d.hold_s),
+        ..d
     }
 }
 
