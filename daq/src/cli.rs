@@ -85,6 +85,11 @@ struct RecordArgs {
     /// With --sim: no simulated camera (wrench and joints only; saves the JPEG work).
     #[arg(long, requires = "sim")]
     no_camera: bool,
+    /// With --sim: how daq reaches the simulated arms, `streamer` (sawSocketStreamer,
+    /// UDP JSON) or `ros2` (dvrk_ros2's CRTK topics over DDS, in ROS domain
+    /// ROS_DOMAIN_ID or 0, under a namespace of this process's own).
+    #[arg(long, value_enum, default_value = "streamer", requires = "sim")]
+    sim_arms: crate::config::PsmTransport,
     /// With --sim: seed of the first simulated episode (episode k uses seed + k): the
     /// tissue's position, orientation and height are drawn from it.
     #[arg(long, default_value_t = 1)]
@@ -509,6 +514,7 @@ fn start_simulated(
     let opts = crate::simulated::SimOptions {
         ati_rate_hz: a.sim_rate,
         camera: !a.no_camera,
+        arms: a.sim_arms,
     };
     let rig = crate::simulated::start(cfg, session, &opts)?;
     let press_mm = match &a.expert_press_mm {

@@ -689,16 +689,34 @@ impl AtiSection {
     }
 }
 
-/// One dVRK PSM through sawSocketStreamer.
+/// How daq reaches a dVRK arm.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum PsmTransport {
+    /// sawSocketStreamer: UDP JSON (`local`, `streamer_ip`).
+    #[default]
+    Streamer,
+    /// dvrk_ros2's CRTK topics over DDS (`namespace`, `domain_id`); no ROS installation
+    /// needed.
+    Ros2,
+}
+
+/// One dVRK PSM, through sawSocketStreamer or ROS 2.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PsmSection {
     /// `PSM1` or `PSM2`.
     pub arm: String,
-    /// Local address the streamer sends to (the streamer file's ip/port).
+    /// `streamer` (default) or `ros2`.
+    pub transport: PsmTransport,
+    /// Streamer: local address the streamer sends to (the streamer file's ip/port).
     pub local: String,
-    /// The dVRK computer's IP (telemetry from elsewhere is dropped).
+    /// Streamer: the dVRK computer's IP (telemetry from elsewhere is dropped).
     pub streamer_ip: String,
+    /// ROS 2: the arm's namespace (default: the arm's name, `PSM1`, as dvrk_ros2 uses).
+    pub namespace: String,
+    /// ROS 2: the DDS domain (`ROS_DOMAIN_ID` of the dVRK computer), 0 to 232.
+    pub domain_id: u16,
     /// The streamer's source port when known (normally learned from telemetry).
     pub streamer_port: Option<u16>,
     /// Telemetry period of the streamer, Hz (what the monitor expects, and what a gap
@@ -720,8 +738,11 @@ impl Default for PsmSection {
     fn default() -> Self {
         PsmSection {
             arm: String::new(),
+            transport: PsmTransport::Streamer,
             local: String::new(),
             streamer_ip: String::new(),
+            namespace: String::new(),
+            domain_id: 0,
             streamer_port: None,
             rate_hz: 100.0,
             silence_ms: 200,
@@ -793,8 +814,20 @@ impl Default for CommandsSection {
 #[derive(Clone, Debug)]
 pub struct PsmResolved {
     pub arm: schemas::Arm,
-    pub local: SocketAddr,
-    pub streamer_ip: IpAddr,
+    pub endpoint: PsmEndpoint,
+}
+
+/// Where one arm is reached, parsed.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum PsmEndpoint {
+    Streamer {
+        local: SocketAddr,
+        streamer_ip: IpAddr,
+    },
+    Ros2 {
+        namespace: String,
+        domain_id: u16,
+    },
 }
 
 impl RigConfig {
@@ -908,15 +941,33 @@ impl RigConfig {
             if arms.iter().any(|a| a.arm == r.arm) {
                 return Err(invalid(format!("{} appears twice in [[psm]]", p.arm)));
             }
-            // Two arms on one UDP port would read each other's telemetry.
-            if let Some(a) = arms.iter().find(|a| same_port(a.local, r.local)) {
-                return Err(invalid(format!(
-                    "psm[{i}].local = {:?}: {:?} already listens on port {}; give each arm \
-                     its own port",
-                    p.local,
-                    a.arm,
-                    r.local.port()
-                )));
+            // Two arms on one UDP port would read each other's telemetry; two on one
+            // namespace would read the same topics.
+            for a in &arms {
+                match (&a.endpoint, &r.endpoint) {
+                    (
+                        PsmEndpoint::Streamer { local: x, .. },
+                        PsmEndpoint::Streamer { local: y, .. },
+                    ) if same_port(*x, *y) => {
+                        return Err(invalid(format!(
+                            "psm[{i}].local = {:?}: {:?} already listens on port {}; give \
+                             each arm its own port",
+                            p.local,
+                            a.arm,
+                            y.port()
+                        )));
+                    }
+                    (PsmEndpoint::Ros2 { .. }, PsmEndpoint::Ros2 { .. })
+                        if a.endpoint == r.endpoint =>
+                    {
+                        return Err(invalid(format!(
+                            "psm[{i}].namespace: {:?} already uses that namespace in that \
+                             domain; give each arm its own",
+                            a.arm
+                        )));
+                    }
+                    _ => {}
+                }
             }
             arms.push(r);
             check_capacity("psm.ring_capacity", p.ring_capacity).map_err(invalid)?;
@@ -1053,6 +1104,53 @@ impl RigConfig {
                 })
             }
         };
+        let invalid = |msg: String| ConfigError::Invalid {
+            path: path.to_owned(),
+            msg,
+        };
+        if p.transport == PsmTransport::Ros2 {
+            if !p.local.is_empty() || !p.streamer_ip.is_empty() || p.streamer_port.is_some() {
+                return Err(invalid(format!(
+                    "psm[{i}]: local, streamer_ip and streamer_port are for transport = \
+                     \"streamer\"; over ROS 2 give namespace and domain_id"
+                )));
+            }
+            if p.domain_id > 232 {
+                return Err(invalid(format!(
+                    "psm[{i}].domain_id = {}: ROS 2 domains are 0 to 232",
+                    p.domain_id
+                )));
+            }
+            let namespace = if p.namespace.is_empty() {
+                arm.name().to_owned()
+            } else {
+                p.namespace.trim_matches('/').to_owned()
+            };
+            let ok = |c: char| c.is_ascii_alphanumeric() || c == '_' || c == '/';
+            if namespace.is_empty()
+                || !namespace.chars().all(ok)
+                || namespace.contains("//")
+                || namespace.starts_with(|c: char| c.is_ascii_digit())
+            {
+                return Err(invalid(format!(
+                    "psm[{i}].namespace = {:?} is not a ROS namespace (letters, digits, _ \
+                     and /, e.g. \"PSM1\")",
+                    p.namespace
+                )));
+            }
+            return Ok(PsmResolved {
+                arm,
+                endpoint: PsmEndpoint::Ros2 {
+                    namespace,
+                    domain_id: p.domain_id,
+                },
+            });
+        }
+        if !p.namespace.is_empty() || p.domain_id != 0 {
+            return Err(invalid(format!(
+                "psm[{i}]: namespace and domain_id are for transport = \"ros2\""
+            )));
+        }
         let local = parse_addr(path, "psm.local", &p.local, "0.0.0.0:48051")?;
         let streamer_ip = p
             .streamer_ip
@@ -1066,8 +1164,7 @@ impl RigConfig {
             })?;
         Ok(PsmResolved {
             arm,
-            local,
-            streamer_ip,
+            endpoint: PsmEndpoint::Streamer { local, streamer_ip },
         })
     }
 }
@@ -1146,6 +1243,71 @@ mod tests {
         assert!(cfg.ati.is_some() && cfg.camera.is_some());
         let sim = include_str!("../rigs/sim-loopback.toml");
         RigConfig::parse(sim, Path::new("sim-loopback.toml")).unwrap();
+    }
+
+    #[test]
+    fn a_ros2_arm_is_reached_by_namespace_and_domain_and_nothing_else() {
+        let f = include_str!("../rigs/stanford-dvrk-ros2.toml");
+        let cfg = RigConfig::parse(f, Path::new("stanford-dvrk-ros2.toml")).unwrap();
+        let p = Path::new("r.toml");
+        let r = cfg.resolve_psm(&cfg.psm[1], 1, p).unwrap();
+        assert_eq!(
+            r.endpoint,
+            PsmEndpoint::Ros2 {
+                namespace: "PSM2".into(),
+                domain_id: 0
+            }
+        );
+        // The namespace defaults to the arm's name, slashes trimmed.
+        let one = |extra: &str| {
+            RigConfig::parse(
+                &format!("[[psm]]\narm = \"PSM1\"\ntransport = \"ros2\"\n{extra}"),
+                p,
+            )
+        };
+        let c = one("").unwrap();
+        let r = c.resolve_psm(&c.psm[0], 0, p).unwrap();
+        assert!(
+            matches!(r.endpoint, PsmEndpoint::Ros2 { ref namespace, .. } if namespace == "PSM1")
+        );
+        let c = one("namespace = \"/lab/PSM1/\"\ndomain_id = 7\n").unwrap();
+        let r = c.resolve_psm(&c.psm[0], 0, p).unwrap();
+        assert_eq!(
+            r.endpoint,
+            PsmEndpoint::Ros2 {
+                namespace: "lab/PSM1".into(),
+                domain_id: 7
+            }
+        );
+        for (extra, says) in [
+            (
+                "streamer_ip = \"1.2.3.4\"\n",
+                "are for transport = \"streamer\"",
+            ),
+            ("domain_id = 233\n", "0 to 232"),
+            ("namespace = \"PSM 1\"\n", "not a ROS namespace"),
+        ] {
+            let e = one(extra).unwrap_err().to_string();
+            assert!(e.contains(says), "{extra}: {e}");
+        }
+        // And the streamer's arms do not take ROS keys.
+        let e = RigConfig::parse(
+            "[[psm]]\narm = \"PSM1\"\nlocal = \"0.0.0.0:48051\"\nstreamer_ip = \"1.2.3.4\"\n\
+             domain_id = 3\n",
+            p,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("are for transport = \"ros2\""), "{e}");
+        // Two arms on one namespace of one domain would read each other's topics.
+        let e = RigConfig::parse(
+            "[[psm]]\narm = \"PSM1\"\ntransport = \"ros2\"\nnamespace = \"X\"\n\
+             [[psm]]\narm = \"PSM2\"\ntransport = \"ros2\"\nnamespace = \"X\"\n",
+            p,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("already uses that namespace"), "{e}");
     }
 
     #[test]

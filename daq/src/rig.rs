@@ -17,7 +17,7 @@
 //! drivers read it, so the data path is the real one, byte for byte. This file knows no
 //! simulator.
 
-use crate::config::RigConfig;
+use crate::config::{PsmEndpoint, RigConfig};
 use crate::drivers::ati::{AtiDriver, AtiError, AtiStats, Calibration, TransportConfig};
 use crate::drivers::dvrk::{PsmCommands, PsmConfig, PsmDriver, PsmRings, PsmStats};
 use crate::drivers::DriverError;
@@ -79,7 +79,9 @@ pub struct ArmStreams {
     pub sent: RingHandle<CommandSample>,
     pub stats: Arc<PsmStats>,
     pub expected_hz: f64,
-    pub local: SocketAddr,
+    /// Where the arm is reached: the streamer socket's address, or the ROS 2 namespace
+    /// and domain (the recording's hardware id).
+    pub endpoint: String,
 }
 
 /// One camera eye: its frame pool (a ring of frames) and what to expect of it. The
@@ -133,7 +135,7 @@ pub struct Rig {
     // Field order is drop order: drivers before the relay, the simulator last.
     cams: Vec<crate::drivers::camera::CameraThread>,
     ati: Option<AtiDriver>,
-    psms: Vec<PsmDriver>,
+    psms: Vec<ArmDriver>,
     relay: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
     world: Option<SimulatedWorld>,
     /// `ati.bias_each_episode`.
@@ -185,8 +187,8 @@ impl Builder<'_> {
         cfg: &RigConfig,
         plan: ArmPlan,
         relay: &RingHandle<CommandSample>,
-    ) -> Result<(ArmStreams, PsmDriver), RigError> {
-        let arm = plan.cfg.arm;
+    ) -> Result<(ArmStreams, ArmDriver), RigError> {
+        let arm = plan.transport.arm();
         let capacity = cfg
             .psm
             .iter()
@@ -211,7 +213,19 @@ impl Builder<'_> {
             input: relay.reader(Start::Next),
             sent,
         });
-        let drv = PsmDriver::start(plan.cfg, rings, commands)?;
+        let (drv, endpoint) = match plan.transport {
+            ArmTransport::Streamer(c) => {
+                let d = PsmDriver::start(c, rings, commands)?;
+                let e = d.local_addr().to_string();
+                (ArmDriver::Streamer(d), e)
+            }
+            #[cfg(feature = "ros2")]
+            ArmTransport::Ros2(c) => {
+                let e = format!("ros2:/{} (domain {})", c.namespace, c.domain_id);
+                let d = crate::drivers::dvrk_ros2::Ros2PsmDriver::start(c, rings, commands)?;
+                (ArmDriver::Ros2(d), e)
+            }
+        };
         let st = ArmStreams {
             arm,
             measured,
@@ -220,7 +234,7 @@ impl Builder<'_> {
             sent: sent_h,
             stats: drv.stats().clone(),
             expected_hz: plan.expected_hz,
-            local: drv.local_addr(),
+            endpoint,
         };
         Ok((st, drv))
     }
@@ -321,9 +335,70 @@ fn start_relay(
 
 /// One arm to start: its driver's configuration and what to expect of it.
 pub(crate) struct ArmPlan {
-    pub cfg: PsmConfig,
+    pub transport: ArmTransport,
     pub forward: bool,
     pub expected_hz: f64,
+}
+
+/// How an arm is reached.
+pub(crate) enum ArmTransport {
+    /// sawSocketStreamer: UDP JSON.
+    Streamer(PsmConfig),
+    /// dvrk_ros2's CRTK topics over DDS.
+    #[cfg(feature = "ros2")]
+    Ros2(crate::drivers::dvrk_ros2::Ros2PsmConfig),
+}
+
+impl ArmTransport {
+    fn arm(&self) -> Arm {
+        match self {
+            ArmTransport::Streamer(c) => c.arm,
+            #[cfg(feature = "ros2")]
+            ArmTransport::Ros2(c) => c.arm,
+        }
+    }
+}
+
+/// A running arm driver, of either transport.
+pub(crate) enum ArmDriver {
+    Streamer(PsmDriver),
+    #[cfg(feature = "ros2")]
+    Ros2(crate::drivers::dvrk_ros2::Ros2PsmDriver),
+}
+
+impl ArmDriver {
+    fn stats(&self) -> &Arc<PsmStats> {
+        match self {
+            ArmDriver::Streamer(d) => d.stats(),
+            #[cfg(feature = "ros2")]
+            ArmDriver::Ros2(d) => d.stats(),
+        }
+    }
+
+    fn is_running(&self) -> bool {
+        match self {
+            ArmDriver::Streamer(d) => d.is_running(),
+            #[cfg(feature = "ros2")]
+            ArmDriver::Ros2(d) => d.is_running(),
+        }
+    }
+
+    /// Where a simulated rig's streamer must send: the bound socket (none over ROS 2).
+    fn local_addr(&self) -> Option<SocketAddr> {
+        match self {
+            ArmDriver::Streamer(d) => Some(d.local_addr()),
+            #[cfg(feature = "ros2")]
+            ArmDriver::Ros2(_) => None,
+        }
+    }
+
+    fn stop(self) -> Result<(), DriverError> {
+        match self {
+            ArmDriver::Streamer(d) => d.stop().map(drop),
+            #[cfg(feature = "ros2")]
+            ArmDriver::Ros2(d) => d.stop().map(drop),
+        }
+    }
 }
 
 impl Rig {
@@ -332,12 +407,40 @@ impl Rig {
         let mut arms = Vec::new();
         for (i, p) in cfg.psm.iter().enumerate() {
             let r = cfg.resolve_psm(p, i, cfg_path)?;
-            let mut pc = PsmConfig::new(r.arm, r.local, r.streamer_ip);
-            pc.streamer_port = p.streamer_port;
-            pc.rate_hz = p.rate_hz;
-            pc.stale_after = std::time::Duration::from_millis(p.silence_ms);
+            let silence = std::time::Duration::from_millis(p.silence_ms);
+            let transport = match r.endpoint {
+                PsmEndpoint::Streamer { local, streamer_ip } => {
+                    let mut pc = PsmConfig::new(r.arm, local, streamer_ip);
+                    pc.streamer_port = p.streamer_port;
+                    pc.rate_hz = p.rate_hz;
+                    pc.stale_after = silence;
+                    ArmTransport::Streamer(pc)
+                }
+                #[cfg(feature = "ros2")]
+                PsmEndpoint::Ros2 {
+                    namespace,
+                    domain_id,
+                } => {
+                    let mut rc = crate::drivers::dvrk_ros2::Ros2PsmConfig::new(r.arm);
+                    rc.namespace = namespace;
+                    rc.domain_id = domain_id;
+                    rc.rate_hz = p.rate_hz;
+                    rc.stale_after = silence;
+                    ArmTransport::Ros2(rc)
+                }
+                #[cfg(not(feature = "ros2"))]
+                PsmEndpoint::Ros2 { .. } => {
+                    return Err(RigError::Config(crate::config::ConfigError::Invalid {
+                        path: cfg_path.to_owned(),
+                        msg: format!(
+                            "psm[{i}].transport = \"ros2\": this daq was built without \
+                             the ros2 feature"
+                        ),
+                    }))
+                }
+            };
             arms.push(ArmPlan {
-                cfg: pc,
+                transport,
                 forward: p.forward_commands,
                 expected_hz: p.rate_hz,
             });
@@ -360,7 +463,7 @@ impl Rig {
         // Given the bound PSM addresses: the ATI and camera to start, and the simulated
         // world serving them, if any.
         middle: impl FnOnce(
-            &[SocketAddr],
+            &[Option<SocketAddr>],
         ) -> Result<
             (
                 Option<(TransportConfig, crate::config::AtiSection)>,

@@ -73,6 +73,13 @@ pub mod std_msgs {
         pub frame_id: &'a str,
     }
 
+    /// `std_msgs/msg/Empty`: the ROS 2 IDL gives an empty message one `uint8` member,
+    /// so it is one byte on the wire. The dVRK's `hold`.
+    #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+    pub struct Empty {
+        pub structure_needs_at_least_one_member: u8,
+    }
+
     impl HeaderRef<'_> {
         pub fn into_owned(self) -> Header {
             Header {
@@ -113,6 +120,65 @@ pub mod geometry_msgs {
     pub struct WrenchStamped {
         pub header: Header,
         pub wrench: Wrench,
+    }
+
+    /// `geometry_msgs/msg/Point`, m.
+    #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+    pub struct Point {
+        pub x: f64,
+        pub y: f64,
+        pub z: f64,
+    }
+
+    /// `geometry_msgs/msg/Quaternion` (`w` last on the wire, as in the `.msg`).
+    #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+    pub struct Quaternion {
+        pub x: f64,
+        pub y: f64,
+        pub z: f64,
+        pub w: f64,
+    }
+
+    impl Default for Quaternion {
+        /// The identity rotation (the `.msg` default `w = 1`).
+        fn default() -> Self {
+            Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            }
+        }
+    }
+
+    /// `geometry_msgs/msg/Pose`.
+    #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+    pub struct Pose {
+        pub position: Point,
+        pub orientation: Quaternion,
+    }
+
+    /// `geometry_msgs/msg/PoseStamped`: the dVRK's `measured_cp`.
+    #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+    pub struct PoseStamped {
+        pub header: Header,
+        pub pose: Pose,
+    }
+}
+
+/// CRTK's messages (`collaborative-robotics/crtk_msgs`).
+pub mod crtk_msgs {
+    use super::std_msgs::Header;
+    use super::*;
+
+    /// `crtk_msgs/msg/OperatingState`: `state` is `DISABLED`, `ENABLED`, `PAUSED` or
+    /// `FAULT`.
+    #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+    pub struct OperatingState {
+        pub header: Header,
+        pub state: String,
+        pub is_homed: bool,
+        pub is_busy: bool,
     }
 }
 
@@ -312,6 +378,12 @@ ros_message! {
     geometry_msgs::Vector3 => "geometry_msgs/msg/Vector3",
     geometry_msgs::Wrench => "geometry_msgs/msg/Wrench",
     geometry_msgs::WrenchStamped => "geometry_msgs/msg/WrenchStamped",
+    geometry_msgs::Point => "geometry_msgs/msg/Point",
+    geometry_msgs::Quaternion => "geometry_msgs/msg/Quaternion",
+    geometry_msgs::Pose => "geometry_msgs/msg/Pose",
+    geometry_msgs::PoseStamped => "geometry_msgs/msg/PoseStamped",
+    std_msgs::Empty => "std_msgs/msg/Empty",
+    crtk_msgs::OperatingState => "crtk_msgs/msg/OperatingState",
     sensor_msgs::JointState => "sensor_msgs/msg/JointState",
     sensor_msgs::CompressedImage => "sensor_msgs/msg/CompressedImage",
     sensor_msgs::CompressedImageRef<'_> => "sensor_msgs/msg/CompressedImage",

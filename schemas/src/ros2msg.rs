@@ -23,6 +23,22 @@ pub const VECTOR3: &str = "float64 x\nfloat64 y\nfloat64 z\n";
 pub const WRENCH: &str = "Vector3  force\nVector3  torque\n";
 /// `geometry_msgs/msg/WrenchStamped`.
 pub const WRENCH_STAMPED: &str = "std_msgs/Header header\nWrench wrench\n";
+/// `geometry_msgs/msg/Point`.
+pub const POINT: &str = "float64 x\nfloat64 y\nfloat64 z\n";
+/// `geometry_msgs/msg/Quaternion`.
+pub const QUATERNION: &str = "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n";
+/// `geometry_msgs/msg/Pose`.
+pub const POSE: &str = "Point position\nQuaternion orientation\n";
+/// `geometry_msgs/msg/PoseStamped`.
+pub const POSE_STAMPED: &str = "std_msgs/Header header\nPose pose\n";
+/// `std_msgs/msg/Empty`: no fields in the `.msg`.
+pub const EMPTY: &str = "";
+/// `crtk_msgs/msg/OperatingState` (`collaborative-robotics/crtk_msgs`), comments
+/// stripped.
+pub const OPERATING_STATE: &str = "std_msgs/Header header\n\
+string          state\n\
+bool            is_homed\n\
+bool            is_busy\n";
 /// `sensor_msgs/msg/JointState`.
 pub const JOINT_STATE: &str = "std_msgs/Header header\n\
 string[] name\n\
@@ -69,6 +85,12 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
     ("geometry_msgs/msg/Vector3", VECTOR3),
     ("geometry_msgs/msg/Wrench", WRENCH),
     ("geometry_msgs/msg/WrenchStamped", WRENCH_STAMPED),
+    ("geometry_msgs/msg/Point", POINT),
+    ("geometry_msgs/msg/Quaternion", QUATERNION),
+    ("geometry_msgs/msg/Pose", POSE),
+    ("geometry_msgs/msg/PoseStamped", POSE_STAMPED),
+    ("std_msgs/msg/Empty", EMPTY),
+    ("crtk_msgs/msg/OperatingState", OPERATING_STATE),
     ("sensor_msgs/msg/JointState", JOINT_STATE),
     ("sensor_msgs/msg/CompressedImage", COMPRESSED_IMAGE),
     ("sensor_msgs/msg/Image", IMAGE),

@@ -140,6 +140,33 @@ pub struct DvrkConfig {
     pub period_s: f64,
     /// One entry per streamer.
     pub streamers: Vec<StreamerConfig>,
+    /// Arms served over ROS 2 (dvrk_ros2's CRTK topics over DDS), one entry per arm.
+    pub ros2: Vec<Ros2ArmConfig>,
+}
+
+/// One arm served as dvrk_ros2 serves it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Ros2ArmConfig {
+    /// Arm: "PSM1" or "PSM2".
+    pub arm: String,
+    /// ROS namespace of its topics, without slashes (dvrk_ros2: the arm's name).
+    pub namespace: String,
+    /// DDS domain (`ROS_DOMAIN_ID`).
+    pub domain_id: u16,
+    /// Fault-injection device key (`silence` stops the arm's publishers).
+    pub fault_key: String,
+}
+
+impl Default for Ros2ArmConfig {
+    fn default() -> Self {
+        Ros2ArmConfig {
+            arm: "PSM1".into(),
+            namespace: "PSM1".into(),
+            domain_id: 0,
+            fault_key: "psm1".into(),
+        }
+    }
 }
 
 impl Default for DvrkConfig {
@@ -153,6 +180,7 @@ impl Default for DvrkConfig {
                 StreamerConfig::new("teleopPSM1", "PSM1", "psm1_teleop", "127.0.0.1:48061"),
                 StreamerConfig::new("teleopPSM2", "PSM2", "psm2_teleop", "127.0.0.1:48062"),
             ],
+            ros2: Vec::new(),
         }
     }
 }

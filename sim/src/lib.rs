@@ -20,6 +20,8 @@ pub mod camera;
 pub mod config;
 pub mod control;
 pub mod dvrk;
+#[cfg(feature = "ros2")]
+pub mod dvrk_ros2;
 pub mod error;
 pub mod expert;
 pub mod faults;

@@ -81,6 +81,16 @@ impl Sim {
                 sim.threads.push(t);
                 sim.ports.streamers.push(port);
             }
+            for rc in &scenario.dvrk.ros2 {
+                #[cfg(feature = "ros2")]
+                sim.threads
+                    .push(crate::dvrk_ros2::spawn(shared.clone(), rc)?);
+                #[cfg(not(feature = "ros2"))]
+                return Err(SimError::Config(format!(
+                    "{}: ROS 2 arms need the simulator's ros2 feature",
+                    rc.arm
+                )));
+            }
         }
         if scenario.camera.enabled {
             let (t, addr) = crate::camera::spawn(shared.clone())?;

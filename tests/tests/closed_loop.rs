@@ -175,9 +175,20 @@ fn runner_commands_move_the_simulated_arm_and_are_recorded() {
 /// F/T tared at every start (the board's 1.47 N weight must not read as tool force).
 #[test]
 fn rollouts_are_daq_episodes_judged_by_the_simulator() {
+    rollouts_judged("roll", "streamer", 2);
+}
+
+/// The same over ROS 2: the simulated dVRK serves dvrk_ros2's CRTK topics, daq's ROS 2
+/// transport fills the rings the runner reads and publishes its servo_jp.
+#[test]
+fn a_rollout_over_ros2_is_a_judged_daq_episode() {
+    rollouts_judged("rollros", "ros2", 1);
+}
+
+fn rollouts_judged(tag: &str, arms: &str, n: u32) {
     let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
     let out = tempfile::tempdir().unwrap();
-    let session = format!("roll{}", std::process::id());
+    let session = format!("{tag}{}", std::process::id());
     let daq = spawn_daq(
         &session,
         out.path(),
@@ -189,6 +200,8 @@ fn rollouts_are_daq_episodes_judged_by_the_simulator() {
             "--no-tui",
             "--seed",
             "40",
+            "--sim-arms",
+            arms,
         ],
     );
     let (sp1, sp2) = start_pose(&session);
@@ -197,14 +210,14 @@ fn rollouts_are_daq_episodes_judged_by_the_simulator() {
     let dir = out.path().join(&session);
     let opts = policy::rollout::RolloutOptions {
         session_dir: dir.clone(),
-        rollouts: 2,
+        rollouts: n,
         seconds: 1.0,
     };
     let stop = AtomicBool::new(false);
     let mut seen = Vec::new();
     let results =
         policy::rollout::rollouts(&p, 5, &cfg, &opts, &stop, |r| seen.push(r.rollout)).unwrap();
-    assert_eq!(seen, vec![0, 1]);
+    assert_eq!(seen, (0..n).collect::<Vec<_>>());
     let ctl = policy::rollout::DaqControl::connect(&dir, Duration::from_secs(5)).unwrap();
     assert!(ctl.send("quit").unwrap().starts_with("ok"));
     let o = daq.wait_with_output().unwrap();
@@ -216,7 +229,7 @@ fn rollouts_are_daq_episodes_judged_by_the_simulator() {
 
     let idx: schemas::recording::SessionIndex =
         serde_json::from_slice(&std::fs::read(dir.join("session.json")).unwrap()).unwrap();
-    assert_eq!(idx.episodes.len(), 2);
+    assert_eq!(idx.episodes.len(), n as usize);
     assert_eq!(idx.tissue, "unseen");
     for (r, e) in results.iter().zip(&idx.episodes) {
         assert_eq!(r.episode, Some(e.episode));

@@ -232,8 +232,12 @@ pub struct PsmStats {
     pub commands_lost: AtomicU64,
     /// Gaps in the runner's `seq`.
     pub command_seq_gaps: AtomicU64,
-    /// Commands dropped because no streamer port was known yet.
+    /// Commands dropped because no streamer port was known yet (ROS 2: no dVRK
+    /// subscribed to the command topic yet).
     pub commands_no_peer: AtomicU64,
+    /// Commands not sent because the arm's last operating state was not ENABLED (or
+    /// none had arrived): ROS 2 transport.
+    pub commands_not_enabled: AtomicU64,
     pub send_errors: AtomicU64,
 }
 
@@ -266,6 +270,7 @@ pub struct PsmStatsSnapshot {
     pub commands_lost: u64,
     pub command_seq_gaps: u64,
     pub commands_no_peer: u64,
+    pub commands_not_enabled: u64,
     pub send_errors: u64,
 }
 
@@ -299,6 +304,7 @@ impl PsmStats {
             commands_lost: g(&self.commands_lost),
             command_seq_gaps: g(&self.command_seq_gaps),
             commands_no_peer: g(&self.commands_no_peer),
+            commands_not_enabled: g(&self.commands_not_enabled),
             send_errors: g(&self.send_errors),
         }
     }
@@ -315,7 +321,7 @@ impl PsmStats {
 }
 
 #[inline]
-fn inc(a: &AtomicU64, n: u64) {
+pub(crate) fn inc(a: &AtomicU64, n: u64) {
     a.fetch_add(n, Ordering::Relaxed);
 }
 
@@ -500,6 +506,13 @@ impl PsmDecoder {
             Err(ParseError::UnknownKey) => return inc(&s.unknown, 1),
             Err(_) => return inc(&s.malformed, 1),
         };
+        self.telemetry(msg, t_ns, rings);
+    }
+
+    /// Handles one parsed telemetry message that arrived at `t_ns`, from either
+    /// transport (a streamer datagram, or a ROS 2 topic sample).
+    pub fn telemetry(&mut self, msg: Telemetry, t_ns: u64, rings: &mut PsmRings) {
+        let s = &*self.stats;
         s.last_arrival_ns.store(t_ns, Ordering::Relaxed);
         match msg {
             Telemetry::JawMeasuredJs(m) => self.jaw(m, true),
@@ -923,6 +936,71 @@ fn report(
     }
 }
 
+/// The checks every command read from the runner's ring passes before it is sent to
+/// the arm, whatever the transport: counted sequence gaps, this arm's only, a known
+/// kind, not stale.
+pub(crate) struct CommandGate {
+    arm: Arm,
+    max_age_ns: Option<u64>,
+    last_seq: Option<u64>,
+}
+
+impl CommandGate {
+    pub(crate) fn new(arm: Arm, max_age: Option<Duration>) -> Self {
+        CommandGate {
+            arm,
+            max_age_ns: max_age.map(nanos),
+            last_seq: None,
+        }
+    }
+
+    /// The command and its kind if it is to be sent; otherwise counted and `None`.
+    pub(crate) fn admit(
+        &mut self,
+        r: crate::ring::Received<CommandSample>,
+        stats: &PsmStats,
+    ) -> Option<(CommandSample, CommandKind)> {
+        inc(&stats.commands_read, 1);
+        if r.lost_before > 0 {
+            inc(&stats.commands_lost, r.lost_before);
+        }
+        let c = r.sample;
+        // The producer numbers the ring's commands for both arms in one sequence: a gap
+        // is judged over all of them, before the other arm's are passed over (judged
+        // per arm, every command of a two-arm runner looked like a gap).
+        if let Some(prev) = self.last_seq {
+            if c.seq > prev.wrapping_add(1) {
+                inc(&stats.command_seq_gaps, c.seq - prev - 1);
+            }
+        }
+        self.last_seq = Some(c.seq);
+        match c.arm() {
+            Some(a) if a == self.arm => {}
+            Some(_) => {
+                inc(&stats.commands_other_arm, 1);
+                return None;
+            }
+            None => {
+                inc(&stats.commands_rejected, 1);
+                return None;
+            }
+        }
+        let Some(kind) = c.kind() else {
+            inc(&stats.commands_rejected, 1);
+            return None;
+        };
+        if kind != CommandKind::Hold {
+            if let Some(age) = self.max_age_ns {
+                if mono_now_ns().saturating_sub(c.t_mono_ns) > age {
+                    inc(&stats.commands_stale, 1);
+                    return None;
+                }
+            }
+        }
+        Some((c, kind))
+    }
+}
+
 fn command_loop(
     cfg: PsmConfig,
     sock: UdpSocket,
@@ -931,47 +1009,12 @@ fn command_loop(
     control: Arc<Control>,
 ) {
     let mut buf = [0u8; MAX_COMMAND];
-    let max_age = cfg.max_command_age.map(nanos);
-    let mut last_seq: Option<u64> = None;
+    let mut gate = CommandGate::new(cfg.arm, cfg.max_command_age);
     while !control.stop.load(Ordering::Relaxed) {
         while let Some(r) = cmds.input.try_next() {
-            inc(&stats.commands_read, 1);
-            if r.lost_before > 0 {
-                inc(&stats.commands_lost, r.lost_before);
-            }
-            let c = r.sample;
-            // The producer numbers the ring's commands for both arms in one sequence: a
-            // gap is judged over all of them, before the other arm's are passed over
-            // (judged per arm, every command of a two-arm runner looked like a gap).
-            if let Some(prev) = last_seq {
-                if c.seq > prev.wrapping_add(1) {
-                    inc(&stats.command_seq_gaps, c.seq - prev - 1);
-                }
-            }
-            last_seq = Some(c.seq);
-            match c.arm() {
-                Some(a) if a == cfg.arm => {}
-                Some(_) => {
-                    inc(&stats.commands_other_arm, 1);
-                    continue;
-                }
-                None => {
-                    inc(&stats.commands_rejected, 1);
-                    continue;
-                }
-            }
-            let Some(kind) = c.kind() else {
-                inc(&stats.commands_rejected, 1);
+            let Some((c, _)) = gate.admit(r, &stats) else {
                 continue;
             };
-            if kind != CommandKind::Hold {
-                if let Some(age) = max_age {
-                    if mono_now_ns().saturating_sub(c.t_mono_ns) > age {
-                        inc(&stats.commands_stale, 1);
-                        continue;
-                    }
-                }
-            }
             let Some(n) = format_command(&c, &mut buf) else {
                 inc(&stats.commands_rejected, 1);
                 continue;

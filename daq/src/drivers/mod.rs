@@ -13,6 +13,8 @@
 pub mod ati;
 pub mod camera;
 pub mod dvrk;
+#[cfg(feature = "ros2")]
+pub mod dvrk_ros2;
 pub mod http;
 pub(crate) mod net;
 

@@ -172,7 +172,7 @@ impl Recorder {
                 c_state: StreamCounters::new(&format!("/{n}/operating_state"), 0.0),
                 c_sent: StreamCounters::new(&format!("/{n}/servo_jp"), 0.0),
                 stats: a.stats.clone(),
-                hw: a.local.to_string(),
+                hw: a.endpoint.clone(),
                 js: JointState::default(),
                 cmd: CommandSent::default(),
                 state_msg: Default::default(),

@@ -12,9 +12,9 @@ pub mod expert;
 
 pub use episodes::SimEpisodes;
 
-use crate::config::RigConfig;
+use crate::config::{PsmTransport, RigConfig};
 use crate::drivers::dvrk::PsmConfig;
-use crate::rig::{ArmPlan, Rig, RigError, SimulatedWorld};
+use crate::rig::{ArmPlan, ArmTransport, Rig, RigError, SimulatedWorld};
 use schemas::Arm;
 use std::net::SocketAddr;
 use std::path::Path;
@@ -27,6 +27,23 @@ pub struct SimOptions {
     pub ati_rate_hz: f64,
     /// Serve and record the simulated stereo camera (MJPEG over HTTP).
     pub camera: bool,
+    /// How the arms are reached: sawSocketStreamer or ROS 2.
+    pub arms: crate::config::PsmTransport,
+}
+
+/// The simulated arms' ROS 2 namespace prefix: this process's own, so that simulators
+/// of other processes (tests run side by side) in the same domain are not heard.
+fn sim_namespace(arm: Arm) -> String {
+    format!("forceact_sim_{}/{}", std::process::id(), arm.name())
+}
+
+/// The ROS domain of the simulated arms: the environment's, as ROS 2 tools take it.
+fn sim_domain() -> u16 {
+    std::env::var("ROS_DOMAIN_ID")
+        .ok()
+        .and_then(|d| d.trim().parse().ok())
+        .filter(|d| *d <= 232)
+        .unwrap_or(0)
 }
 
 /// Starts the simulator in this process and the drivers against it.
@@ -35,15 +52,21 @@ pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, R
     let arms = [Arm::Psm1, Arm::Psm2]
         .into_iter()
         .map(|arm| {
-            let mut pc = PsmConfig::new(arm, lo(0), lo(0).ip());
-            pc.max_command_age = Some(Duration::from_millis(100));
-            ArmPlan {
-                cfg: pc,
+            let transport = match opts.arms {
+                PsmTransport::Streamer => {
+                    let mut pc = PsmConfig::new(arm, lo(0), lo(0).ip());
+                    pc.max_command_age = Some(Duration::from_millis(100));
+                    ArmTransport::Streamer(pc)
+                }
+                PsmTransport::Ros2 => ros2_arm(arm)?,
+            };
+            Ok(ArmPlan {
+                transport,
                 forward: true,
                 expected_hz: 100.0,
-            }
+            })
         })
-        .collect();
+        .collect::<Result<Vec<_>, RigError>>()?;
     let opts = opts.clone();
     let rt_priority = cfg.session.rt_priority;
     Rig::assemble(cfg, session, arms, move |psm_locals| {
@@ -83,13 +106,29 @@ pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, R
     })
 }
 
+/// The ROS 2 driver of a simulated arm.
+#[cfg(feature = "ros2")]
+fn ros2_arm(arm: Arm) -> Result<ArmTransport, RigError> {
+    let mut rc = crate::drivers::dvrk_ros2::Ros2PsmConfig::new(arm);
+    rc.namespace = sim_namespace(arm);
+    rc.domain_id = sim_domain();
+    Ok(ArmTransport::Ros2(rc))
+}
+
+#[cfg(not(feature = "ros2"))]
+fn ros2_arm(_: Arm) -> Result<ArmTransport, RigError> {
+    Err(RigError::Sim(
+        "--sim-arms ros2: this daq was built without the ros2 feature".into(),
+    ))
+}
+
 /// The simulator with one streamer per arm, sending to that arm's driver; its device
 /// threads at daq's driver priority (`session.rt_priority`), as hardware would not wait
 /// for the recorder or the policy.
 fn start_simulator(
     opts: &SimOptions,
     rt_priority: i32,
-    psm_locals: &[SocketAddr],
+    psm_locals: &[Option<SocketAddr>],
 ) -> Result<sim::Sim, RigError> {
     let mut sc = sim::config::Scenario::ephemeral();
     sc.rt_priority = rt_priority;
@@ -98,6 +137,17 @@ fn start_simulator(
     sc.dvrk.streamers.clear();
     for (i, local) in psm_locals.iter().enumerate() {
         let n = i + 1;
+        let Some(local) = local else {
+            // Not a streamer: the arm is served over ROS 2.
+            let arm = if i == 0 { Arm::Psm1 } else { Arm::Psm2 };
+            sc.dvrk.ros2.push(sim::config::Ros2ArmConfig {
+                arm: arm.name().into(),
+                namespace: sim_namespace(arm),
+                domain_id: sim_domain(),
+                fault_key: format!("psm{n}"),
+            });
+            continue;
+        };
         // The expert commands through daq's command path, so no teleop streamer.
         sc.dvrk.streamers.push(sim::config::StreamerConfig {
             name: format!("streamerPSM{n}"),

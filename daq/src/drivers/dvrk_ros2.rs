@@ -1,0 +1,598 @@
+//! One dVRK PSM over ROS 2: the CRTK topics `dvrk_ros2` publishes, read and commanded
+//! through DDS in pure Rust (`ros2-client` on RustDDS), with no ROS installation.
+//!
+//! - Subscribed (namespace `/PSM1` by default): `measured_js`, `jaw/measured_js`,
+//!   `setpoint_js`, `jaw/setpoint_js` (`sensor_msgs/msg/JointState`) and
+//!   `operating_state` (`crtk_msgs/msg/OperatingState`). Each sample is stamped on
+//!   arrival and goes through the same decoder as the streamer's datagrams
+//!   ([`PsmDecoder::telemetry`]): the jaw joined to its arm, the header stamp kept as the
+//!   device time (its offset onto `CLOCK_MONOTONIC` estimated the same way), gaps in it
+//!   counted as loss. So the rings are filled exactly as the streamer transport fills
+//!   them, and the runner and host cannot tell which transport was used.
+//! - A JointState with other joint names, or arrays of the wrong length, is counted
+//!   (`wrong_shape`) and dropped; one with a non-finite position is pushed marked invalid
+//!   (`invalid`), as the streamer's `"Valid":false` is.
+//! - Published: `servo_jp` + `jaw/servo_jp`, `move_jp` + `jaw/move_jp`
+//!   (`sensor_msgs/msg/JointState`) and `hold` (`std_msgs/msg/Empty`), for the commands
+//!   that pass the same gate as the streamer's ([`CommandGate`]), and only while the
+//!   arm's last `operating_state` was `ENABLED` (else counted `commands_not_enabled`).
+//! - QoS: subscriptions best effort (they match dvrk_ros2's reliable publishers and any
+//!   best-effort one), volatile, keep last; publishers reliable (they match reliable and
+//!   best-effort subscriptions), volatile.
+//!
+//! RustDDS serialises into a fresh buffer per sample, so unlike the streamer transport
+//! this path allocates per message; the cost is measured beside the streamer's in the
+//! ROS 2 benchmark.
+
+use super::dvrk::{
+    inc, CommandGate, JointStateMsg, OperatingStateMsg, PsmCommands, PsmDecoder, PsmRings,
+    PsmStats, Telemetry, Values,
+};
+use super::{nanos, DriverError};
+use ros2_client::dds::rustdds::mio1;
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{
+    Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile,
+};
+use schemas::clock::mono_now_ns;
+use schemas::msgs::builtin_interfaces::Time;
+use schemas::msgs::crtk_msgs::OperatingState as OperatingStateRos;
+use schemas::msgs::sensor_msgs::JointState;
+use schemas::msgs::std_msgs::{Empty, Header};
+use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
+use schemas::{Arm, CommandKind, CommandSample, OperatingState};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+/// Configuration of one PSM over ROS 2.
+#[derive(Clone, Debug)]
+pub struct Ros2PsmConfig {
+    pub arm: Arm,
+    /// The arm's ROS namespace, without slashes: `PSM1` (dvrk_ros2's default).
+    pub namespace: String,
+    /// The DDS domain (`ROS_DOMAIN_ID`; 0 by default).
+    pub domain_id: u16,
+    /// `measured_js` rate, Hz: what a gap in the header stamps is counted against.
+    pub rate_hz: f64,
+    /// Silence after which a warning is logged.
+    pub stale_after: Duration,
+    /// `servo_jp`/`move_jp` older than this (runner stamp) are not sent.
+    pub max_command_age: Option<Duration>,
+    /// How often the command thread polls the command ring.
+    pub command_poll: Duration,
+    /// Width of each of the two buckets of the clock-offset minimum.
+    pub offset_window: Duration,
+}
+
+impl Ros2PsmConfig {
+    pub fn new(arm: Arm) -> Self {
+        Ros2PsmConfig {
+            arm,
+            namespace: arm.name().to_owned(),
+            domain_id: 0,
+            rate_hz: 100.0,
+            stale_after: Duration::from_millis(200),
+            max_command_age: Some(Duration::from_millis(100)),
+            command_poll: Duration::from_micros(500),
+            offset_window: Duration::from_secs(10),
+        }
+    }
+
+    /// `/PSM1` + `jaw/measured_js` → the ROS name.
+    fn name(&self, topic: &str) -> Result<Name, String> {
+        let (sub, base) = match topic.rsplit_once('/') {
+            Some((sub, base)) => (format!("/{}/{sub}", self.namespace), base),
+            None => (format!("/{}", self.namespace), topic),
+        };
+        Name::new(&sub, base).map_err(|e| format!("{sub}/{base}: not a ROS name ({e:?})"))
+    }
+}
+
+/// The QoS of the subscriptions: best effort matches reliable and best-effort writers.
+fn reader_qos() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability_best_effort()
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 32 })
+}
+
+/// The QoS of the command publishers: reliable matches reliable and best-effort readers.
+fn writer_qos() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(5)))
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 8 })
+}
+
+struct Control {
+    stop: AtomicBool,
+    /// The arm's last operating state as an [`OperatingState`] code (0: none yet).
+    state: AtomicU32,
+}
+
+type Sub<M> = ros2_client::dds::Subscription<M>;
+type Pub<M> = ros2_client::dds::Publisher<M>;
+
+struct Subs {
+    measured: Sub<JointState>,
+    jaw_measured: Sub<JointState>,
+    setpoint: Sub<JointState>,
+    jaw_setpoint: Sub<JointState>,
+    state: Sub<OperatingStateRos>,
+}
+
+struct Pubs {
+    servo_jp: Pub<JointState>,
+    jaw_servo_jp: Pub<JointState>,
+    move_jp: Pub<JointState>,
+    jaw_move_jp: Pub<JointState>,
+    hold: Pub<Empty>,
+}
+
+/// A running PSM driver over ROS 2: a telemetry thread, and a command thread when a
+/// command path was given. Dropping it stops and joins both.
+pub struct Ros2PsmDriver {
+    arm: Arm,
+    stats: Arc<PsmStats>,
+    control: Arc<Control>,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl Ros2PsmDriver {
+    /// Joins the DDS domain, creates the topics and starts the threads. The dVRK need
+    /// not be running yet: DDS discovery matches it when it appears.
+    pub fn start(
+        cfg: Ros2PsmConfig,
+        rings: PsmRings,
+        commands: Option<PsmCommands>,
+    ) -> Result<Self, DriverError> {
+        let device = format!(
+            "dVRK {} over ROS 2 (/{}, domain {})",
+            cfg.arm.name(),
+            cfg.namespace,
+            cfg.domain_id
+        );
+        let err = |msg: String| DriverError::Config {
+            device: device.clone(),
+            msg,
+        };
+        let ctx = Context::with_options(ContextOptions::new().domain_id(cfg.domain_id))
+            .map_err(|e| err(format!("cannot join the DDS domain: {e:?}")))?;
+        let node_name = format!(
+            "forceact_daq_{}",
+            cfg.namespace.to_lowercase().replace('/', "_")
+        );
+        let mut node = ctx
+            .new_node(
+                NodeName::new("/", &node_name).map_err(|e| err(format!("{e:?}")))?,
+                NodeOptions::new().enable_rosout(false),
+            )
+            .map_err(|e| err(format!("cannot create the ROS node: {e:?}")))?;
+        let joint_state = || MessageTypeName::new("sensor_msgs", "JointState");
+        let (rq, wq) = (reader_qos(), writer_qos());
+        let mut sub_js = |topic: &str| -> Result<Sub<JointState>, DriverError> {
+            let t = node
+                .create_topic(&cfg.name(topic).map_err(err)?, joint_state(), &rq)
+                .map_err(|e| err(format!("topic {topic}: {e:?}")))?;
+            node.create_subscription(&t, None)
+                .map_err(|e| err(format!("subscribing to {topic}: {e:?}")))
+        };
+        let measured = sub_js("measured_js")?;
+        let jaw_measured = sub_js("jaw/measured_js")?;
+        let setpoint = sub_js("setpoint_js")?;
+        let jaw_setpoint = sub_js("jaw/setpoint_js")?;
+        let state_topic = node
+            .create_topic(
+                &cfg.name("operating_state").map_err(err)?,
+                MessageTypeName::new("crtk_msgs", "OperatingState"),
+                &rq,
+            )
+            .map_err(|e| err(format!("topic operating_state: {e:?}")))?;
+        let state = node
+            .create_subscription(&state_topic, None)
+            .map_err(|e| err(format!("subscribing to operating_state: {e:?}")))?;
+        let subs = Subs {
+            measured,
+            jaw_measured,
+            setpoint,
+            jaw_setpoint,
+            state,
+        };
+        let pubs = match &commands {
+            None => None,
+            Some(_) => {
+                let mut pub_js = |topic: &str| -> Result<Pub<JointState>, DriverError> {
+                    let t = node
+                        .create_topic(&cfg.name(topic).map_err(err)?, joint_state(), &wq)
+                        .map_err(|e| err(format!("topic {topic}: {e:?}")))?;
+                    node.create_publisher(&t, None)
+                        .map_err(|e| err(format!("publishing {topic}: {e:?}")))
+                };
+                let servo_jp = pub_js("servo_jp")?;
+                let jaw_servo_jp = pub_js("jaw/servo_jp")?;
+                let move_jp = pub_js("move_jp")?;
+                let jaw_move_jp = pub_js("jaw/move_jp")?;
+                let hold_topic = node
+                    .create_topic(
+                        &cfg.name("hold").map_err(err)?,
+                        MessageTypeName::new("std_msgs", "Empty"),
+                        &wq,
+                    )
+                    .map_err(|e| err(format!("topic hold: {e:?}")))?;
+                let hold = node
+                    .create_publisher(&hold_topic, None)
+                    .map_err(|e| err(format!("publishing hold: {e:?}")))?;
+                Some(Pubs {
+                    servo_jp,
+                    jaw_servo_jp,
+                    move_jp,
+                    jaw_move_jp,
+                    hold,
+                })
+            }
+        };
+
+        let stats = Arc::new(PsmStats::default());
+        let control = Arc::new(Control {
+            stop: AtomicBool::new(false),
+            state: AtomicU32::new(0),
+        });
+        let spawn_err = |source| DriverError::Spawn {
+            device: device.clone(),
+            source,
+        };
+        let mut threads = Vec::new();
+        if let (Some(cmds), Some(pubs)) = (commands, pubs) {
+            let (cfg, stats, control) = (cfg.clone(), stats.clone(), control.clone());
+            threads.push(
+                std::thread::Builder::new()
+                    .name(format!("ros2-{}-cmd", cfg.arm.name().to_lowercase()))
+                    .spawn(move || {
+                        super::enter_driver_thread();
+                        command_loop(cfg, pubs, cmds, stats, control)
+                    })
+                    .map_err(spawn_err)?,
+            );
+        }
+        let th = {
+            let (cfg, stats, ctl) = (cfg.clone(), stats.clone(), control.clone());
+            std::thread::Builder::new()
+                .name(format!("ros2-{}", cfg.arm.name().to_lowercase()))
+                .spawn(move || {
+                    super::enter_driver_thread();
+                    // The node and the context live as long as the telemetry thread.
+                    let _keep = (node, ctx);
+                    telemetry_loop(cfg, subs, rings, stats, ctl)
+                })
+                .map_err(spawn_err)
+        };
+        match th {
+            Ok(t) => threads.push(t),
+            Err(e) => {
+                control.stop.store(true, Ordering::Release);
+                for t in threads.drain(..) {
+                    let _ = t.join();
+                }
+                return Err(e);
+            }
+        }
+        Ok(Ros2PsmDriver {
+            arm: cfg.arm,
+            stats,
+            control,
+            threads,
+        })
+    }
+
+    pub fn stats(&self) -> &Arc<PsmStats> {
+        &self.stats
+    }
+
+    pub fn is_running(&self) -> bool {
+        !self.threads.is_empty() && self.threads.iter().all(|t| !t.is_finished())
+    }
+
+    /// Stops and joins the threads.
+    pub fn stop(mut self) -> Result<super::dvrk::PsmStatsSnapshot, DriverError> {
+        self.shutdown()?;
+        Ok(self.stats.snapshot())
+    }
+
+    fn shutdown(&mut self) -> Result<(), DriverError> {
+        self.control.stop.store(true, Ordering::Release);
+        let mut panicked = false;
+        for t in self.threads.drain(..) {
+            panicked |= t.join().is_err();
+        }
+        if panicked {
+            return Err(DriverError::Panicked {
+                device: format!("dVRK {} over ROS 2", self.arm.name()),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Ros2PsmDriver {
+    fn drop(&mut self) {
+        let _ = self.shutdown();
+    }
+}
+
+/// Seconds of a ROS time.
+fn seconds(t: Time) -> f64 {
+    t.sec as f64 + t.nanosec as f64 * 1e-9
+}
+
+/// A ROS array as the decoder's: empty is "not sent" (NaN), more than 8 is no shape.
+fn values(v: &[f64]) -> Result<Option<Values>, ()> {
+    if v.is_empty() {
+        return Ok(None);
+    }
+    Values::from_slice(v).map(Some).map_err(drop)
+}
+
+/// A JointState as the decoder's message, if its names are those expected (or absent).
+fn joint_msg<'a>(m: &JointState, names: &[&str]) -> Option<JointStateMsg<'a>> {
+    if !m.name.is_empty() && !m.name.iter().map(String::as_str).eq(names.iter().copied()) {
+        return None;
+    }
+    let timestamp = seconds(m.header.stamp);
+    Some(JointStateMsg {
+        name: None,
+        position: values(&m.position).ok()?,
+        velocity: values(&m.velocity).ok()?,
+        effort: values(&m.effort).ok()?,
+        timestamp,
+        valid: timestamp > 0.0 && m.position.iter().all(|p| p.is_finite()),
+    })
+}
+
+fn telemetry_loop(
+    cfg: Ros2PsmConfig,
+    subs: Subs,
+    mut rings: PsmRings,
+    stats: Arc<PsmStats>,
+    control: Arc<Control>,
+) {
+    let mut dec = PsmDecoder::new(stats.clone(), cfg.offset_window).with_rate_hz(cfg.rate_hz);
+    let mut subs = subs;
+    let mut poll = match mio1::Poll::new() {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!(arm = cfg.arm.name(), "ROS 2: cannot create the poller: {e}");
+            return;
+        }
+    };
+    let readable = mio1::Interest::READABLE;
+    let reg = poll.registry();
+    let registered = [
+        reg.register(&mut subs.measured, mio1::Token(0), readable),
+        reg.register(&mut subs.jaw_measured, mio1::Token(1), readable),
+        reg.register(&mut subs.setpoint, mio1::Token(2), readable),
+        reg.register(&mut subs.jaw_setpoint, mio1::Token(3), readable),
+        reg.register(&mut subs.state, mio1::Token(4), readable),
+    ];
+    if let Some(Err(e)) = registered.into_iter().find(|r| r.is_err()) {
+        tracing::error!(
+            arm = cfg.arm.name(),
+            "ROS 2: cannot wait on the topics: {e}"
+        );
+        return;
+    }
+    let mut events = mio1::Events::with_capacity(16);
+    let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
+    let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
+    let stale_ns = nanos(cfg.stale_after);
+    let mut next_report = mono_now_ns() + 1_000_000_000;
+    let mut silent_logged = false;
+    while !control.stop.load(Ordering::Relaxed) {
+        if poll
+            .poll(&mut events, Some(Duration::from_millis(50)))
+            .is_err()
+        {
+            inc(&stats.recv_errors, 1);
+        }
+        // The jaws first, as the streamer sends them, so an arm sample joins the jaw
+        // of its own period; then the arms; then the state.
+        for (sub, names, jaw, measured) in [
+            (&subs.jaw_measured, jaw_names, true, true),
+            (&subs.jaw_setpoint, jaw_names, true, false),
+            (&subs.measured, arm_names, false, true),
+            (&subs.setpoint, arm_names, false, false),
+        ] {
+            loop {
+                let m = match sub.take() {
+                    Ok(Some((m, _))) => m,
+                    Ok(None) => break,
+                    Err(_) => {
+                        inc(&stats.malformed, 1);
+                        continue;
+                    }
+                };
+                let t = mono_now_ns();
+                inc(&stats.datagrams, 1);
+                let Some(msg) = joint_msg(&m, names) else {
+                    inc(&stats.wrong_shape, 1);
+                    continue;
+                };
+                let msg = match (jaw, measured) {
+                    (true, true) => Telemetry::JawMeasuredJs(msg),
+                    (true, false) => Telemetry::JawSetpointJs(msg),
+                    (false, true) => Telemetry::MeasuredJs(msg),
+                    (false, false) => Telemetry::SetpointJs(msg),
+                };
+                dec.telemetry(msg, t, &mut rings);
+            }
+        }
+        loop {
+            let m = match subs.state.take() {
+                Ok(Some((m, _))) => m,
+                Ok(None) => break,
+                Err(_) => {
+                    inc(&stats.malformed, 1);
+                    continue;
+                }
+            };
+            let t = mono_now_ns();
+            inc(&stats.datagrams, 1);
+            let code = OperatingState::from_crtk(&m.state).map_or(0, |s| s as u32);
+            control.state.store(code, Ordering::Release);
+            let msg = OperatingStateMsg {
+                state: &m.state,
+                sub_state: None,
+                is_homed: m.is_homed,
+                is_busy: m.is_busy,
+                timestamp: seconds(m.header.stamp),
+                valid: true,
+            };
+            dec.telemetry(Telemetry::OperatingState(msg), t, &mut rings);
+        }
+        let now = mono_now_ns();
+        rings.measured.beat(now);
+        rings.setpoint.beat(now);
+        rings.state.beat(now);
+        if now >= next_report {
+            next_report = now + 1_000_000_000;
+            let last = stats.last_arrival_ns.load(Ordering::Relaxed);
+            if now.saturating_sub(last) > stale_ns {
+                if !silent_logged {
+                    silent_logged = true;
+                    tracing::warn!(arm = cfg.arm.name(), namespace = %cfg.namespace,
+                        domain = cfg.domain_id,
+                        "dVRK over ROS 2: nothing on /{}/measured_js; is dvrk_ros2 running \
+                         in this domain?", cfg.namespace);
+                }
+            } else {
+                silent_logged = false;
+            }
+        }
+    }
+    tracing::info!(arm = cfg.arm.name(), stats = ?stats.snapshot(), "dVRK ROS 2 driver stopped");
+}
+
+/// The ROS time now (the wall clock), for the commands' headers.
+fn ros_now() -> Time {
+    let ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    Time::from_ns(ns)
+}
+
+fn joint_command(names: &[&str], position: &[f64]) -> JointState {
+    JointState {
+        header: Header {
+            stamp: ros_now(),
+            frame_id: String::new(),
+        },
+        name: names.iter().map(|n| (*n).to_owned()).collect(),
+        position: position.to_vec(),
+        velocity: Vec::new(),
+        effort: Vec::new(),
+    }
+}
+
+fn command_loop(
+    cfg: Ros2PsmConfig,
+    pubs: Pubs,
+    mut cmds: PsmCommands,
+    stats: Arc<PsmStats>,
+    control: Arc<Control>,
+) {
+    let mut gate = CommandGate::new(cfg.arm, cfg.max_command_age);
+    let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
+    let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
+    while !control.stop.load(Ordering::Relaxed) {
+        while let Some(r) = cmds.input.try_next() {
+            let Some((c, kind)) = gate.admit(r, &stats) else {
+                continue;
+            };
+            if control.state.load(Ordering::Acquire) != OperatingState::Enabled as u32 {
+                inc(&stats.commands_not_enabled, 1);
+                continue;
+            }
+            if !send(&pubs, &c, kind, arm_names, jaw_names) {
+                inc(&stats.commands_rejected, 1);
+                continue;
+            }
+            cmds.sent.push(&c);
+            inc(&stats.commands_sent, 1);
+        }
+        cmds.sent.beat(mono_now_ns());
+        std::thread::sleep(cfg.command_poll);
+    }
+}
+
+/// Publishes one command; false when its position is not finite (nothing sent).
+fn send(pubs: &Pubs, c: &CommandSample, kind: CommandKind, arm: &[&str], jaw: &[&str]) -> bool {
+    let p = &c.position;
+    let (joints, gripper) = match kind {
+        CommandKind::Hold => {
+            return pubs.hold.publish(Empty::default()).is_ok();
+        }
+        CommandKind::ServoJp => (&pubs.servo_jp, &pubs.jaw_servo_jp),
+        CommandKind::MoveJp => (&pubs.move_jp, &pubs.jaw_move_jp),
+    };
+    if !p[..=PSM_JAW].iter().all(|x| x.is_finite()) {
+        return false;
+    }
+    let a = joints.publish(joint_command(arm, &p[..PSM_JAW])).is_ok();
+    let j = gripper
+        .publish(joint_command(jaw, &p[PSM_JAW..=PSM_JAW]))
+        .is_ok();
+    a && j
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn js(names: &[&str], pos: &[f64], stamp_s: i32) -> JointState {
+        JointState {
+            header: Header {
+                stamp: Time {
+                    sec: stamp_s,
+                    nanosec: 500_000_000,
+                },
+                frame_id: String::new(),
+            },
+            name: names.iter().map(|s| s.to_string()).collect(),
+            position: pos.to_vec(),
+            velocity: Vec::new(),
+            effort: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_joint_state_becomes_the_decoders_message_or_is_refused() {
+        let arm = &PSM_JOINT_NAMES[..PSM_JAW];
+        let m = joint_msg(&js(arm, &[0.1; 6], 12), arm).unwrap();
+        assert_eq!(m.timestamp, 12.5);
+        assert!(m.valid);
+        assert_eq!(m.position.as_deref(), Some(&[0.1; 6][..]));
+        assert_eq!(m.velocity, None, "an empty array is 'not sent'");
+        // No names is accepted (the order is the convention); other names are not.
+        assert!(joint_msg(&js(&[], &[0.1; 6], 1), arm).is_some());
+        assert!(joint_msg(&js(&["a", "b", "c", "d", "e", "f"], &[0.1; 6], 1), arm).is_none());
+        // Too long for the decoder's arrays: refused, not truncated.
+        assert!(joint_msg(&js(&[], &[0.0; 9], 1), arm).is_none());
+        // A NaN or no stamp: pushed, marked invalid.
+        assert!(!joint_msg(&js(arm, &[f64::NAN; 6], 1), arm).unwrap().valid);
+        let mut z = js(arm, &[0.0; 6], 0);
+        z.header.stamp = Time::default();
+        assert!(!joint_msg(&z, arm).unwrap().valid, "no stamp");
+    }
+
+    #[test]
+    fn topic_names_are_under_the_arms_namespace() {
+        let c = Ros2PsmConfig::new(Arm::Psm2);
+        let n = c.name("jaw/servo_jp").unwrap();
+        assert_eq!(n.to_string(), "/PSM2/jaw/servo_jp");
+        assert_eq!(
+            c.name("measured_js").unwrap().to_string(),
+            "/PSM2/measured_js"
+        );
+    }
+}

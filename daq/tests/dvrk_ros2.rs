@@ -1,0 +1,199 @@
+//! The ROS 2 arm driver against a peer node on loopback DDS (a `ros2-client` node of
+//! this test playing dvrk_ros2): what it publishes lands in the rings as the streamer's
+//! telemetry does, bad samples are counted and dropped, and commands go out only while
+//! the arm says ENABLED, exactly as they were put in the command ring.
+#![cfg(feature = "ros2")]
+
+use daq::drivers::dvrk::{PsmCommands, PsmRings};
+use daq::drivers::dvrk_ros2::{Ros2PsmConfig, Ros2PsmDriver};
+use daq::ring::{Producer, Start};
+use ros2_client::dds::{Publisher, Subscription};
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{Context, MessageTypeName, Name, NodeName, NodeOptions, QosProfile};
+use schemas::msgs::builtin_interfaces::Time;
+use schemas::msgs::crtk_msgs::OperatingState;
+use schemas::msgs::sensor_msgs::JointState;
+use schemas::msgs::std_msgs::Header;
+use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
+use schemas::{Arm, CommandKind, CommandSample, JointSample};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+fn js(names: &[&str], pos: &[f64], t_s: f64) -> JointState {
+    JointState {
+        header: Header {
+            stamp: Time::from_ns((t_s * 1e9) as u64),
+            frame_id: String::new(),
+        },
+        name: names.iter().map(|n| n.to_string()).collect(),
+        position: pos.to_vec(),
+        velocity: vec![0.0; pos.len()],
+        effort: vec![0.0; pos.len()],
+    }
+}
+
+fn state(s: &str) -> OperatingState {
+    OperatingState {
+        header: Header::default(),
+        state: s.into(),
+        is_homed: true,
+        is_busy: false,
+    }
+}
+
+/// Polls `f` until it gives `Some`, at most `secs` (DDS discovery takes a moment).
+fn until<T>(secs: u64, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
+    let end = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(Instant::now() < end, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
+    let ns = format!("t{}/PSM1", std::process::id());
+    // The peer: dvrk_ros2 as the driver sees it.
+    let ctx = Context::new().unwrap();
+    let mut node = ctx
+        .new_node(
+            NodeName::new("/", "fake_dvrk").unwrap(),
+            NodeOptions::new().enable_rosout(false),
+        )
+        .unwrap();
+    let qos = QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 });
+    let name = |t: &str| match t.rsplit_once('/') {
+        Some((a, b)) => Name::new(&format!("/{ns}/{a}"), b).unwrap(),
+        None => Name::new(&format!("/{ns}"), t).unwrap(),
+    };
+    let jst = || MessageTypeName::new("sensor_msgs", "JointState");
+    let mut publ = |t: &str| -> Publisher<JointState> {
+        let topic = node.create_topic(&name(t), jst(), &qos).unwrap();
+        node.create_publisher(&topic, None).unwrap()
+    };
+    let measured = publ("measured_js");
+    let jaw = publ("jaw/measured_js");
+    let st_topic = node
+        .create_topic(
+            &name("operating_state"),
+            MessageTypeName::new("crtk_msgs", "OperatingState"),
+            &qos,
+        )
+        .unwrap();
+    let op: Publisher<OperatingState> = node.create_publisher(&st_topic, None).unwrap();
+    let mut subscribe = |t: &str| -> Subscription<JointState> {
+        let topic = node.create_topic(&name(t), jst(), &qos).unwrap();
+        node.create_subscription(&topic, None).unwrap()
+    };
+    let servo = subscribe("servo_jp");
+    let jaw_servo = subscribe("jaw/servo_jp");
+
+    // The driver, on heap rings.
+    let measured_ring = Producer::<JointSample>::heap(1024).unwrap();
+    let mut m_reader = measured_ring.handle().reader(Start::Oldest);
+    let state_ring = Producer::heap(64).unwrap();
+    let mut s_reader = state_ring.handle().reader(Start::Oldest);
+    let rings = PsmRings {
+        measured: measured_ring,
+        setpoint: Producer::heap(1024).unwrap(),
+        state: state_ring,
+    };
+    let mut cmd_ring = Producer::<CommandSample>::heap(64).unwrap();
+    let sent = Producer::<CommandSample>::heap(64).unwrap();
+    let mut sent_reader = sent.handle().reader(Start::Oldest);
+    let cmds = PsmCommands {
+        input: cmd_ring.handle().reader(Start::Next),
+        sent,
+    };
+    let mut cfg = Ros2PsmConfig::new(Arm::Psm1);
+    cfg.namespace = ns.clone();
+    let drv = Ros2PsmDriver::start(cfg, rings, Some(cmds)).unwrap();
+    let stats = drv.stats().clone();
+
+    // Discovery: publish until the driver has a sample. Jaw first, as dvrk_ros2's
+    // periods are joined to the latest jaw.
+    let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
+    let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
+    let q = [0.1, -0.2, 0.12, 0.3, -0.4, 0.5];
+    let mut t = 100.0;
+    let first = until(20, "the first joint sample", || {
+        t += 0.01;
+        jaw.publish(js(jaw_names, &[0.7], t)).unwrap();
+        measured.publish(js(arm_names, &q, t)).unwrap();
+        op.publish(state("DISABLED")).unwrap();
+        m_reader.try_next()
+    });
+    assert_eq!(&first.sample.position[..PSM_JAW], &q);
+    assert!((first.sample.device_time_s - t).abs() < 0.02);
+    while m_reader.try_next().is_some() {}
+    until(5, "the DISABLED state", || s_reader.try_next());
+
+    // Wrong names and too many joints: counted, not pushed.
+    let wrong = stats.wrong_shape.load(Ordering::Relaxed);
+    let bad_names = ["a", "b", "c", "d", "e", "f"];
+    measured.publish(js(&bad_names, &q, t + 1.0)).unwrap();
+    measured.publish(js(&[], &[0.0; 9], t + 1.01)).unwrap();
+    until(5, "two wrong-shape counts", || {
+        (stats.wrong_shape.load(Ordering::Relaxed) >= wrong + 2).then_some(())
+    });
+    // A NaN: pushed, marked invalid.
+    measured
+        .publish(js(arm_names, &[f64::NAN; 6], t + 1.02))
+        .unwrap();
+    // Samples of the discovery loop may still be arriving: read up to the NaN one, by
+    // its stamp, and check that neither refused sample was among them.
+    let mut read = Vec::new();
+    let nan = until(5, "the NaN sample", || {
+        let r = m_reader.try_next()?;
+        read.push(r.sample.device_time_s);
+        ((r.sample.device_time_s - (t + 1.02)).abs() < 1e-6).then_some(r)
+    });
+    assert_eq!(nan.sample.valid, 0, "a NaN position is not a valid sample");
+    assert!(
+        !read.iter().any(|d| (d - (t + 1.0)).abs() < 0.005),
+        "a refused sample was pushed: {read:?}"
+    );
+
+    // A command while DISABLED is not sent.
+    let mut c = CommandSample {
+        t_mono_ns: schemas::clock::mono_now_ns(),
+        seq: 1,
+        position: [0.01, 0.02, 0.13, 0.04, 0.05, 0.06, 0.5],
+        arm: Arm::Psm1 as u32,
+        kind: CommandKind::ServoJp as u32,
+        ..Default::default()
+    };
+    cmd_ring.push(&c);
+    until(5, "the refused command", || {
+        (stats.commands_not_enabled.load(Ordering::Relaxed) == 1).then_some(())
+    });
+    assert!(sent_reader.try_next().is_none());
+
+    // ENABLED: the next command reaches the peer, exactly.
+    until(5, "the ENABLED state", || {
+        op.publish(state("ENABLED")).unwrap();
+        s_reader
+            .try_next()
+            .filter(|s| s.sample.state == schemas::OperatingState::Enabled as u32)
+    });
+    c.seq = 2;
+    c.t_mono_ns = schemas::clock::mono_now_ns();
+    cmd_ring.push(&c);
+    let got = until(10, "servo_jp at the peer", || servo.take().unwrap());
+    let got_jaw = until(10, "jaw/servo_jp at the peer", || jaw_servo.take().unwrap());
+    assert_eq!(got.0.position, c.position[..PSM_JAW].to_vec());
+    assert_eq!(got.0.name, arm_names.to_vec());
+    assert_eq!(got_jaw.0.position, vec![c.position[PSM_JAW]]);
+    let echoed = until(5, "the sent ring", || sent_reader.try_next());
+    assert_eq!(echoed.sample, c);
+    let s = drv.stop().unwrap();
+    println!("driver stats: {s:?}");
+    assert_eq!(s.commands_sent, 1);
+    assert_eq!(s.commands_not_enabled, 1);
+}

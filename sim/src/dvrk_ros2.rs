@@ -1,0 +1,315 @@
+//! A dVRK arm as `dvrk_ros2` serves it: CRTK topics over DDS (RustDDS, no ROS
+//! installation), the same world behind them as the streamer emulator's.
+//!
+//! - Published every period (10 ms), in this order: `jaw/measured_js`,
+//!   `jaw/setpoint_js`, `measured_js`, `setpoint_js` (`sensor_msgs/msg/JointState`, the
+//!   dVRK's joint names) and `operating_state` (`crtk_msgs/msg/OperatingState`). The
+//!   header stamp is the ROS time (wall clock) of the physics tick the state comes from.
+//! - Subscribed: `servo_jp`, `jaw/servo_jp`, `move_jp`, `jaw/move_jp`
+//!   (`sensor_msgs/msg/JointState`; the positions are used, names and the other arrays
+//!   ignored as dvrk_ros2 does) and `hold` (`std_msgs/msg/Empty`), drained once per
+//!   period. A joint command with too few positions is counted malformed.
+//! - QoS as rclcpp's default: reliable, volatile, keep last 10.
+//! - Faults: a `silence` / `stall` of the arm's fault key stops its publishers (a dVRK
+//!   that went away); other faults are the streamer's (UDP) and do not apply.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant, SystemTime};
+
+use ros2_client::dds::{Publisher, Subscription};
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{
+    Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile,
+};
+use schemas::msgs::builtin_interfaces::Time;
+use schemas::msgs::crtk_msgs::OperatingState;
+use schemas::msgs::sensor_msgs::JointState;
+use schemas::msgs::std_msgs::{Empty, Header};
+use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
+
+use crate::config::Ros2ArmConfig;
+use crate::error::SimError;
+use crate::faults::{Injector, DEVICES};
+use crate::pace::sleep_until;
+use crate::shared::Shared;
+use crate::world::{ArmCommand, OpState};
+
+fn qos() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 })
+}
+
+struct Pubs {
+    jaw_measured: Publisher<JointState>,
+    jaw_setpoint: Publisher<JointState>,
+    measured: Publisher<JointState>,
+    setpoint: Publisher<JointState>,
+    state: Publisher<OperatingState>,
+}
+
+struct Subs {
+    servo_jp: Subscription<JointState>,
+    jaw_servo_jp: Subscription<JointState>,
+    move_jp: Subscription<JointState>,
+    jaw_move_jp: Subscription<JointState>,
+    hold: Subscription<Empty>,
+}
+
+/// Starts the arm's node and its thread.
+pub(crate) fn spawn(shared: Arc<Shared>, rc: &Ros2ArmConfig) -> Result<JoinHandle<()>, SimError> {
+    let arm = match rc.arm.to_ascii_uppercase().as_str() {
+        "PSM1" => 0usize,
+        "PSM2" => 1usize,
+        other => return Err(SimError::Config(format!("unknown arm {other:?}"))),
+    };
+    let key: &'static str = DEVICES
+        .iter()
+        .copied()
+        .find(|d| *d == rc.fault_key)
+        .ok_or_else(|| SimError::Config(format!("unknown fault key {:?}", rc.fault_key)))?;
+    let ns = format!("/{}", rc.namespace.trim_matches('/'));
+    let err = |what: &str, e: String| SimError::Config(format!("ROS 2 {ns}: {what}: {e}"));
+    let ctx = Context::with_options(ContextOptions::new().domain_id(rc.domain_id))
+        .map_err(|e| err("joining the DDS domain", format!("{e:?}")))?;
+    let node_name = format!("dvrk_sim_{}", rc.arm.to_lowercase());
+    let mut node = ctx
+        .new_node(
+            NodeName::new("/", &node_name).map_err(|e| err("node name", format!("{e:?}")))?,
+            NodeOptions::new().enable_rosout(false),
+        )
+        .map_err(|e| err("creating the node", format!("{e:?}")))?;
+    let q = qos();
+    let name = |topic: &str| -> Result<Name, SimError> {
+        let (sub, base) = match topic.rsplit_once('/') {
+            Some((sub, base)) => (format!("{ns}/{sub}"), base),
+            None => (ns.clone(), topic),
+        };
+        Name::new(&sub, base).map_err(|e| err(topic, format!("{e:?}")))
+    };
+    let js = || MessageTypeName::new("sensor_msgs", "JointState");
+    let mut publ = |topic: &str| -> Result<Publisher<JointState>, SimError> {
+        let t = node
+            .create_topic(&name(topic)?, js(), &q)
+            .map_err(|e| err(topic, format!("{e:?}")))?;
+        node.create_publisher(&t, None)
+            .map_err(|e| err(topic, format!("{e:?}")))
+    };
+    let (jaw_measured, jaw_setpoint) = (publ("jaw/measured_js")?, publ("jaw/setpoint_js")?);
+    let (measured, setpoint) = (publ("measured_js")?, publ("setpoint_js")?);
+    let t = node
+        .create_topic(
+            &name("operating_state")?,
+            MessageTypeName::new("crtk_msgs", "OperatingState"),
+            &q,
+        )
+        .map_err(|e| err("operating_state", format!("{e:?}")))?;
+    let state = node
+        .create_publisher(&t, None)
+        .map_err(|e| err("operating_state", format!("{e:?}")))?;
+    let pubs = Pubs {
+        jaw_measured,
+        jaw_setpoint,
+        measured,
+        setpoint,
+        state,
+    };
+    let mut sub = |topic: &str| -> Result<Subscription<JointState>, SimError> {
+        let t = node
+            .create_topic(&name(topic)?, js(), &q)
+            .map_err(|e| err(topic, format!("{e:?}")))?;
+        node.create_subscription(&t, None)
+            .map_err(|e| err(topic, format!("{e:?}")))
+    };
+    let (servo_jp, jaw_servo_jp) = (sub("servo_jp")?, sub("jaw/servo_jp")?);
+    let (move_jp, jaw_move_jp) = (sub("move_jp")?, sub("jaw/move_jp")?);
+    let t = node
+        .create_topic(
+            &name("hold")?,
+            MessageTypeName::new("std_msgs", "Empty"),
+            &q,
+        )
+        .map_err(|e| err("hold", format!("{e:?}")))?;
+    let hold = node
+        .create_subscription(&t, None)
+        .map_err(|e| err("hold", format!("{e:?}")))?;
+    let subs = Subs {
+        servo_jp,
+        jaw_servo_jp,
+        move_jp,
+        jaw_move_jp,
+        hold,
+    };
+    std::thread::Builder::new()
+        .name(format!("ros2-{}", rc.arm.to_lowercase()))
+        .spawn(move || {
+            let _keep = (node, ctx);
+            arm_loop(shared, pubs, subs, arm, key)
+        })
+        .map_err(|e| SimError::io("spawn", e))
+}
+
+/// A ROS time `t` seconds after `t0`.
+fn stamp(t0: SystemTime, t: f64) -> Time {
+    let at = t0 + Duration::from_secs_f64(t.max(0.0));
+    let ns = at
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    Time::from_ns(ns)
+}
+
+fn joint_state(stamp: Time, names: &[&str], pos: &[f64], vel: &[f64], eff: &[f64]) -> JointState {
+    JointState {
+        header: Header {
+            stamp,
+            frame_id: String::new(),
+        },
+        name: names.iter().map(|n| (*n).to_owned()).collect(),
+        position: pos.to_vec(),
+        velocity: vel.to_vec(),
+        effort: eff.to_vec(),
+    }
+}
+
+fn arm_loop(shared: Arc<Shared>, pubs: Pubs, subs: Subs, arm: usize, key: &'static str) {
+    crate::pace::enter_device_thread(shared.scenario.rt_priority);
+    let period = shared.scenario.dvrk.period_s.clamp(0.001, 1.0);
+    // The wall clock when the emulator's clock (`shared.start`) read 0.
+    let t0 = SystemTime::now() - shared.start.elapsed();
+    let mut inj = Injector::new(key);
+    let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
+    let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
+    let mut start = Instant::now();
+    let mut k: u64 = 0;
+    while !shared.shutdown.load(Ordering::Relaxed) {
+        let now = Instant::now();
+        inj.refresh(&shared.faults, now);
+        if !inj.silent(now) {
+            drain_commands(&shared, &subs, arm);
+            let (ts, snap) = {
+                let s = shared.slot();
+                let a = s.world.arm(arm);
+                let t = s
+                    .episode_start
+                    .saturating_duration_since(shared.start)
+                    .as_secs_f64()
+                    + s.world.time();
+                (t, a.clone())
+            };
+            let st = stamp(t0, ts);
+            let (state, homed) = match snap.state {
+                OpState::Enabled => ("ENABLED", true),
+                OpState::Fault => ("FAULT", false),
+            };
+            let busy = snap.is_busy();
+            // A publisher with no reader yet, or a full history, is not an error of the
+            // arm: the sample is lost as DDS loses it.
+            let _ = pubs.jaw_measured.publish(joint_state(
+                st,
+                jaw_names,
+                &[snap.jaw],
+                &[snap.jaw_velocity],
+                &[0.0],
+            ));
+            let _ = pubs.jaw_setpoint.publish(joint_state(
+                st,
+                jaw_names,
+                &[snap.jaw_setpoint],
+                &[],
+                &[0.0],
+            ));
+            let _ = pubs.measured.publish(joint_state(
+                st,
+                arm_names,
+                &snap.measured,
+                &snap.velocity,
+                &snap.effort,
+            ));
+            let _ = pubs.setpoint.publish(joint_state(
+                st,
+                arm_names,
+                &snap.setpoint,
+                &snap.setpoint_velocity,
+                &[],
+            ));
+            let _ = pubs.state.publish(OperatingState {
+                header: Header {
+                    stamp: st,
+                    frame_id: String::new(),
+                },
+                state: state.into(),
+                is_homed: homed,
+                is_busy: busy,
+            });
+        }
+        k += 1;
+        let mut next = start + Duration::from_secs_f64(k as f64 * period);
+        let now = Instant::now();
+        if next + Duration::from_secs_f64(10.0 * period) < now {
+            start = now;
+            k = 0;
+            next = now;
+        }
+        sleep_until(next);
+    }
+}
+
+fn six(p: &[f64]) -> [f64; 6] {
+    [p[0], p[1], p[2], p[3], p[4], p[5]]
+}
+
+/// Applies every command waiting on the arm's command topics.
+fn drain_commands(shared: &Shared, subs: &Subs, arm: usize) {
+    let mut cmds: Vec<ArmCommand> = Vec::new();
+    let mut bad = 0u64;
+    for (sub, n, make) in [
+        (
+            &subs.servo_jp,
+            PSM_JAW,
+            (|p: &[f64]| ArmCommand::ServoJp(six(p))) as fn(&[f64]) -> ArmCommand,
+        ),
+        (&subs.move_jp, PSM_JAW, |p: &[f64]| {
+            ArmCommand::MoveJp(six(p))
+        }),
+        (&subs.jaw_servo_jp, 1, |p: &[f64]| {
+            ArmCommand::JawServoJp(p[0])
+        }),
+        (&subs.jaw_move_jp, 1, |p: &[f64]| {
+            ArmCommand::JawMoveJp(p[0])
+        }),
+    ] {
+        loop {
+            match sub.take() {
+                Ok(Some((m, _))) if m.position.len() >= n => cmds.push(make(&m.position)),
+                Ok(Some(_)) => bad += 1,
+                Err(_) => {
+                    bad += 1;
+                    break;
+                }
+                Ok(None) => break,
+            }
+        }
+    }
+    while let Ok(Some(_)) = subs.hold.take() {
+        cmds.push(ArmCommand::Hold);
+    }
+    if bad > 0 {
+        shared
+            .stats
+            .dvrk_malformed
+            .fetch_add(bad, Ordering::Relaxed);
+    }
+    if !cmds.is_empty() {
+        shared
+            .stats
+            .dvrk_commands
+            .fetch_add(cmds.len() as u64, Ordering::Relaxed);
+        let mut s = shared.slot();
+        for c in cmds {
+            s.world.command(arm, c);
+        }
+    }
+}
