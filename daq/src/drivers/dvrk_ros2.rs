@@ -9,7 +9,8 @@
 //!   device time (its offset onto `CLOCK_MONOTONIC` estimated the same way), gaps in it
 //!   counted as loss. So the rings are filled exactly as the streamer transport fills
 //!   them, and the runner and host cannot tell which transport was used.
-//! - A JointState with other joint names, or arrays of the wrong length, is counted
+//! - A JointState with other joint names (dVRK 2.3's `yaw` … `wrist_yaw`, `jaw`, or
+//!   2.2's with `outer_` before them), or arrays of the wrong length, is counted
 //!   (`wrong_shape`) and dropped; one with a non-finite position is pushed marked invalid
 //!   (`invalid`), as the streamer's `"Valid":false` is.
 //! - Published: `servo_jp` + `jaw/servo_jp`, `move_jp` + `jaw/move_jp`
@@ -334,9 +335,15 @@ fn values(v: &[f64]) -> Result<Option<Values>, ()> {
     Values::from_slice(v).map(Some).map_err(drop)
 }
 
-/// A JointState as the decoder's message, if its names are those expected (or absent).
+/// A JointState as the decoder's message, if its names are those expected (dVRK 2.3's,
+/// or 2.2's with the `outer_` prefix) or absent.
 fn joint_msg<'a>(m: &JointState, names: &[&str]) -> Option<JointStateMsg<'a>> {
-    if !m.name.is_empty() && !m.name.iter().map(String::as_str).eq(names.iter().copied()) {
+    let ours = m
+        .name
+        .iter()
+        .map(|n| n.strip_prefix("outer_").unwrap_or(n))
+        .eq(names.iter().copied());
+    if !m.name.is_empty() && !ours {
         return None;
     }
     let timestamp = seconds(m.header.stamp);
@@ -348,6 +355,28 @@ fn joint_msg<'a>(m: &JointState, names: &[&str]) -> Option<JointStateMsg<'a>> {
         timestamp,
         valid: timestamp > 0.0 && m.position.iter().all(|p| p.is_finite()),
     })
+}
+
+/// How long an arm sample waits for the jaw of its period.
+const JAW_WAIT: Duration = Duration::from_millis(2);
+
+/// The next sample of `sub` and its arrival stamp; a sample that does not deserialise is
+/// counted and ends this round (the next wake reads on).
+fn take<M: serde::de::DeserializeOwned + 'static>(
+    sub: &Sub<M>,
+    stats: &PsmStats,
+) -> Option<(M, u64)> {
+    match sub.take() {
+        Ok(Some((m, _))) => {
+            inc(&stats.datagrams, 1);
+            Some((m, mono_now_ns()))
+        }
+        Ok(None) => None,
+        Err(_) => {
+            inc(&stats.malformed, 1);
+            None
+        }
+    }
 }
 
 fn telemetry_loop(
@@ -388,56 +417,81 @@ fn telemetry_loop(
     let stale_ns = nanos(cfg.stale_after);
     let mut next_report = mono_now_ns() + 1_000_000_000;
     let mut silent_logged = false;
+    // Per kind (measured, setpoint): the latest jaw's stamp, and an arm sample waiting
+    // for its jaw with its arrival stamp.
+    let mut jaw_stamp = [f64::NEG_INFINITY; 2];
+    let mut held: [Option<(JointState, u64)>; 2] = [None, None];
     while !control.stop.load(Ordering::Relaxed) {
-        if poll
-            .poll(&mut events, Some(Duration::from_millis(50)))
-            .is_err()
-        {
+        // While an arm sample waits for its jaw, wake again soon.
+        let wait = if held.iter().any(Option::is_some) {
+            JAW_WAIT
+        } else {
+            Duration::from_millis(50)
+        };
+        if poll.poll(&mut events, Some(wait)).is_err() {
             inc(&stats.recv_errors, 1);
         }
-        // The jaws first, as the streamer sends them, so an arm sample joins the jaw
-        // of its own period; then the arms; then the state.
-        for (sub, names, jaw, measured) in [
-            (&subs.jaw_measured, jaw_names, true, true),
-            (&subs.jaw_setpoint, jaw_names, true, false),
-            (&subs.measured, arm_names, false, true),
-            (&subs.setpoint, arm_names, false, false),
-        ] {
-            loop {
-                let m = match sub.take() {
-                    Ok(Some((m, _))) => m,
-                    Ok(None) => break,
-                    Err(_) => {
-                        inc(&stats.malformed, 1);
-                        continue;
+        // An arm sample joins the jaw of its own period (the same header stamp). Over
+        // DDS the two topics need not arrive in the order they were sent, so the jaws
+        // are read first, and an arm sample whose jaw is not in yet waits for it up to
+        // JAW_WAIT (stamped with its own arrival all the same), then goes with the
+        // latest jaw (counted `jaw_mismatch` by the decoder).
+        for (k, (jaw_sub, arm_sub)) in [
+            (&subs.jaw_measured, &subs.measured),
+            (&subs.jaw_setpoint, &subs.setpoint),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let measured = k == 0;
+            while let Some((m, t)) = take(jaw_sub, &stats) {
+                match joint_msg(&m, jaw_names) {
+                    Some(msg) => {
+                        jaw_stamp[k] = msg.timestamp;
+                        let msg = if measured {
+                            Telemetry::JawMeasuredJs(msg)
+                        } else {
+                            Telemetry::JawSetpointJs(msg)
+                        };
+                        dec.telemetry(msg, t, &mut rings);
                     }
+                    None => inc(&stats.wrong_shape, 1),
+                }
+            }
+            let mut push =
+                |m: &JointState, t: u64, dec: &mut PsmDecoder| match joint_msg(m, arm_names) {
+                    Some(msg) => {
+                        let msg = if measured {
+                            Telemetry::MeasuredJs(msg)
+                        } else {
+                            Telemetry::SetpointJs(msg)
+                        };
+                        dec.telemetry(msg, t, &mut rings);
+                    }
+                    None => inc(&stats.wrong_shape, 1),
                 };
-                let t = mono_now_ns();
-                inc(&stats.datagrams, 1);
-                let Some(msg) = joint_msg(&m, names) else {
-                    inc(&stats.wrong_shape, 1);
-                    continue;
-                };
-                let msg = match (jaw, measured) {
-                    (true, true) => Telemetry::JawMeasuredJs(msg),
-                    (true, false) => Telemetry::JawSetpointJs(msg),
-                    (false, true) => Telemetry::MeasuredJs(msg),
-                    (false, false) => Telemetry::SetpointJs(msg),
-                };
-                dec.telemetry(msg, t, &mut rings);
+            let now = mono_now_ns();
+            if let Some((m, t)) = &held[k] {
+                if jaw_stamp[k] >= seconds(m.header.stamp)
+                    || now.saturating_sub(*t) >= nanos(JAW_WAIT)
+                {
+                    push(m, *t, &mut dec);
+                    held[k] = None;
+                }
+            }
+            while let Some((m, t)) = take(arm_sub, &stats) {
+                // A newer arm sample: the one waiting goes with the jaw there is.
+                if let Some((h, ht)) = held[k].take() {
+                    push(&h, ht, &mut dec);
+                }
+                if jaw_stamp[k] >= seconds(m.header.stamp) {
+                    push(&m, t, &mut dec);
+                } else {
+                    held[k] = Some((m, t));
+                }
             }
         }
-        loop {
-            let m = match subs.state.take() {
-                Ok(Some((m, _))) => m,
-                Ok(None) => break,
-                Err(_) => {
-                    inc(&stats.malformed, 1);
-                    continue;
-                }
-            };
-            let t = mono_now_ns();
-            inc(&stats.datagrams, 1);
+        while let Some((m, t)) = take(&subs.state, &stats) {
             let code = OperatingState::from_crtk(&m.state).map_or(0, |s| s as u32);
             control.state.store(code, Ordering::Release);
             let msg = OperatingStateMsg {
@@ -573,8 +627,12 @@ mod tests {
         assert!(m.valid);
         assert_eq!(m.position.as_deref(), Some(&[0.1; 6][..]));
         assert_eq!(m.velocity, None, "an empty array is 'not sent'");
-        // No names is accepted (the order is the convention); other names are not.
+        // No names is accepted (the order is the convention), and dVRK 2.2's; other
+        // names are not.
         assert!(joint_msg(&js(&[], &[0.1; 6], 1), arm).is_some());
+        let old: Vec<String> = arm.iter().map(|n| format!("outer_{n}")).collect();
+        let old: Vec<&str> = old.iter().map(String::as_str).collect();
+        assert!(joint_msg(&js(&old, &[0.1; 6], 1), arm).is_some());
         assert!(joint_msg(&js(&["a", "b", "c", "d", "e", "f"], &[0.1; 6], 1), arm).is_none());
         // Too long for the decoder's arrays: refused, not truncated.
         assert!(joint_msg(&js(&[], &[0.0; 9], 1), arm).is_none());
