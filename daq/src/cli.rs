@@ -90,6 +90,10 @@ struct RecordArgs {
     /// ROS_DOMAIN_ID or 0, under a namespace of this process's own).
     #[arg(long, value_enum, default_value = "streamer", requires = "sim")]
     sim_arms: crate::config::PsmTransport,
+    /// With --sim: publish the simulated F/T to ROS 2 as WrenchStamped on this topic
+    /// (what `[ati] ros2_topic` does for a rig file), e.g. /netft_data.
+    #[arg(long, value_name = "TOPIC", requires = "sim")]
+    sim_ft_topic: Option<String>,
     /// With --sim: seed of the first simulated episode (episode k uses seed + k): the
     /// tissue's position, orientation and height are drawn from it.
     #[arg(long, default_value_t = 1)]
@@ -515,6 +519,7 @@ fn start_simulated(
         ati_rate_hz: a.sim_rate,
         camera: !a.no_camera,
         arms: a.sim_arms,
+        ft_topic: a.sim_ft_topic.clone().unwrap_or_default(),
     };
     let rig = crate::simulated::start(cfg, session, &opts)?;
     let press_mm = match &a.expert_press_mm {

@@ -189,6 +189,11 @@ pub struct AtiSection {
     /// How long after the force acts its sample reaches daq, ms (measured by the lab;
     /// 0: none known). Taken off every arrival stamp; see `schemas::latency`.
     pub latency_ms: f64,
+    /// Publish every sample to ROS 2 as `geometry_msgs/WrenchStamped` on this topic
+    /// (netft_rdt_driver's is `/netft_data`); empty: not published.
+    pub ros2_topic: String,
+    /// The DDS domain of that topic.
+    pub ros2_domain_id: u16,
 }
 
 /// `ati.transport` and the keys that belong to it.
@@ -321,6 +326,8 @@ impl Default for AtiSection {
             frame_id: "ati_ft".into(),
             ring_capacity: 1 << 16,
             latency_ms: 0.0,
+            ros2_topic: String::new(),
+            ros2_domain_id: 0,
         }
     }
 }
@@ -387,6 +394,10 @@ pub struct RawAtiSection {
     pub ring_capacity: Option<usize>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub latency_ms: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ros2_topic: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ros2_domain_id: Option<u16>,
 }
 
 impl TryFrom<RawAtiSection> for AtiSection {
@@ -488,6 +499,8 @@ impl TryFrom<RawAtiSection> for AtiSection {
             frame_id: r.frame_id.unwrap_or(d.frame_id),
             ring_capacity: r.ring_capacity.unwrap_or(d.ring_capacity),
             latency_ms: r.latency_ms.unwrap_or(d.latency_ms),
+            ros2_topic: r.ros2_topic.unwrap_or(d.ros2_topic),
+            ros2_domain_id: r.ros2_domain_id.unwrap_or(d.ros2_domain_id),
         })
     }
 }
@@ -507,6 +520,8 @@ impl From<AtiSection> for RawAtiSection {
             frame_id: Some(a.frame_id),
             ring_capacity: Some(a.ring_capacity),
             latency_ms: Some(a.latency_ms),
+            ros2_topic: (!a.ros2_topic.is_empty()).then_some(a.ros2_topic),
+            ros2_domain_id: Some(a.ros2_domain_id),
             ..Default::default()
         };
         match a.transport {
@@ -919,6 +934,21 @@ impl RigConfig {
         }
         if let Some(a) = &self.ati {
             a.resolve(path)?;
+            if !a.ros2_topic.is_empty() {
+                #[cfg(feature = "ros2")]
+                crate::ros2_wrench::check_topic(&a.ros2_topic)
+                    .map_err(|m| invalid(format!("ati.ros2_topic: {m}")))?;
+                #[cfg(not(feature = "ros2"))]
+                return Err(invalid(
+                    "ati.ros2_topic: this daq was built without the ros2 feature".into(),
+                ));
+            }
+            if a.ros2_domain_id > 232 {
+                return Err(invalid(format!(
+                    "ati.ros2_domain_id = {}: ROS 2 domains are 0 to 232",
+                    a.ros2_domain_id
+                )));
+            }
             if !(a.rate_hz > 0.0 && a.rate_hz <= 7000.0) {
                 return Err(invalid(format!(
                     "ati.rate_hz = {} must be in (0, 7000]",

@@ -22,6 +22,9 @@ pub mod monitor;
 pub mod recorder;
 #[cfg(not(loom))]
 pub mod rig;
+/// The F/T published to ROS 2 (`[ati] ros2_topic`).
+#[cfg(all(not(loom), feature = "ros2"))]
+pub mod ros2_wrench;
 #[cfg(not(loom))]
 pub mod session;
 /// The built-in simulated rig (`daq record --sim`).

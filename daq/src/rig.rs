@@ -140,6 +140,9 @@ pub struct Rig {
     world: Option<SimulatedWorld>,
     /// `ati.bias_each_episode`.
     bias_each_episode: bool,
+    /// The F/T's ROS 2 publisher, when the rig file asks for one (`ati.ros2_topic`).
+    #[cfg(feature = "ros2")]
+    wrench_ros2: Option<crate::ros2_wrench::WrenchPublisher>,
 }
 
 struct Builder<'a> {
@@ -524,9 +527,32 @@ impl Rig {
         let mut wrench = None;
         let mut ati = None;
         let mut bias_each_episode = false;
+        #[cfg(feature = "ros2")]
+        let mut wrench_ros2 = None;
         if let Some((tc, sec)) = ati_plan {
             bias_each_episode = sec.bias_each_episode;
             let (st, drv) = b.wrench(tc, &sec)?;
+            #[cfg(feature = "ros2")]
+            if !sec.ros2_topic.is_empty() {
+                let p = crate::ros2_wrench::WrenchPublisher::start(
+                    &sec.ros2_topic,
+                    sec.ros2_domain_id,
+                    &sec.frame_id,
+                    &st.handle,
+                )
+                .map_err(|msg| {
+                    RigError::Driver(DriverError::Config {
+                        device: format!("the F/T on ROS 2 topic {}", sec.ros2_topic),
+                        msg,
+                    })
+                })?;
+                tracing::info!(
+                    "F/T published to ROS 2 as WrenchStamped on {} (domain {})",
+                    sec.ros2_topic,
+                    sec.ros2_domain_id
+                );
+                wrench_ros2 = Some(p);
+            }
             wrench = Some(st);
             ati = Some(drv);
         }
@@ -559,6 +585,8 @@ impl Rig {
             relay,
             world,
             bias_each_episode,
+            #[cfg(feature = "ros2")]
+            wrench_ros2,
         })
     }
 
@@ -661,6 +689,14 @@ impl Rig {
         if let Some((stop, t)) = self.relay.take() {
             stop.store(true, Ordering::Release);
             let _ = t.join();
+        }
+        #[cfg(feature = "ros2")]
+        if let Some(p) = self.wrench_ros2.take() {
+            tracing::info!(
+                published = p.published.load(Ordering::Relaxed),
+                lost = p.lost.load(Ordering::Relaxed),
+                "F/T ROS 2 publisher stopped"
+            );
         }
         if let Some(a) = self.ati.take() {
             if let Err(e) = a.stop() {

@@ -9,6 +9,7 @@ header stamp 1000 + k / rate s, so the reader can check values and find every ga
 Subscribes NS/servo_jp and NS/jaw/servo_jp and prints each message received as a JSON
 line {"topic", "name", "position_bits"} (each double's IEEE bits); prints {"published": n} at the end.
 (crtk_msgs has no wheel on PyPI, so operating_state comes from the test itself.)
+With --listen-wrench TOPIC it only subscribes the F/T daq publishes (WrenchStamped).
 """
 
 import argparse
@@ -18,7 +19,7 @@ import sys
 import time
 
 import rclpy
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy, DurabilityPolicy
 from sensor_msgs.msg import JointState
 
@@ -34,8 +35,13 @@ def main():
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--wait-subscribers", type=float, default=10.0,
                     help="wait at most this long for daq's subscription first")
+    ap.add_argument("--listen-wrench", metavar="TOPIC",
+                    help="only count the WrenchStamped on TOPIC for --seconds, then print "
+                         "{count, frame_id, max_force_n} (so far, twice a second)")
     a = ap.parse_args()
     rclpy.init()
+    if a.listen_wrench:
+        return listen_wrench(a)
     node = rclpy.create_node("fake_dvrk_" + a.ns.replace("/", "_").lower())
     # rclcpp's default, as dvrk_ros2 publishes: reliable, volatile, keep last 10.
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -95,6 +101,33 @@ def main():
     while time.monotonic() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
     print(json.dumps({"published": n}), flush=True)
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def listen_wrench(a):
+    node = rclpy.create_node("wrench_listener")
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                     history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
+    seen = {"count": 0, "frame_id": None, "max_force_n": 0.0}
+
+    def cb(m):
+        f = m.wrench.force
+        seen["count"] += 1
+        seen["frame_id"] = m.header.frame_id
+        seen["max_force_n"] = max(seen["max_force_n"], (f.x * f.x + f.y * f.y + f.z * f.z) ** 0.5)
+
+    node.create_subscription(WrenchStamped, a.listen_wrench, cb, qos)
+    print(json.dumps({"listening": a.listen_wrench}), flush=True)
+    end = time.monotonic() + a.seconds
+    next_print = time.monotonic() + 0.5
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        if time.monotonic() >= next_print:
+            # What it heard so far, twice a second: the test may stop it at any time.
+            print(json.dumps(seen), flush=True)
+            next_print += 0.5
+    print(json.dumps(seen), flush=True)
     node.destroy_node()
     rclpy.shutdown()
 

@@ -4,16 +4,25 @@
 //! streams at the same rates.
 
 use daq::recorder::recover;
+use schemas::msgs::geometry_msgs::WrenchStamped;
 use schemas::recording::{self as rec, SessionIndex};
+use std::io::{BufRead, BufReader, Read};
 use std::path::Path;
 use std::process::{Command, Stdio};
 
 const DAQ: &str = env!("CARGO_BIN_EXE_forceact-daq");
 
 /// One sim episode of `seed` over `arms`; the session index and its summary line.
-fn record(out: &Path, session: &str, arms: &str, seed: &str) -> (SessionIndex, serde_json::Value) {
+fn record(
+    out: &Path,
+    session: &str,
+    arms: &str,
+    seed: &str,
+    extra: &[&str],
+) -> (SessionIndex, serde_json::Value) {
     let o = Command::new(DAQ)
         .args(["record", "--sim", "--sim-arms", arms, "--no-camera"])
+        .args(extra)
         .args(["--episodes", "1", "--duration", "8", "--pause", "0"])
         .args(["--seed", seed, "--session", session])
         .args(["--out", out.to_str().unwrap()])
@@ -37,10 +46,47 @@ fn record(out: &Path, session: &str, arms: &str, seed: &str) -> (SessionIndex, s
 fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
     let out = tempfile::tempdir().unwrap();
     let pid = std::process::id();
+    // The F/T published too, heard by the real rclpy (when .venv-ros2 is there).
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let py = root.join(".venv-ros2/bin/python");
+    let topic = format!("/t{pid}/netft_data");
+    let listener = if py.exists() {
+        let mut c = Command::new(&py)
+            .arg(root.join("tests/python/ros2_peer.py"))
+            .args([
+                "--ns",
+                "unused",
+                "--listen-wrench",
+                &topic,
+                "--seconds",
+                "40",
+            ])
+            .env("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // It is listening before daq starts.
+        let mut first = String::new();
+        BufReader::new(c.stdout.as_mut().unwrap())
+            .read_line(&mut first)
+            .unwrap();
+        assert!(first.contains("listening"), "{first}");
+        Some(c)
+    } else {
+        eprintln!("SKIPPED (the F/T part): {} is absent", py.display());
+        None
+    };
     let mut results = Vec::new();
+    let mut recorded_fmax = 0.0;
+    let mut recorded_wrench = 0;
     for arms in ["ros2", "streamer"] {
         let session = format!("r2{pid}{arms}");
-        let (idx, line) = record(out.path(), &session, arms, "5");
+        let extra: &[&str] = if arms == "ros2" {
+            &["--sim-ft-topic", &topic]
+        } else {
+            &[]
+        };
+        let (idx, line) = record(out.path(), &session, arms, "5", extra);
         let e = &idx.episodes[0];
         let bytes = std::fs::read(out.path().join(&session).join(&e.file)).unwrap();
         let scan = recover::scan(&bytes);
@@ -76,7 +122,45 @@ fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
             jaws as u64 + 2 >= counts["/psm1/measured_js"],
             "{arms}: only {jaws} joint samples have a jaw"
         );
+        if arms == "ros2" {
+            recorded_wrench = counts["/ati/wrench"];
+            recorded_fmax = scan
+                .messages
+                .iter()
+                .filter(|m| m.topic == "/ati/wrench")
+                .map(|m| {
+                    let w: WrenchStamped = schemas::cdr::decode(&m.data).unwrap();
+                    let f = w.wrench.force;
+                    (f.x * f.x + f.y * f.y + f.z * f.z).sqrt()
+                })
+                .fold(0.0, f64::max);
+        }
         results.push((e.label, line["judge"].clone()));
+    }
+    if let Some(mut c) = listener {
+        let _ = c.kill();
+        let mut rest = String::new();
+        c.stdout.take().unwrap().read_to_string(&mut rest).unwrap();
+        let _ = c.wait();
+        let heard: serde_json::Value = rest
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .last()
+            .expect("the listener's count");
+        println!("rclpy heard {heard}; the ros2 episode recorded {recorded_wrench} F/T samples, max |F| {recorded_fmax:.6} N");
+        // daq publishes every sample from its start, the episode's among them.
+        assert!(
+            heard["count"].as_u64().unwrap() >= recorded_wrench,
+            "{heard} vs {recorded_wrench}"
+        );
+        assert_eq!(heard["frame_id"], "ati_ft");
+        let fmax = heard["max_force_n"].as_f64().unwrap();
+        // Every recorded sample was published, so the largest force heard is at least
+        // the recorded one (more only if the tool pressed harder outside the episode).
+        assert!(
+            fmax >= recorded_fmax - 1e-12 && recorded_fmax > 0.3,
+            "the heard maximum {fmax} is below the recorded {recorded_fmax}"
+        );
     }
     assert_eq!(
         results[0].0, results[1].0,

@@ -29,6 +29,9 @@ pub struct SimOptions {
     pub camera: bool,
     /// How the arms are reached: sawSocketStreamer or ROS 2.
     pub arms: crate::config::PsmTransport,
+    /// ROS 2 topic to publish the F/T on (`ati.ros2_topic`; empty: none), in the
+    /// simulated arms' domain.
+    pub ft_topic: String,
 }
 
 /// The simulated arms' ROS 2 namespace prefix: this process's own, so that simulators
@@ -89,6 +92,8 @@ pub fn start(cfg: &RigConfig, session: &str, opts: &SimOptions) -> Result<Rig, R
             rate_hz: opts.ati_rate_hz,
             bias_at_start: true,
             bias_each_episode: true,
+            ros2_topic: opts.ft_topic.clone(),
+            ros2_domain_id: sim_domain(),
             ..Default::default()
         };
         let resolved = sec.resolve(Path::new("(simulated rig)"))?;
