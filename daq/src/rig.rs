@@ -24,7 +24,9 @@ use crate::drivers::DriverError;
 use crate::ring::{Producer, ProducerStatus, Reader, RingError, RingHandle, ShmAccess, Start};
 use schemas::latency::{Latencies, Source};
 use schemas::rings::{ArmStream, Stream};
-use schemas::{Arm, ArmStateSample, CommandSample, EpisodeEvent, JointSample, WrenchSample};
+use schemas::{
+    Arm, ArmStateSample, CommandSample, EpisodeEvent, JointSample, PoseSample, WrenchSample,
+};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -77,6 +79,8 @@ pub struct ArmStreams {
     pub setpoint: RingHandle<JointSample>,
     pub state: RingHandle<ArmStateSample>,
     pub sent: RingHandle<CommandSample>,
+    /// `measured_cp`, where the transport delivers it (ROS 2).
+    pub pose: Option<RingHandle<PoseSample>>,
     pub stats: Arc<PsmStats>,
     pub expected_hz: f64,
     /// Where the arm is reached: the streamer socket's address, or the ROS 2 namespace
@@ -216,17 +220,21 @@ impl Builder<'_> {
             input: relay.reader(Start::Next),
             sent,
         });
-        let (drv, endpoint) = match plan.transport {
+        let (drv, endpoint, pose) = match plan.transport {
             ArmTransport::Streamer(c) => {
                 let d = PsmDriver::start(c, rings, commands)?;
                 let e = d.local_addr().to_string();
-                (ArmDriver::Streamer(d), e)
+                (ArmDriver::Streamer(d), e, None)
             }
             #[cfg(feature = "ros2")]
             ArmTransport::Ros2(c) => {
                 let e = format!("ros2:/{} (domain {})", c.namespace, c.domain_id);
-                let d = crate::drivers::dvrk_ros2::Ros2PsmDriver::start(c, rings, commands)?;
-                (ArmDriver::Ros2(d), e)
+                // measured_cp: only this transport has it.
+                let pose =
+                    self.create::<PoseSample>(Stream::Arm(arm, ArmStream::Pose), capacity)?;
+                let h = pose.handle();
+                let d = crate::drivers::dvrk_ros2::Ros2PsmDriver::start(c, rings, pose, commands)?;
+                (ArmDriver::Ros2(d), e, Some(h))
             }
         };
         let st = ArmStreams {
@@ -235,6 +243,7 @@ impl Builder<'_> {
             setpoint,
             state,
             sent: sent_h,
+            pose,
             stats: drv.stats().clone(),
             expected_hz: plan.expected_hz,
             endpoint,

@@ -113,11 +113,10 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
     };
     let mut cfg = Ros2PsmConfig::new(Arm::Psm1);
     cfg.namespace = ns.clone();
-    let drv = Ros2PsmDriver::start(cfg, rings, Some(cmds)).unwrap();
+    let drv = Ros2PsmDriver::start(cfg, rings, Producer::heap(64).unwrap(), Some(cmds)).unwrap();
     let stats = drv.stats().clone();
 
-    // Discovery: publish until the driver has a sample. Jaw first, as dvrk_ros2's
-    // periods are joined to the latest jaw.
+    // Discovery: publish until the driver has a sample.
     let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
     let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
     let q = [0.1, -0.2, 0.12, 0.3, -0.4, 0.5];
@@ -130,7 +129,14 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
         m_reader.try_next()
     });
     assert_eq!(&first.sample.position[..PSM_JAW], &q);
-    assert!((first.sample.device_time_s - t).abs() < 0.02);
+    assert_eq!(first.sample.position[PSM_JAW], 0.7, "joined with its jaw");
+    // One of the stamps sent (10 ms apart from 100.01 s).
+    let d = first.sample.device_time_s;
+    assert!(d > 100.0 && d <= t + 1e-9, "{d}");
+    assert!(
+        ((d - 100.0) / 0.01 - ((d - 100.0) / 0.01).round()).abs() < 1e-6,
+        "{d}"
+    );
     while m_reader.try_next().is_some() {}
     until(5, "the DISABLED state", || s_reader.try_next());
 

@@ -57,14 +57,17 @@ pub enum ArmStream {
     State,
     /// The commands this driver forwarded to the arm (`servo_jp` as sent).
     Sent,
+    /// `measured_cp`: the tool tip's pose (ROS 2 transport).
+    Pose,
 }
 
 impl ArmStream {
-    pub const ALL: [ArmStream; 4] = [
+    pub const ALL: [ArmStream; 5] = [
         ArmStream::Measured,
         ArmStream::Setpoint,
         ArmStream::State,
         ArmStream::Sent,
+        ArmStream::Pose,
     ];
 
     fn suffix(self) -> &'static str {
@@ -73,6 +76,7 @@ impl ArmStream {
             ArmStream::Setpoint => "setpoint",
             ArmStream::State => "state",
             ArmStream::Sent => "sent",
+            ArmStream::Pose => "pose",
         }
     }
 }

@@ -168,6 +168,32 @@ impl Sample for ArmStateSample {
     }
 }
 
+/// One `measured_cp` of a PSM: the tool tip's pose in the arm's base frame.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct PoseSample {
+    /// `CLOCK_MONOTONIC` nanoseconds when the message arrived.
+    pub t_mono_ns: u64,
+    /// The message's own stamp, s on the device's clock.
+    pub device_time_s: f64,
+    /// Tip position, m.
+    pub position: [f64; 3],
+    /// Orientation as a unit quaternion, `x, y, z, w` (the `.msg` order).
+    pub orientation: [f64; 4],
+    /// 1 when every value is finite.
+    pub valid: u32,
+    pub _reserved: u32,
+}
+
+impl Sample for PoseSample {
+    const TYPE_ID: u32 = 0x0002_0003;
+    const NAME: &'static str = "PoseSample";
+
+    fn arrival_stamp_mut(&mut self) -> Option<&mut u64> {
+        Some(&mut self.t_mono_ns)
+    }
+}
+
 /// Which eye of the stereo endoscope a frame comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(u32)]
@@ -374,11 +400,12 @@ impl Sample for CommandSample {
 mod tests {
     use super::*;
 
-    fn ids() -> [u32; 7] {
+    fn ids() -> [u32; 8] {
         [
             WrenchSample::TYPE_ID,
             JointSample::TYPE_ID,
             ArmStateSample::TYPE_ID,
+            PoseSample::TYPE_ID,
             FrameMeta::TYPE_ID,
             EpisodeEvent::TYPE_ID,
             CommandSample::TYPE_ID,
@@ -389,9 +416,9 @@ mod tests {
     #[test]
     fn type_ids_are_distinct_and_nonzero() {
         let ids = ids();
-        for (i, a) in ids[..6].iter().enumerate() {
+        for (i, a) in ids[..7].iter().enumerate() {
             assert_ne!(*a, 0);
-            for b in &ids[i + 1..6] {
+            for b in &ids[i + 1..7] {
                 assert_ne!(a, b);
             }
         }

@@ -71,10 +71,13 @@ pub enum Topic {
     Psm1ServoJp,
     Psm2ServoJp,
     Diagnostics,
+    /// `measured_cp` (recorded where the transport delivers it: ROS 2).
+    Psm1MeasuredCp,
+    Psm2MeasuredCp,
 }
 
 impl Topic {
-    pub const ALL: [Topic; 16] = [
+    pub const ALL: [Topic; 18] = [
         Topic::AtiWrench,
         Topic::AtiStatus,
         Topic::Psm1MeasuredJs,
@@ -91,6 +94,8 @@ impl Topic {
         Topic::Psm1ServoJp,
         Topic::Psm2ServoJp,
         Topic::Diagnostics,
+        Topic::Psm1MeasuredCp,
+        Topic::Psm2MeasuredCp,
     ];
 
     /// MCAP channel topic.
@@ -112,6 +117,8 @@ impl Topic {
             Topic::Psm1ServoJp => "/psm1/servo_jp",
             Topic::Psm2ServoJp => "/psm2/servo_jp",
             Topic::Diagnostics => "/diagnostics",
+            Topic::Psm1MeasuredCp => "/psm1/measured_cp",
+            Topic::Psm2MeasuredCp => "/psm2/measured_cp",
         }
     }
 
@@ -139,6 +146,7 @@ impl Topic {
             Topic::Episode => forceact_msgs::EpisodeEvent::TYPE_NAME,
             Topic::Psm1ServoJp | Topic::Psm2ServoJp => forceact_msgs::CommandSent::TYPE_NAME,
             Topic::Diagnostics => diagnostic_msgs::DiagnosticArray::TYPE_NAME,
+            Topic::Psm1MeasuredCp | Topic::Psm2MeasuredCp => geometry_msgs::PoseStamped::TYPE_NAME,
         }
     }
 
@@ -186,6 +194,14 @@ impl Topic {
         match arm {
             Arm::Psm1 => Topic::Psm1OperatingState,
             Arm::Psm2 => Topic::Psm2OperatingState,
+        }
+    }
+
+    /// The Cartesian pose topic of an arm.
+    pub fn pose(arm: Arm) -> Topic {
+        match arm {
+            Arm::Psm1 => Topic::Psm1MeasuredCp,
+            Arm::Psm2 => Topic::Psm2MeasuredCp,
         }
     }
 

@@ -25,6 +25,7 @@ use ros2_client::{
 };
 use schemas::msgs::builtin_interfaces::Time;
 use schemas::msgs::crtk_msgs::OperatingState;
+use schemas::msgs::geometry_msgs::{Point, Pose, PoseStamped, Quaternion};
 use schemas::msgs::sensor_msgs::JointState;
 use schemas::msgs::std_msgs::{Empty, Header};
 use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
@@ -49,6 +50,7 @@ struct Pubs {
     measured: Publisher<JointState>,
     setpoint: Publisher<JointState>,
     state: Publisher<OperatingState>,
+    measured_cp: Publisher<PoseStamped>,
 }
 
 struct Subs {
@@ -110,12 +112,23 @@ pub(crate) fn spawn(shared: Arc<Shared>, rc: &Ros2ArmConfig) -> Result<JoinHandl
     let state = node
         .create_publisher(&t, None)
         .map_err(|e| err("operating_state", format!("{e:?}")))?;
+    let t = node
+        .create_topic(
+            &name("measured_cp")?,
+            MessageTypeName::new("geometry_msgs", "PoseStamped"),
+            &q,
+        )
+        .map_err(|e| err("measured_cp", format!("{e:?}")))?;
+    let measured_cp = node
+        .create_publisher(&t, None)
+        .map_err(|e| err("measured_cp", format!("{e:?}")))?;
     let pubs = Pubs {
         jaw_measured,
         jaw_setpoint,
         measured,
         setpoint,
         state,
+        measured_cp,
     };
     let mut sub = |topic: &str| -> Result<Subscription<JointState>, SimError> {
         let t = node
@@ -180,6 +193,7 @@ fn arm_loop(shared: Arc<Shared>, pubs: Pubs, subs: Subs, arm: usize, key: &'stat
     // The wall clock when the emulator's clock (`shared.start`) read 0.
     let t0 = SystemTime::now() - shared.start.elapsed();
     let mut inj = Injector::new(key);
+    let base_frame = format!("PSM{}_base", arm + 1);
     let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
     let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
     let mut start = Instant::now();
@@ -235,6 +249,13 @@ fn arm_loop(shared: Arc<Shared>, pubs: Pubs, subs: Subs, arm: usize, key: &'stat
                 &snap.setpoint_velocity,
                 &[],
             ));
+            let _ = pubs.measured_cp.publish(PoseStamped {
+                header: Header {
+                    stamp: st,
+                    frame_id: base_frame.clone(),
+                },
+                pose: tip_pose(&snap),
+            });
             let _ = pubs.state.publish(OperatingState {
                 header: Header {
                     stamp: st,
@@ -259,6 +280,50 @@ fn arm_loop(shared: Arc<Shared>, pubs: Pubs, subs: Subs, arm: usize, key: &'stat
 
 fn six(p: &[f64]) -> [f64; 6] {
     [p[0], p[1], p[2], p[3], p[4], p[5]]
+}
+
+/// The tool tip's pose in the arm's frame (origin at the remote centre of motion): the
+/// tool's z axis along the shaft, turned by the roll joint about it.
+fn tip_pose(a: &crate::world::Arm) -> Pose {
+    let r = a.rcm();
+    let p = [a.tip[0] - r[0], a.tip[1] - r[1], a.tip[2] - r[2]];
+    let d = crate::world::shaft_direction(a.measured[0], a.measured[1]);
+    let [x, y, z, w] = shaft_quaternion(d, a.measured[3]);
+    Pose {
+        position: Point {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+        },
+        orientation: Quaternion { x, y, z, w },
+    }
+}
+
+/// The rotation taking the tool's z axis onto the shaft direction `d` (unit), then
+/// turning it by `roll` about the shaft, as an `x, y, z, w` quaternion.
+fn shaft_quaternion(d: [f64; 3], roll: f64) -> [f64; 4] {
+    // The shortest rotation taking z = (0, 0, 1) onto d: (z × d, 1 + z·d), normalised.
+    let (x, y, w) = (-d[1], d[0], 1.0 + d[2]);
+    let n = (x * x + y * y + w * w).sqrt();
+    let align = if n < 1e-9 {
+        [1.0, 0.0, 0.0, 0.0] // d = -z: half a turn about x
+    } else {
+        [x / n, y / n, 0.0, w / n]
+    };
+    let (s, c) = (roll / 2.0).sin_cos();
+    quat_mul([d[0] * s, d[1] * s, d[2] * s, c], align)
+}
+
+/// Hamilton product of two `x, y, z, w` quaternions.
+fn quat_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
+    let [ax, ay, az, aw] = a;
+    let [bx, by, bz, bw] = b;
+    [
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ]
 }
 
 /// Applies every command waiting on the arm's command topics.
@@ -311,5 +376,39 @@ fn drain_commands(shared: &Shared, subs: &Subs, arm: usize) {
         for c in cmds {
             s.world.command(arm, c);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `v` turned by the unit quaternion `q`.
+    fn rotate(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+        let c = |q: [f64; 4]| [-q[0], -q[1], -q[2], q[3]];
+        let r = quat_mul(quat_mul(q, [v[0], v[1], v[2], 0.0]), c(q));
+        [r[0], r[1], r[2]]
+    }
+
+    #[test]
+    fn the_pose_points_the_tools_z_along_the_shaft() {
+        for (yaw, pitch, roll) in [(0.0, 0.0, 0.0), (0.3, -0.2, 0.0), (-0.5, 0.4, 1.2)] {
+            let d = crate::world::shaft_direction(yaw, pitch);
+            let q = shaft_quaternion(d, roll);
+            let n: f64 = q.iter().map(|v| v * v).sum();
+            assert!((n - 1.0).abs() < 1e-12, "not a unit quaternion: {q:?}");
+            let z = rotate(q, [0.0, 0.0, 1.0]);
+            for i in 0..3 {
+                assert!((z[i] - d[i]).abs() < 1e-12, "{yaw} {pitch}: {z:?} vs {d:?}");
+            }
+        }
+        // The roll turns x about the shaft by that angle.
+        let d = crate::world::shaft_direction(0.3, -0.2);
+        let (x0, x1) = (
+            rotate(shaft_quaternion(d, 0.0), [1.0, 0.0, 0.0]),
+            rotate(shaft_quaternion(d, 0.7), [1.0, 0.0, 0.0]),
+        );
+        let dot: f64 = (0..3).map(|i| x0[i] * x1[i]).sum();
+        assert!((dot - 0.7_f64.cos()).abs() < 1e-12, "{dot}");
     }
 }

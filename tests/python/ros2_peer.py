@@ -70,7 +70,14 @@ def main():
     period = 1.0 / a.rate
     n = int(a.seconds * a.rate)
     t0 = time.monotonic()
+    announced = False
     for k in range(n):
+        # Once daq's command publishers are discovered, say so: commands sent before
+        # that would be lost (volatile), as they would be to a dVRK not yet running.
+        if not announced and node.count_publishers(f"{ns}/servo_jp") > 0 \
+                and node.count_publishers(f"{ns}/jaw/servo_jp") > 0:
+            print(json.dumps({"commands_matched": k}), flush=True)
+            announced = True
         stamp_ns = 1000 * 10**9 + int(round(k * period * 1e9))
         for topic, names in [("jaw/measured_js", JAW), ("jaw/setpoint_js", JAW),
                              ("measured_js", ARM), ("setpoint_js", ARM)]:

@@ -50,7 +50,7 @@ pub const MAX_COMMAND: usize = 1000;
 pub type Values = heapless::Vec<f64, 8>;
 
 /// `prmStateJoint` (§1.4), borrowed from the datagram.
-#[derive(Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, PartialEq)]
 pub struct JointStateMsg<'a> {
     #[serde(rename = "Name", borrow, default)]
     pub name: Option<heapless::Vec<&'a str, 8>>,

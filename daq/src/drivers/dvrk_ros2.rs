@@ -3,7 +3,8 @@
 //!
 //! - Subscribed (namespace `/PSM1` by default): `measured_js`, `jaw/measured_js`,
 //!   `setpoint_js`, `jaw/setpoint_js` (`sensor_msgs/msg/JointState`) and
-//!   `operating_state` (`crtk_msgs/msg/OperatingState`). Each sample is stamped on
+//!   `operating_state` (`crtk_msgs/msg/OperatingState`), and `measured_cp`
+//!   (`geometry_msgs/msg/PoseStamped`, into its own pose ring). Each sample is stamped on
 //!   arrival and goes through the same decoder as the streamer's datagrams
 //!   ([`PsmDecoder::telemetry`]): the jaw joined to its arm, the header stamp kept as the
 //!   device time (its offset onto `CLOCK_MONOTONIC` estimated the same way), gaps in it
@@ -30,6 +31,7 @@ use super::dvrk::{
     PsmStats, Telemetry, Values,
 };
 use super::{nanos, DriverError};
+use crate::ring::Producer;
 use ros2_client::dds::rustdds::mio1;
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
@@ -38,10 +40,11 @@ use ros2_client::{
 use schemas::clock::mono_now_ns;
 use schemas::msgs::builtin_interfaces::Time;
 use schemas::msgs::crtk_msgs::OperatingState as OperatingStateRos;
+use schemas::msgs::geometry_msgs::PoseStamped;
 use schemas::msgs::sensor_msgs::JointState;
 use schemas::msgs::std_msgs::{Empty, Header};
 use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
-use schemas::{Arm, CommandKind, CommandSample, OperatingState};
+use schemas::{Arm, CommandKind, CommandSample, OperatingState, PoseSample};
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -122,6 +125,7 @@ struct Subs {
     setpoint: Sub<JointState>,
     jaw_setpoint: Sub<JointState>,
     state: Sub<OperatingStateRos>,
+    measured_cp: Sub<PoseStamped>,
 }
 
 struct Pubs {
@@ -147,6 +151,7 @@ impl Ros2PsmDriver {
     pub fn start(
         cfg: Ros2PsmConfig,
         rings: PsmRings,
+        pose: Producer<PoseSample>,
         commands: Option<PsmCommands>,
     ) -> Result<Self, DriverError> {
         let device = format!(
@@ -194,12 +199,23 @@ impl Ros2PsmDriver {
         let state = node
             .create_subscription(&state_topic, None)
             .map_err(|e| err(format!("subscribing to operating_state: {e:?}")))?;
+        let cp_topic = node
+            .create_topic(
+                &cfg.name("measured_cp").map_err(err)?,
+                MessageTypeName::new("geometry_msgs", "PoseStamped"),
+                &rq,
+            )
+            .map_err(|e| err(format!("topic measured_cp: {e:?}")))?;
+        let measured_cp = node
+            .create_subscription(&cp_topic, None)
+            .map_err(|e| err(format!("subscribing to measured_cp: {e:?}")))?;
         let subs = Subs {
             measured,
             jaw_measured,
             setpoint,
             jaw_setpoint,
             state,
+            measured_cp,
         };
         let pubs = match &commands {
             None => None,
@@ -265,7 +281,7 @@ impl Ros2PsmDriver {
                     super::enter_driver_thread();
                     // The node and the context live as long as the telemetry thread.
                     let _keep = (node, ctx);
-                    telemetry_loop(cfg, subs, rings, stats, ctl)
+                    telemetry_loop(cfg, subs, rings, pose, stats, ctl)
                 })
                 .map_err(spawn_err)
         };
@@ -359,6 +375,48 @@ fn joint_msg<'a>(m: &JointState, names: &[&str]) -> Option<JointStateMsg<'a>> {
 
 /// How long an arm sample waits for the jaw of its period.
 const JAW_WAIT: Duration = Duration::from_millis(2);
+/// Jaws kept to find an arm sample's own: more than a subscription's history (32), so
+/// a jaw topic drained ahead of its arm topic (a starved thread wakes to full queues)
+/// still has the jaw of every arm sample queued.
+const JAWS_KEPT: usize = 64;
+
+/// The recent jaws of one kind (measured or setpoint) with their arrival stamps, and an
+/// arm sample waiting for its jaw. Allocated once.
+struct Jaws {
+    recent: std::collections::VecDeque<(JointStateMsg<'static>, u64)>,
+    held: Option<(JointState, u64)>,
+}
+
+impl Jaws {
+    fn new() -> Self {
+        Jaws {
+            recent: std::collections::VecDeque::with_capacity(JAWS_KEPT),
+            held: None,
+        }
+    }
+
+    fn add(&mut self, m: JointStateMsg<'static>, t: u64) {
+        if self.recent.len() == JAWS_KEPT {
+            self.recent.pop_front();
+        }
+        self.recent.push_back((m, t));
+    }
+
+    fn newest_stamp(&self) -> f64 {
+        self.recent
+            .back()
+            .map_or(f64::NEG_INFINITY, |(m, _)| m.timestamp)
+    }
+
+    /// The jaw of stamp `t`, else the one nearest to it.
+    fn for_stamp(&self, t: f64) -> Option<(JointStateMsg<'static>, u64)> {
+        self.recent
+            .iter()
+            .rev()
+            .min_by(|(a, _), (b, _)| (a.timestamp - t).abs().total_cmp(&(b.timestamp - t).abs()))
+            .map(|(m, a)| (m.clone(), *a))
+    }
+}
 
 /// The next sample of `sub` and its arrival stamp; a sample that does not deserialise is
 /// counted and ends this round (the next wake reads on).
@@ -379,10 +437,27 @@ fn take<M: serde::de::DeserializeOwned + 'static>(
     }
 }
 
+/// A `measured_cp` as the pose ring's sample.
+fn pose_sample(m: &PoseStamped, t_ns: u64) -> PoseSample {
+    let (p, q) = (m.pose.position, m.pose.orientation);
+    let position = [p.x, p.y, p.z];
+    let orientation = [q.x, q.y, q.z, q.w];
+    let finite = position.iter().chain(&orientation).all(|v| v.is_finite());
+    PoseSample {
+        t_mono_ns: t_ns,
+        device_time_s: seconds(m.header.stamp),
+        position,
+        orientation,
+        valid: finite as u32,
+        _reserved: 0,
+    }
+}
+
 fn telemetry_loop(
     cfg: Ros2PsmConfig,
     subs: Subs,
     mut rings: PsmRings,
+    mut pose: Producer<PoseSample>,
     stats: Arc<PsmStats>,
     control: Arc<Control>,
 ) {
@@ -403,6 +478,7 @@ fn telemetry_loop(
         reg.register(&mut subs.setpoint, mio1::Token(2), readable),
         reg.register(&mut subs.jaw_setpoint, mio1::Token(3), readable),
         reg.register(&mut subs.state, mio1::Token(4), readable),
+        reg.register(&mut subs.measured_cp, mio1::Token(5), readable),
     ];
     if let Some(Err(e)) = registered.into_iter().find(|r| r.is_err()) {
         tracing::error!(
@@ -417,13 +493,11 @@ fn telemetry_loop(
     let stale_ns = nanos(cfg.stale_after);
     let mut next_report = mono_now_ns() + 1_000_000_000;
     let mut silent_logged = false;
-    // Per kind (measured, setpoint): the latest jaw's stamp, and an arm sample waiting
-    // for its jaw with its arrival stamp.
-    let mut jaw_stamp = [f64::NEG_INFINITY; 2];
-    let mut held: [Option<(JointState, u64)>; 2] = [None, None];
+    // Per kind (measured, setpoint): the recent jaws, and an arm sample waiting for its.
+    let mut jaws = [Jaws::new(), Jaws::new()];
     while !control.stop.load(Ordering::Relaxed) {
         // While an arm sample waits for its jaw, wake again soon.
-        let wait = if held.iter().any(Option::is_some) {
+        let wait = if jaws.iter().any(|j| j.held.is_some()) {
             JAW_WAIT
         } else {
             Duration::from_millis(50)
@@ -432,10 +506,11 @@ fn telemetry_loop(
             inc(&stats.recv_errors, 1);
         }
         // An arm sample joins the jaw of its own period (the same header stamp). Over
-        // DDS the two topics need not arrive in the order they were sent, so the jaws
-        // are read first, and an arm sample whose jaw is not in yet waits for it up to
-        // JAW_WAIT (stamped with its own arrival all the same), then goes with the
-        // latest jaw (counted `jaw_mismatch` by the decoder).
+        // DDS the two topics need not arrive in the order they were sent, nor together:
+        // the recent jaws are kept by stamp, an arm sample takes the one of its stamp,
+        // and one whose jaw is not in yet waits for it up to JAW_WAIT (keeping its own
+        // arrival stamp), then goes with the nearest jaw there is (counted
+        // `jaw_mismatch` by the decoder).
         for (k, (jaw_sub, arm_sub)) in [
             (&subs.jaw_measured, &subs.measured),
             (&subs.jaw_setpoint, &subs.setpoint),
@@ -444,50 +519,51 @@ fn telemetry_loop(
         .enumerate()
         {
             let measured = k == 0;
+            let j = &mut jaws[k];
             while let Some((m, t)) = take(jaw_sub, &stats) {
                 match joint_msg(&m, jaw_names) {
-                    Some(msg) => {
-                        jaw_stamp[k] = msg.timestamp;
-                        let msg = if measured {
-                            Telemetry::JawMeasuredJs(msg)
-                        } else {
-                            Telemetry::JawSetpointJs(msg)
-                        };
-                        dec.telemetry(msg, t, &mut rings);
-                    }
+                    Some(msg) => j.add(msg, t),
                     None => inc(&stats.wrong_shape, 1),
                 }
             }
-            let mut push =
-                |m: &JointState, t: u64, dec: &mut PsmDecoder| match joint_msg(m, arm_names) {
-                    Some(msg) => {
-                        let msg = if measured {
-                            Telemetry::MeasuredJs(msg)
-                        } else {
-                            Telemetry::SetpointJs(msg)
-                        };
-                        dec.telemetry(msg, t, &mut rings);
-                    }
-                    None => inc(&stats.wrong_shape, 1),
+            let mut push = |m: &JointState, t: u64, j: &Jaws, dec: &mut PsmDecoder| {
+                let Some(arm) = joint_msg(m, arm_names) else {
+                    return inc(&stats.wrong_shape, 1);
                 };
+                if let Some((jaw, jt)) = j.for_stamp(arm.timestamp) {
+                    let jaw = if measured {
+                        Telemetry::JawMeasuredJs(jaw)
+                    } else {
+                        Telemetry::JawSetpointJs(jaw)
+                    };
+                    dec.telemetry(jaw, jt, &mut rings);
+                }
+                let arm = if measured {
+                    Telemetry::MeasuredJs(arm)
+                } else {
+                    Telemetry::SetpointJs(arm)
+                };
+                dec.telemetry(arm, t, &mut rings);
+            };
             let now = mono_now_ns();
-            if let Some((m, t)) = &held[k] {
-                if jaw_stamp[k] >= seconds(m.header.stamp)
-                    || now.saturating_sub(*t) >= nanos(JAW_WAIT)
+            if let Some((m, t)) = j.held.take() {
+                if j.newest_stamp() >= seconds(m.header.stamp)
+                    || now.saturating_sub(t) >= nanos(JAW_WAIT)
                 {
-                    push(m, *t, &mut dec);
-                    held[k] = None;
+                    push(&m, t, j, &mut dec);
+                } else {
+                    j.held = Some((m, t));
                 }
             }
             while let Some((m, t)) = take(arm_sub, &stats) {
-                // A newer arm sample: the one waiting goes with the jaw there is.
-                if let Some((h, ht)) = held[k].take() {
-                    push(&h, ht, &mut dec);
+                // A newer arm sample: the one waiting goes with the jaws there are.
+                if let Some((h, ht)) = j.held.take() {
+                    push(&h, ht, j, &mut dec);
                 }
-                if jaw_stamp[k] >= seconds(m.header.stamp) {
-                    push(&m, t, &mut dec);
+                if j.newest_stamp() >= seconds(m.header.stamp) {
+                    push(&m, t, j, &mut dec);
                 } else {
-                    held[k] = Some((m, t));
+                    j.held = Some((m, t));
                 }
             }
         }
@@ -504,7 +580,15 @@ fn telemetry_loop(
             };
             dec.telemetry(Telemetry::OperatingState(msg), t, &mut rings);
         }
+        while let Some((m, t)) = take(&subs.measured_cp, &stats) {
+            let p = pose_sample(&m, t);
+            if p.valid == 0 {
+                inc(&stats.invalid, 1);
+            }
+            pose.push(&p);
+        }
         let now = mono_now_ns();
+        pose.beat(now);
         rings.measured.beat(now);
         rings.setpoint.beat(now);
         rings.state.beat(now);

@@ -171,6 +171,16 @@ impl Recorder {
                 c_setpoint: StreamCounters::new(&format!("/{n}/setpoint_js"), a.expected_hz),
                 c_state: StreamCounters::new(&format!("/{n}/operating_state"), 0.0),
                 c_sent: StreamCounters::new(&format!("/{n}/servo_jp"), 0.0),
+                pose: a.pose.as_ref().map(|p| p.reader(Start::Next)),
+                c_pose: StreamCounters::new(&format!("/{n}/measured_cp"), a.expected_hz),
+                pose_msg: schemas::msgs::geometry_msgs::PoseStamped {
+                    // dVRK's reference frame of the arm's measured_cp.
+                    header: schemas::msgs::std_msgs::Header {
+                        frame_id: format!("{}_base", a.arm.name()),
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                },
                 stats: a.stats.clone(),
                 hw: a.endpoint.clone(),
                 js: JointState::default(),
@@ -317,6 +327,10 @@ struct ArmIn {
     c_setpoint: StreamCounters,
     c_state: StreamCounters,
     c_sent: StreamCounters,
+    /// `measured_cp`, where the transport delivers it.
+    pose: Option<Reader<schemas::PoseSample>>,
+    c_pose: StreamCounters,
+    pose_msg: schemas::msgs::geometry_msgs::PoseStamped,
     stats: Arc<crate::drivers::dvrk::PsmStats>,
     hw: String,
     js: JointState,
@@ -467,6 +481,9 @@ impl Worker {
             f(&mut a.c_setpoint);
             f(&mut a.c_state);
             f(&mut a.c_sent);
+            if a.pose.is_some() {
+                f(&mut a.c_pose);
+            }
         }
         for c in &mut self.inputs.cameras {
             f(&mut c.c);
@@ -560,6 +577,9 @@ impl Worker {
             put(&a.c_setpoint);
             put(&a.c_state);
             put(&a.c_sent);
+            if a.pose.is_some() {
+                put(&a.c_pose);
+            }
         }
         for c in &self.inputs.cameras {
             put(&c.c);
@@ -998,6 +1018,29 @@ fn drain_arm(a: &mut ArmIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
                 wall.to_wall_ns(s.t_mono_ns),
                 m,
             );
+        }
+    }
+    if let Some(r) = &mut a.pose {
+        for _ in 0..BATCH {
+            let Some(x) = r.try_next() else { break };
+            n += 1;
+            let s = x.sample;
+            let rec_on = in_episode(ep, s.t_mono_ns);
+            a.c_pose.sample(s.t_mono_ns, x.lost_before, rec_on, true);
+            if rec_on {
+                let o = ep.as_mut().expect("in_episode checked");
+                let m = &mut a.pose_msg;
+                m.header.stamp = schemas::convert::stamp(s.t_mono_ns, wall);
+                let [x, y, z] = s.position;
+                m.pose.position = schemas::msgs::geometry_msgs::Point { x, y, z };
+                let [x, y, z, w] = s.orientation;
+                m.pose.orientation = schemas::msgs::geometry_msgs::Quaternion { x, y, z, w };
+                let _ = o.w.write(
+                    Topic::pose(a.arm),
+                    wall.to_wall_ns(s.t_mono_ns),
+                    &a.pose_msg,
+                );
+            }
         }
     }
     for _ in 0..BATCH {
