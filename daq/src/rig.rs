@@ -86,6 +86,9 @@ pub struct ArmStreams {
     /// Where the arm is reached: the streamer socket's address, or the ROS 2 namespace
     /// and domain (the recording's hardware id).
     pub endpoint: String,
+    /// The streamer transport's bound socket (where a streamer must send); `None` over
+    /// ROS 2.
+    pub local: Option<SocketAddr>,
 }
 
 /// One camera eye: its frame pool (a ring of frames) and what to expect of it. The
@@ -247,6 +250,7 @@ impl Builder<'_> {
             stats: drv.stats().clone(),
             expected_hz: plan.expected_hz,
             endpoint,
+            local: drv.local_addr(),
         };
         Ok((st, drv))
     }

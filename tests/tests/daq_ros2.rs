@@ -144,8 +144,8 @@ fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
         let _ = c.wait();
         let heard: serde_json::Value = rest
             .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .last()
+            .rev()
+            .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
             .expect("the listener's count");
         println!("rclpy heard {heard}; the ros2 episode recorded {recorded_wrench} F/T samples, max |F| {recorded_fmax:.6} N");
         // daq publishes every sample from its start, the episode's among them.

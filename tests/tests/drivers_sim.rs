@@ -639,7 +639,8 @@ fn a_rig_files_latency_moves_the_arms_ring_stamps_by_exactly_that() {
     let rig = Rig::start(&cfg, &rig_path, &session).unwrap();
     assert_eq!(rig.latency.get(Source::Psm1), 25_000_000);
     assert_eq!(rig.latency.get(Source::Psm2), 0);
-    let _sim = Sim::start(Some([rig.arms[0].local, rig.arms[1].local]), "");
+    let local = |i: usize| rig.arms[i].local.expect("a streamer arm");
+    let _sim = Sim::start(Some([local(0), local(1)]), "");
     let mut offsets = Vec::new();
     for a in &rig.arms {
         let mut r = a.measured.reader(Start::Next);
