@@ -625,20 +625,16 @@ impl Rig {
         Ok(true)
     }
 
-    /// Waits until every stream has delivered within `fresh` of now, at most `timeout`:
-    /// an episode started before a device streams (a camera pipeline still starting,
-    /// an arm not yet publishing) would begin with a hole that host's validation
-    /// refuses. On timeout, the silent streams are named.
-    pub fn wait_streaming(
-        &self,
-        fresh: std::time::Duration,
-        timeout: std::time::Duration,
-    ) -> Result<(), String> {
+    /// Waits until every stream has delivered a sample after this call began, at most
+    /// `timeout`: an episode started before a device streams (a camera pipeline still
+    /// starting, an arm not yet publishing), or before a camera has shown the world as
+    /// it is after the reset, would begin with a hole that host's validation refuses.
+    /// On timeout, the silent streams are named.
+    pub fn wait_streaming(&self, timeout: std::time::Duration) -> Result<(), String> {
+        let since = schemas::clock::mono_now_ns();
         let deadline = std::time::Instant::now() + timeout;
-        let fresh = fresh.as_nanos() as u64;
         loop {
-            let now = schemas::clock::mono_now_ns();
-            let silent = |last: u64| last == 0 || now.saturating_sub(last) > fresh;
+            let silent = |last: u64| last <= since;
             let mut quiet = Vec::new();
             if let Some(w) = &self.wrench {
                 if silent(w.stats.last_arrival_ns.load(Ordering::Acquire)) {
@@ -660,13 +656,11 @@ impl Rig {
             }
             if std::time::Instant::now() >= deadline {
                 return Err(format!(
-                    "{} delivered nothing in the last {} ms (waited {timeout:?}); is it \
-                     connected and streaming?",
-                    quiet.join(", "),
-                    fresh / 1_000_000
+                    "{} delivered nothing for {timeout:?}; is it connected and streaming?",
+                    quiet.join(", ")
                 ));
             }
-            std::thread::sleep(std::time::Duration::from_millis(5));
+            std::thread::sleep(std::time::Duration::from_millis(2));
         }
     }
 

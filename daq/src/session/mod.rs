@@ -565,9 +565,10 @@ impl Controller<'_> {
                 return Reply::error(format!("episode not started: {e}"));
             }
         }
-        // Every device streams before the episode starts (a camera pipeline can take a
-        // moment after daq starts, longer on a loaded machine).
-        if let Err(e) = self.rig.wait_streaming(STREAMING_FRESH, STREAMING_TIMEOUT) {
+        // Every device has delivered since the reset before the episode starts: a camera
+        // pipeline can take a moment after daq starts, and a slow renderer's frame (3 fps
+        // in a debug build) may still show the scene before the reset.
+        if let Err(e) = self.rig.wait_streaming(STREAMING_TIMEOUT) {
             return Reply::error(format!("episode not started: {e}"));
         }
         // After the world's reset (the tool is off the tissue) and before the episode
@@ -764,9 +765,6 @@ impl Controller<'_> {
 /// How long an unattended episode may run past `--duration` while the expert works.
 pub const EXPERT_GRACE_S: f64 = 20.0;
 
-/// A stream counts as streaming when its newest sample is this recent (several periods
-/// of the slowest stream, the 30 Hz camera).
-const STREAMING_FRESH: Duration = Duration::from_millis(200);
 /// How long an episode's start waits for every stream.
 const STREAMING_TIMEOUT: Duration = Duration::from_secs(5);
 
