@@ -632,6 +632,13 @@ impl Rig {
     /// On timeout, the silent streams are named.
     pub fn wait_streaming(&self, timeout: std::time::Duration) -> Result<(), String> {
         let since = schemas::clock::mono_now_ns();
+        // A camera's first frame after the call may have been rendered before it (in
+        // flight): its second one shows the world after the reset.
+        let frames_then: Vec<u64> = self
+            .cameras
+            .iter()
+            .map(|c| c.stats.frames.load(Ordering::Acquire))
+            .collect();
         let deadline = std::time::Instant::now() + timeout;
         loop {
             let silent = |last: u64| last <= since;
@@ -646,8 +653,8 @@ impl Rig {
                     quiet.push(a.arm.name().to_string());
                 }
             }
-            for c in &self.cameras {
-                if silent(c.stats.last_frame_ns.load(Ordering::Acquire)) {
+            for (c, then) in self.cameras.iter().zip(&frames_then) {
+                if c.stats.frames.load(Ordering::Acquire) < then + 2 {
                     quiet.push(format!("the {:?} camera", c.eye).to_lowercase());
                 }
             }
