@@ -85,20 +85,26 @@ fn resolve(addr: &str) -> Result<SocketAddr, SimError> {
         .ok_or_else(|| SimError::Config(format!("no address for {addr}")))
 }
 
-pub(crate) fn spawn(
-    shared: Arc<Shared>,
-    sc: &StreamerConfig,
-) -> Result<(JoinHandle<()>, StreamerPort), SimError> {
-    let arm = match sc.arm.to_ascii_uppercase().as_str() {
+/// An emulated arm's index (`PSM1` → 0) and its fault-injection key, checked.
+pub(crate) fn arm_and_fault_key(arm: &str, key: &str) -> Result<(usize, &'static str), SimError> {
+    let arm = match arm.to_ascii_uppercase().as_str() {
         "PSM1" => 0usize,
         "PSM2" => 1usize,
         other => return Err(SimError::Config(format!("unknown arm {other:?}"))),
     };
-    let key: &'static str = DEVICES
+    let key = DEVICES
         .iter()
         .copied()
-        .find(|d| *d == sc.fault_key)
-        .ok_or_else(|| SimError::Config(format!("unknown fault key {:?}", sc.fault_key)))?;
+        .find(|d| *d == key)
+        .ok_or_else(|| SimError::Config(format!("unknown fault key {key:?}")))?;
+    Ok((arm, key))
+}
+
+pub(crate) fn spawn(
+    shared: Arc<Shared>,
+    sc: &StreamerConfig,
+) -> Result<(JoinHandle<()>, StreamerPort), SimError> {
+    let (arm, key) = arm_and_fault_key(&sc.arm, &sc.fault_key)?;
     let dest = resolve(&sc.dest)?;
     let sock = UdpSocket::bind(&sc.bind)
         .map_err(|e| SimError::io(format!("binding streamer {}", sc.bind), e))?;

@@ -32,7 +32,7 @@ use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
 
 use crate::config::Ros2ArmConfig;
 use crate::error::SimError;
-use crate::faults::{Injector, DEVICES};
+use crate::faults::Injector;
 use crate::pace::sleep_until;
 use crate::shared::Shared;
 use crate::world::{ArmCommand, OpState};
@@ -63,16 +63,7 @@ struct Subs {
 
 /// Starts the arm's node and its thread.
 pub(crate) fn spawn(shared: Arc<Shared>, rc: &Ros2ArmConfig) -> Result<JoinHandle<()>, SimError> {
-    let arm = match rc.arm.to_ascii_uppercase().as_str() {
-        "PSM1" => 0usize,
-        "PSM2" => 1usize,
-        other => return Err(SimError::Config(format!("unknown arm {other:?}"))),
-    };
-    let key: &'static str = DEVICES
-        .iter()
-        .copied()
-        .find(|d| *d == rc.fault_key)
-        .ok_or_else(|| SimError::Config(format!("unknown fault key {:?}", rc.fault_key)))?;
+    let (arm, key) = crate::dvrk::arm_and_fault_key(&rc.arm, &rc.fault_key)?;
     let ns = format!("/{}", rc.namespace.trim_matches('/'));
     let err = |what: &str, e: String| SimError::Config(format!("ROS 2 {ns}: {what}: {e}"));
     let ctx = Context::with_options(ContextOptions::new().domain_id(rc.domain_id))
