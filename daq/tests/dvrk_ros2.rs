@@ -1,7 +1,8 @@
 //! The ROS 2 arm driver against a peer node on loopback DDS (a `ros2-client` node of
 //! this test playing dvrk_ros2): what it publishes lands in the rings as the streamer's
 //! telemetry does, bad samples are counted and dropped, and commands go out only while
-//! the arm says ENABLED, exactly as they were put in the command ring.
+//! the arm says ENABLED and no other node publishes on the command topics, exactly as
+//! they were put in the command ring.
 #![cfg(feature = "ros2")]
 
 use daq::drivers::dvrk::{PsmCommands, PsmRings};
@@ -198,8 +199,55 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
     assert_eq!(got_jaw.0.position, vec![c.position[PSM_JAW]]);
     let echoed = until(5, "the sent ring", || sent_reader.try_next());
     assert_eq!(echoed.sample, c);
+
+    // A second node publishing on servo_jp (another participant, as a teleoperation
+    // node or another recorder would be): seen in discovery, and daq's commands are
+    // withheld, counted, while it is there.
+    let rival_ctx = Context::new().unwrap();
+    let mut rival_node = rival_ctx
+        .new_node(
+            NodeName::new("/", "rival_controller").unwrap(),
+            NodeOptions::new().enable_rosout(false),
+        )
+        .unwrap();
+    let rival_topic = rival_node
+        .create_topic(&name("servo_jp"), jst(), &qos)
+        .unwrap();
+    let rival: Publisher<JointState> = rival_node.create_publisher(&rival_topic, None).unwrap();
+    until(20, "the rival publisher counted", || {
+        (stats.command_rivals.load(Ordering::Relaxed) == 1).then_some(())
+    });
+    c.seq = 3;
+    c.t_mono_ns = schemas::clock::mono_now_ns();
+    cmd_ring.push(&c);
+    until(5, "the contested command", || {
+        (stats.commands_contested.load(Ordering::Relaxed) == 1).then_some(())
+    });
+    assert!(
+        sent_reader.try_next().is_none(),
+        "a contested command was sent"
+    );
+    assert_eq!(stats.command_rival_events.load(Ordering::Relaxed), 1);
+    // The rival leaves: commands go out again.
+    drop(rival);
+    drop(rival_node);
+    drop(rival_ctx);
+    until(30, "the rival gone from discovery", || {
+        (stats.command_rivals.load(Ordering::Relaxed) == 0).then_some(())
+    });
+    c.seq = 4;
+    c.t_mono_ns = schemas::clock::mono_now_ns();
+    cmd_ring.push(&c);
+    let again = until(5, "the sent ring after the rival left", || {
+        sent_reader.try_next()
+    });
+    assert_eq!(again.sample, c);
+    let got = until(10, "servo_jp at the peer again", || servo.take().unwrap());
+    assert_eq!(got.0.position, c.position[..PSM_JAW].to_vec());
+
     let s = drv.stop().unwrap();
     println!("driver stats: {s:?}");
-    assert_eq!(s.commands_sent, 1);
+    assert_eq!(s.commands_sent, 2);
     assert_eq!(s.commands_not_enabled, 1);
+    assert_eq!(s.commands_contested, 1);
 }

@@ -238,6 +238,13 @@ pub struct PsmStats {
     /// Commands not sent because the arm's last operating state was not ENABLED (or
     /// none had arrived): ROS 2 transport.
     pub commands_not_enabled: AtomicU64,
+    /// Commands not sent because another node published on the arm's command topics
+    /// (ROS 2 transport).
+    pub commands_contested: AtomicU64,
+    /// Publishers of other nodes on the arm's command topics, last counted (a gauge).
+    pub command_rivals: AtomicU64,
+    /// Times that count rose: a rival publisher appeared.
+    pub command_rival_events: AtomicU64,
     pub send_errors: AtomicU64,
 }
 
@@ -271,6 +278,9 @@ pub struct PsmStatsSnapshot {
     pub command_seq_gaps: u64,
     pub commands_no_peer: u64,
     pub commands_not_enabled: u64,
+    pub commands_contested: u64,
+    pub command_rivals: u64,
+    pub command_rival_events: u64,
     pub send_errors: u64,
 }
 
@@ -305,6 +315,9 @@ impl PsmStats {
             command_seq_gaps: g(&self.command_seq_gaps),
             commands_no_peer: g(&self.commands_no_peer),
             commands_not_enabled: g(&self.commands_not_enabled),
+            commands_contested: g(&self.commands_contested),
+            command_rivals: g(&self.command_rivals),
+            command_rival_events: g(&self.command_rival_events),
             send_errors: g(&self.send_errors),
         }
     }

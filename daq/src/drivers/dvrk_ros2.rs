@@ -17,7 +17,12 @@
 //! - Published: `servo_jp` + `jaw/servo_jp`, `move_jp` + `jaw/move_jp`
 //!   (`sensor_msgs/msg/JointState`) and `hold` (`std_msgs/msg/Empty`), for the commands
 //!   that pass the same gate as the streamer's ([`CommandGate`]), and only while the
-//!   arm's last `operating_state` was `ENABLED` (else counted `commands_not_enabled`).
+//!   arm's last `operating_state` was `ENABLED` (else counted `commands_not_enabled`),
+//!   and only while no other publisher is on those topics: a second controller
+//!   commanding the same arm (a teleoperation node, another recorder's replay) would
+//!   interleave its setpoints with ours. Such publishers are looked up in DDS discovery
+//!   four times a second (`command_rivals`, logged when it changes); while there is one,
+//!   commands are withheld and counted (`commands_contested`).
 //! - QoS: subscriptions best effort (they match dvrk_ros2's reliable publishers and any
 //!   best-effort one), volatile, keep last; publishers reliable (they match reliable and
 //!   best-effort subscriptions), volatile.
@@ -32,7 +37,7 @@ use super::dvrk::{
 };
 use super::{nanos, DriverError};
 use crate::ring::Producer;
-use ros2_client::dds::rustdds::mio1;
+use ros2_client::dds::rustdds::{mio1, RTPSEntity};
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
     Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile,
@@ -114,7 +119,15 @@ struct Control {
     stop: AtomicBool,
     /// The arm's last operating state as an [`OperatingState`] code (0: none yet).
     state: AtomicU32,
+    /// Publishers of other DDS participants on this arm's command topics, last counted.
+    rivals: AtomicU32,
 }
+
+/// The topics daq publishes commands on; any other publisher on them is a rival.
+const COMMAND_TOPICS: [&str; 5] = ["servo_jp", "jaw/servo_jp", "move_jp", "jaw/move_jp", "hold"];
+
+/// How often discovery is asked for rival command publishers.
+const RIVAL_CHECK: Duration = Duration::from_millis(250);
 
 type Sub<M> = ros2_client::dds::Subscription<M>;
 type Pub<M> = ros2_client::dds::Publisher<M>;
@@ -255,6 +268,7 @@ impl Ros2PsmDriver {
         let control = Arc::new(Control {
             stop: AtomicBool::new(false),
             state: AtomicU32::new(0),
+            rivals: AtomicU32::new(0),
         });
         let spawn_err = |source| DriverError::Spawn {
             device: device.clone(),
@@ -280,8 +294,8 @@ impl Ros2PsmDriver {
                 .spawn(move || {
                     super::enter_driver_thread();
                     // The node and the context live as long as the telemetry thread.
-                    let _keep = (node, ctx);
-                    telemetry_loop(cfg, subs, rings, pose, stats, ctl)
+                    let _node = node;
+                    telemetry_loop(cfg, &ctx, subs, rings, pose, stats, ctl)
                 })
                 .map_err(spawn_err)
         };
@@ -455,6 +469,7 @@ fn pose_sample(m: &PoseStamped, t_ns: u64) -> PoseSample {
 
 fn telemetry_loop(
     cfg: Ros2PsmConfig,
+    ctx: &Context,
     subs: Subs,
     mut rings: PsmRings,
     mut pose: Producer<PoseSample>,
@@ -492,6 +507,9 @@ fn telemetry_loop(
     let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
     let stale_ns = nanos(cfg.stale_after);
     let mut next_report = mono_now_ns() + 1_000_000_000;
+    let mut next_rival_check = 0u64;
+    // The DDS names of the command topics (ROS 2's `rt/` prefix).
+    let command_topics = COMMAND_TOPICS.map(|t| format!("rt/{}/{t}", cfg.namespace));
     let mut silent_logged = false;
     // Per kind (measured, setpoint): the recent jaws, and an arm sample waiting for its.
     let mut jaws = [Jaws::new(), Jaws::new()];
@@ -592,6 +610,10 @@ fn telemetry_loop(
         rings.measured.beat(now);
         rings.setpoint.beat(now);
         rings.state.beat(now);
+        if now >= next_rival_check {
+            next_rival_check = now + nanos(RIVAL_CHECK);
+            check_rivals(ctx, &command_topics, &cfg, &stats, &control);
+        }
         if now >= next_report {
             next_report = now + 1_000_000_000;
             let last = stats.last_arrival_ns.load(Ordering::Relaxed);
@@ -609,6 +631,48 @@ fn telemetry_loop(
         }
     }
     tracing::info!(arm = cfg.arm.name(), stats = ?stats.snapshot(), "dVRK ROS 2 driver stopped");
+}
+
+/// Counts the writers of other participants on the arm's command topics into
+/// `control.rivals` and the `command_rivals` gauge, and logs a change. RustDDS's list
+/// of discovered writers holds this participant's own too (measured: 5, ours), so they
+/// are told apart by their GUID prefix, which is the participant's.
+fn check_rivals(
+    ctx: &Context,
+    topics: &[String],
+    cfg: &Ros2PsmConfig,
+    stats: &PsmStats,
+    control: &Control,
+) {
+    let dp = ctx.domain_participant();
+    let own = dp.guid().prefix;
+    let n = dp
+        .discovered_writers()
+        .iter()
+        .filter(|w| {
+            w.writer_proxy.remote_writer_guid.prefix != own
+                && topics.contains(&w.publication_topic_data.topic_name)
+        })
+        .count();
+    let n = u32::try_from(n).unwrap_or(u32::MAX);
+    let before = control.rivals.swap(n, Ordering::AcqRel);
+    stats.command_rivals.store(u64::from(n), Ordering::Relaxed);
+    if n > before {
+        inc(&stats.command_rival_events, 1);
+        tracing::error!(
+            arm = cfg.arm.name(),
+            publishers = n,
+            "dVRK over ROS 2: another node publishes on /{}/servo_jp (or move_jp, hold); \
+             daq withholds its commands while it does",
+            cfg.namespace
+        );
+    } else if n < before && n == 0 {
+        tracing::warn!(
+            arm = cfg.arm.name(),
+            "dVRK over ROS 2: no other publisher on /{}'s command topics any more",
+            cfg.namespace
+        );
+    }
 }
 
 /// The ROS time now (the wall clock), for the commands' headers.
@@ -649,6 +713,10 @@ fn command_loop(
             };
             if control.state.load(Ordering::Acquire) != OperatingState::Enabled as u32 {
                 inc(&stats.commands_not_enabled, 1);
+                continue;
+            }
+            if control.rivals.load(Ordering::Acquire) > 0 {
+                inc(&stats.commands_contested, 1);
                 continue;
             }
             if !send(&pubs, &c, kind, arm_names, jaw_names) {

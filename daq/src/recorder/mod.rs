@@ -283,12 +283,33 @@ struct WrenchIn {
     spark_next: u64,
 }
 
+/// The monitor's line for an arm's commands: what was sent, and why any were withheld.
+fn command_summary(s: &crate::drivers::dvrk::PsmStatsSnapshot) -> String {
+    let mut line = format!("sent {}", s.commands_sent);
+    if s.command_rivals > 0 {
+        line += &format!(
+            "  WITHHELD: {} other publisher(s) on the command topics",
+            s.command_rivals
+        );
+    }
+    if s.commands_contested > 0 {
+        line += &format!("  contested {}", s.commands_contested);
+    }
+    if s.commands_not_enabled > 0 {
+        line += &format!("  not ENABLED {}", s.commands_not_enabled);
+    }
+    line
+}
+
 /// What a driver counted, at one moment: episode figures are differences of two.
 #[derive(Clone, Copy, Debug, Default)]
 struct DriverCounts {
     lost: u64,
     duplicates: u64,
     foreign: u64,
+    /// Commands withheld: the arm was not ENABLED / another node published commands.
+    not_enabled: u64,
+    contested: u64,
 }
 
 impl DriverCounts {
@@ -297,6 +318,8 @@ impl DriverCounts {
             lost: s.lost.load(Ordering::Relaxed),
             duplicates: s.duplicates.load(Ordering::Relaxed),
             foreign: s.foreign.load(Ordering::Relaxed),
+            not_enabled: 0,
+            contested: 0,
         }
     }
 
@@ -305,6 +328,8 @@ impl DriverCounts {
             lost: s.lost.load(Ordering::Relaxed),
             duplicates: s.stale.load(Ordering::Relaxed),
             foreign: s.foreign.load(Ordering::Relaxed),
+            not_enabled: s.commands_not_enabled.load(Ordering::Relaxed),
+            contested: s.commands_contested.load(Ordering::Relaxed),
         }
     }
 
@@ -313,6 +338,8 @@ impl DriverCounts {
             lost: self.lost.saturating_sub(start.lost),
             duplicates: self.duplicates.saturating_sub(start.duplicates),
             foreign: self.foreign.saturating_sub(start.foreign),
+            not_enabled: self.not_enabled.saturating_sub(start.not_enabled),
+            contested: self.contested.saturating_sub(start.contested),
         }
     }
 }
@@ -627,6 +654,17 @@ impl Worker {
         for a in &self.inputs.arms {
             let d = DriverCounts::psm(&a.stats).since(a.at_start);
             counted(&a.c_measured.name, d, &mut meta);
+            // Commands the transport withheld (ROS 2): a reader of the episode sees why
+            // the arm did not follow the runner.
+            let sent = &a.c_sent.name;
+            meta.insert(
+                format!("commands_not_enabled:{sent}"),
+                d.not_enabled.to_string(),
+            );
+            meta.insert(
+                format!("commands_contested:{sent}"),
+                d.contested.to_string(),
+            );
         }
         // A camera has no sequence number: what its own clock says it skipped.
         for c in &self.inputs.cameras {
@@ -734,8 +772,11 @@ impl Worker {
                     rate_hz: a.c_sent.rate_hz,
                     recorder_lost: a.c_sent.lost,
                     device_lost: s.commands_lost,
-                    rejected: s.commands_rejected + s.commands_stale,
-                    latest: format!("sent {}", s.commands_sent),
+                    rejected: s.commands_rejected
+                        + s.commands_stale
+                        + s.commands_not_enabled
+                        + s.commands_contested,
+                    latest: command_summary(&s),
                     jitter_us: [0.0; 3],
                 });
             }
@@ -845,6 +886,7 @@ impl Worker {
                     KeyValue::new("invalid", s.invalid),
                     KeyValue::new("malformed", s.malformed),
                     KeyValue::new("wrong_shape", s.wrong_shape),
+                    KeyValue::new("jaw_mismatch", s.jaw_mismatch),
                     KeyValue::new("foreign", s.foreign),
                     KeyValue::new("reclaims", s.reclaims),
                     KeyValue::new("clock_offset_ns", s.clock_offset_ns),
@@ -860,6 +902,9 @@ impl Worker {
                     KeyValue::new("commands_lost", s.commands_lost),
                     KeyValue::new("commands_rejected", s.commands_rejected),
                     KeyValue::new("commands_stale", s.commands_stale),
+                    KeyValue::new("commands_not_enabled", s.commands_not_enabled),
+                    KeyValue::new("commands_contested", s.commands_contested),
+                    KeyValue::new("command_rivals", s.command_rivals),
                 ],
             );
         }
