@@ -228,6 +228,21 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
         "a contested command was sent"
     );
     assert_eq!(stats.command_rival_events.load(Ordering::Relaxed), 1);
+    // A publisher of another type on a subscribed topic (a PoseStamped on measured_js
+    // would be the usual slip): DDS never delivers it; discovery names it.
+    let wrong_topic = rival_node
+        .create_topic(
+            &name("jaw/measured_js"),
+            MessageTypeName::new("geometry_msgs", "PoseStamped"),
+            &qos,
+        )
+        .unwrap();
+    let wrong: Publisher<schemas::msgs::geometry_msgs::PoseStamped> =
+        rival_node.create_publisher(&wrong_topic, None).unwrap();
+    until(20, "the wrong-typed publisher counted", || {
+        (stats.wrong_type.load(Ordering::Relaxed) == 1).then_some(())
+    });
+    drop(wrong);
     // The rival leaves: commands go out again.
     drop(rival);
     drop(rival_node);
@@ -250,4 +265,8 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
     assert_eq!(s.commands_sent, 2);
     assert_eq!(s.commands_not_enabled, 1);
     assert_eq!(s.commands_contested, 1);
+    assert_eq!(
+        s.wrong_type, 0,
+        "the wrong-typed publisher left with its node"
+    );
 }

@@ -245,6 +245,9 @@ pub struct PsmStats {
     pub command_rivals: AtomicU64,
     /// Times that count rose: a rival publisher appeared.
     pub command_rival_events: AtomicU64,
+    /// Publishers of another type on a topic this driver subscribes, last counted (a
+    /// gauge; ROS 2 transport: DDS never delivers them).
+    pub wrong_type: AtomicU64,
     pub send_errors: AtomicU64,
 }
 
@@ -281,6 +284,7 @@ pub struct PsmStatsSnapshot {
     pub commands_contested: u64,
     pub command_rivals: u64,
     pub command_rival_events: u64,
+    pub wrong_type: u64,
     pub send_errors: u64,
 }
 
@@ -318,6 +322,7 @@ impl PsmStats {
             commands_contested: g(&self.commands_contested),
             command_rivals: g(&self.command_rivals),
             command_rival_events: g(&self.command_rival_events),
+            wrong_type: g(&self.wrong_type),
             send_errors: g(&self.send_errors),
         }
     }

@@ -23,6 +23,9 @@
 //!   interleave its setpoints with ours. Such publishers are looked up in DDS discovery
 //!   four times a second (`command_rivals`, logged when it changes); while there is one,
 //!   commands are withheld and counted (`commands_contested`).
+//! - A publisher of another type on a subscribed topic never matches in DDS, so it would
+//!   show only as silence; the same discovery check names it (`wrong_type`, logged with
+//!   the topic and both types).
 //! - QoS: subscriptions best effort (they match dvrk_ros2's reliable publishers and any
 //!   best-effort one), volatile, keep last; publishers reliable (they match reliable and
 //!   best-effort subscriptions), volatile.
@@ -508,8 +511,8 @@ fn telemetry_loop(
     let stale_ns = nanos(cfg.stale_after);
     let mut next_report = mono_now_ns() + 1_000_000_000;
     let mut next_rival_check = 0u64;
-    // The DDS names of the command topics (ROS 2's `rt/` prefix).
-    let command_topics = COMMAND_TOPICS.map(|t| format!("rt/{}/{t}", cfg.namespace));
+    let discovery = Discovery::new(&cfg.namespace);
+    let mut wrong_types_seen = 0usize;
     let mut silent_logged = false;
     // Per kind (measured, setpoint): the recent jaws, and an arm sample waiting for its.
     let mut jaws = [Jaws::new(), Jaws::new()];
@@ -612,7 +615,14 @@ fn telemetry_loop(
         rings.state.beat(now);
         if now >= next_rival_check {
             next_rival_check = now + nanos(RIVAL_CHECK);
-            check_rivals(ctx, &command_topics, &cfg, &stats, &control);
+            check_discovery(
+                ctx,
+                &discovery,
+                &cfg,
+                &stats,
+                &control,
+                &mut wrong_types_seen,
+            );
         }
         if now >= next_report {
             next_report = now + 1_000_000_000;
@@ -633,25 +643,67 @@ fn telemetry_loop(
     tracing::info!(arm = cfg.arm.name(), stats = ?stats.snapshot(), "dVRK ROS 2 driver stopped");
 }
 
-/// Counts the writers of other participants on the arm's command topics into
-/// `control.rivals` and the `command_rivals` gauge, and logs a change. RustDDS's list
-/// of discovered writers holds this participant's own too (measured: 5, ours), so they
-/// are told apart by their GUID prefix, which is the participant's.
-fn check_rivals(
+/// The DDS names (ROS 2's `rt/` prefix) of the arm's topics, for the discovery check.
+struct Discovery {
+    /// Topics daq publishes commands on: any other publisher there is a rival.
+    commands: Vec<String>,
+    /// Topics daq subscribes, with the DDS type each must have.
+    subscribed: Vec<(String, String)>,
+}
+
+impl Discovery {
+    fn new(namespace: &str) -> Self {
+        let dds = |t: &str| format!("rt/{namespace}/{t}");
+        let js = MessageTypeName::new("sensor_msgs", "JointState").dds_msg_type();
+        let subscribed = [
+            ("measured_js", js.clone()),
+            ("jaw/measured_js", js.clone()),
+            ("setpoint_js", js.clone()),
+            ("jaw/setpoint_js", js),
+            (
+                "operating_state",
+                MessageTypeName::new("crtk_msgs", "OperatingState").dds_msg_type(),
+            ),
+            (
+                "measured_cp",
+                MessageTypeName::new("geometry_msgs", "PoseStamped").dds_msg_type(),
+            ),
+        ];
+        Discovery {
+            commands: COMMAND_TOPICS.iter().map(|t| dds(t)).collect(),
+            subscribed: subscribed.into_iter().map(|(t, ty)| (dds(t), ty)).collect(),
+        }
+    }
+}
+
+/// What DDS discovery says of other participants' writers on the arm's topics:
+/// publishers on its command topics (rivals: into `control.rivals` and the
+/// `command_rivals` gauge, logged when they change) and publishers of another type on
+/// a topic daq subscribes (which DDS never matches, so they would show only as silence:
+/// the `wrong_type` gauge, logged by topic and type when their number rises). RustDDS's
+/// list of discovered writers holds this participant's own too (measured: 5, ours), so
+/// they are told apart by their GUID prefix, which is the participant's.
+fn check_discovery(
     ctx: &Context,
-    topics: &[String],
+    topics: &Discovery,
     cfg: &Ros2PsmConfig,
     stats: &PsmStats,
     control: &Control,
+    wrong_types_seen: &mut usize,
 ) {
     let dp = ctx.domain_participant();
     let own = dp.guid().prefix;
-    let n = dp
-        .discovered_writers()
-        .iter()
+    let writers = dp.discovered_writers();
+    let others = || {
+        writers
+            .iter()
+            .filter(|w| w.writer_proxy.remote_writer_guid.prefix != own)
+    };
+    let n = others()
         .filter(|w| {
-            w.writer_proxy.remote_writer_guid.prefix != own
-                && topics.contains(&w.publication_topic_data.topic_name)
+            topics
+                .commands
+                .contains(&w.publication_topic_data.topic_name)
         })
         .count();
     let n = u32::try_from(n).unwrap_or(u32::MAX);
@@ -673,6 +725,30 @@ fn check_rivals(
             cfg.namespace
         );
     }
+    let wrong: Vec<_> = others()
+        .filter_map(|w| {
+            let t = &w.publication_topic_data;
+            topics
+                .subscribed
+                .iter()
+                .find(|(name, ty)| *name == t.topic_name && *ty != t.type_name)
+                .map(|(name, ty)| (name, ty, &t.type_name))
+        })
+        .collect();
+    stats
+        .wrong_type
+        .store(wrong.len() as u64, Ordering::Relaxed);
+    if wrong.len() > *wrong_types_seen {
+        for (topic, want, got) in &wrong {
+            tracing::error!(
+                arm = cfg.arm.name(),
+                "dVRK over ROS 2: {} is published as {got}, not {want}; DDS will not deliver \
+                 it to daq",
+                topic.trim_start_matches("rt")
+            );
+        }
+    }
+    *wrong_types_seen = wrong.len();
 }
 
 /// The ROS time now (the wall clock), for the commands' headers.

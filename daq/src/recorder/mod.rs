@@ -759,10 +759,16 @@ impl Worker {
                 recorder_lost: a.c_measured.lost,
                 device_lost: s.lost,
                 rejected: s.malformed + s.foreign + s.invalid + s.wrong_shape,
-                latest: format!(
-                    "{state} q [{:+.2} {:+.2} {:+.3} {:+.2} {:+.2} {:+.2} | {:+.2}]",
-                    p[0], p[1], p[2], p[3], p[4], p[5], p[6]
-                ),
+                latest: {
+                    let mut l = format!(
+                        "{state} q [{:+.2} {:+.2} {:+.3} {:+.2} {:+.2} {:+.2} | {:+.2}]",
+                        p[0], p[1], p[2], p[3], p[4], p[5], p[6]
+                    );
+                    if s.wrong_type > 0 {
+                        l += &format!("  WRONG TYPE on {} publisher(s), see log", s.wrong_type);
+                    }
+                    l
+                },
                 jitter_us: a.c_measured.jitter_window.summary(),
             });
             if a.c_sent.received > 0 {
@@ -887,6 +893,7 @@ impl Worker {
                     KeyValue::new("malformed", s.malformed),
                     KeyValue::new("wrong_shape", s.wrong_shape),
                     KeyValue::new("jaw_mismatch", s.jaw_mismatch),
+                    KeyValue::new("wrong_type", s.wrong_type),
                     KeyValue::new("foreign", s.foreign),
                     KeyValue::new("reclaims", s.reclaims),
                     KeyValue::new("clock_offset_ns", s.clock_offset_ns),
