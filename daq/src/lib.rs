@@ -22,9 +22,6 @@ pub mod monitor;
 pub mod recorder;
 #[cfg(not(loom))]
 pub mod rig;
-/// One DDS participant per ROS domain, shared by the rig's ROS 2 drivers.
-#[cfg(all(not(loom), feature = "ros2"))]
-pub mod ros2_domain;
 /// The F/T published to ROS 2 (`[ati] ros2_topic`).
 #[cfg(all(not(loom), feature = "ros2"))]
 pub mod ros2_wrench;

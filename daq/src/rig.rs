@@ -158,9 +158,6 @@ struct Builder<'a> {
     access: ShmAccess,
     rings: Vec<(Stream, PathBuf)>,
     latency: Latencies,
-    /// The DDS participants of the ROS 2 drivers, one per domain.
-    #[cfg(feature = "ros2")]
-    domains: crate::ros2_domain::Domains,
 }
 
 impl Builder<'_> {
@@ -239,15 +236,7 @@ impl Builder<'_> {
                 let pose =
                     self.create::<PoseSample>(Stream::Arm(arm, ArmStream::Pose), capacity)?;
                 let h = pose.handle();
-                let ctx = self.domains.join(c.domain_id).map_err(|msg| {
-                    RigError::Driver(DriverError::Config {
-                        device: format!("dVRK {} over ROS 2", arm.name()),
-                        msg,
-                    })
-                })?;
-                let d = crate::drivers::dvrk_ros2::Ros2PsmDriver::start_in(
-                    ctx, c, rings, pose, commands,
-                )?;
+                let d = crate::drivers::dvrk_ros2::Ros2PsmDriver::start(c, rings, pose, commands)?;
                 (ArmDriver::Ros2(d), e, Some(h))
             }
         };
@@ -513,8 +502,6 @@ impl Rig {
             access: cfg.session.ring_access(),
             rings: Vec::new(),
             latency,
-            #[cfg(feature = "ros2")]
-            domains: Default::default(),
         };
         let cap = cfg.commands.ring_capacity;
         let episode = b.create::<EpisodeEvent>(Stream::Episode, 256)?;
@@ -560,23 +547,18 @@ impl Rig {
             let (st, drv) = b.wrench(tc, &sec)?;
             #[cfg(feature = "ros2")]
             if !sec.ros2_topic.is_empty() {
-                let p = b
-                    .domains
-                    .join(sec.ros2_domain_id)
-                    .and_then(|ctx| {
-                        crate::ros2_wrench::WrenchPublisher::start_in(
-                            ctx,
-                            &sec.ros2_topic,
-                            &sec.frame_id,
-                            &st.handle,
-                        )
+                let p = crate::ros2_wrench::WrenchPublisher::start(
+                    &sec.ros2_topic,
+                    sec.ros2_domain_id,
+                    &sec.frame_id,
+                    &st.handle,
+                )
+                .map_err(|msg| {
+                    RigError::Driver(DriverError::Config {
+                        device: format!("the F/T on ROS 2 topic {}", sec.ros2_topic),
+                        msg,
                     })
-                    .map_err(|msg| {
-                        RigError::Driver(DriverError::Config {
-                            device: format!("the F/T on ROS 2 topic {}", sec.ros2_topic),
-                            msg,
-                        })
-                    })?;
+                })?;
                 tracing::info!(
                     "F/T published to ROS 2 as WrenchStamped on {} (domain {})",
                     sec.ros2_topic,

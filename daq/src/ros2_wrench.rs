@@ -59,21 +59,10 @@ impl WrenchPublisher {
         frame_id: &str,
         wrench: &RingHandle<WrenchSample>,
     ) -> Result<WrenchPublisher, String> {
-        let ctx = Context::with_options(ContextOptions::new().domain_id(domain_id))
-            .map_err(|e| format!("cannot join DDS domain {domain_id}: {e:?}"))?;
-        Self::start_in(ctx, topic, frame_id, wrench)
-    }
-
-    /// As [`WrenchPublisher::start`], as a node of the participant `ctx`, which the rig
-    /// shares between its ROS 2 drivers.
-    pub fn start_in(
-        ctx: Context,
-        topic: &str,
-        frame_id: &str,
-        wrench: &RingHandle<WrenchSample>,
-    ) -> Result<WrenchPublisher, String> {
         let (ns, base) = split(topic);
         let name = Name::new(&ns, base).map_err(|e| format!("{topic:?}: {e:?}"))?;
+        let ctx = Context::with_options(ContextOptions::new().domain_id(domain_id))
+            .map_err(|e| format!("cannot join DDS domain {domain_id}: {e:?}"))?;
         let mut node = ctx
             .new_node(
                 NodeName::new("/", "forceact_daq_ft").map_err(|e| format!("{e:?}"))?,

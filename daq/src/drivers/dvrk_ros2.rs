@@ -162,29 +162,9 @@ pub struct Ros2PsmDriver {
 }
 
 impl Ros2PsmDriver {
-    /// Joins the DDS domain as a participant of its own, creates the topics and starts
-    /// the threads. The dVRK need not be running yet: DDS discovery matches it when it
-    /// appears.
+    /// Joins the DDS domain, creates the topics and starts the threads. The dVRK need
+    /// not be running yet: DDS discovery matches it when it appears.
     pub fn start(
-        cfg: Ros2PsmConfig,
-        rings: PsmRings,
-        pose: Producer<PoseSample>,
-        commands: Option<PsmCommands>,
-    ) -> Result<Self, DriverError> {
-        let ctx =
-            Context::with_options(ContextOptions::new().domain_id(cfg.domain_id)).map_err(|e| {
-                DriverError::Config {
-                    device: format!("dVRK {} over ROS 2", cfg.arm.name()),
-                    msg: format!("cannot join the DDS domain: {e:?}"),
-                }
-            })?;
-        Self::start_in(ctx, cfg, rings, pose, commands)
-    }
-
-    /// As [`Ros2PsmDriver::start`], as a node of the participant `ctx` (of domain
-    /// `cfg.domain_id`), which the rig shares between its ROS 2 drivers.
-    pub fn start_in(
-        ctx: Context,
         cfg: Ros2PsmConfig,
         rings: PsmRings,
         pose: Producer<PoseSample>,
@@ -200,6 +180,8 @@ impl Ros2PsmDriver {
             device: device.clone(),
             msg,
         };
+        let ctx = Context::with_options(ContextOptions::new().domain_id(cfg.domain_id))
+            .map_err(|e| err(format!("cannot join the DDS domain: {e:?}")))?;
         let node_name = format!(
             "forceact_daq_{}",
             cfg.namespace.to_lowercase().replace('/', "_")
