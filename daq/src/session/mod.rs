@@ -207,7 +207,7 @@ pub fn run(
     drop(ctl);
     done.store(true, Ordering::Relaxed);
     if let Some(t) = tui {
-        let _ = t.join();
+        join_monitor(t);
     }
     recorder.shutdown();
     let _ = std::fs::remove_file(&sock);
@@ -220,6 +220,23 @@ pub fn run(
         );
     }
     Ok(idx)
+}
+
+/// Waits for the monitor thread, at most half a second (it sees `done` within one
+/// 100 ms poll and a draw). When the terminal has gone away (the SIGHUP that ended the
+/// session), crossterm 0.28's reader loops on the dead tty inside `event::poll` and
+/// never returns; joining it would leave daq spinning a core with the recorder and the
+/// drivers never shut down. It is left to end with the process instead.
+fn join_monitor(t: std::thread::JoinHandle<std::io::Result<()>>) {
+    let until = std::time::Instant::now() + std::time::Duration::from_millis(500);
+    while !t.is_finished() && std::time::Instant::now() < until {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    if t.is_finished() {
+        let _ = t.join();
+    } else {
+        tracing::warn!("the monitor did not stop (its terminal is gone?); closing without it");
+    }
 }
 
 struct Controller<'a> {
