@@ -54,17 +54,23 @@ fn until<T>(secs: u64, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
     }
 }
 
+/// A DDS participant of its own with one node `name` (another process, as DDS sees it).
+fn participant(name: &str) -> (Context, ros2_client::Node) {
+    let ctx = Context::new().unwrap();
+    let node = ctx
+        .new_node(
+            NodeName::new("/", name).unwrap(),
+            NodeOptions::new().enable_rosout(false),
+        )
+        .unwrap();
+    (ctx, node)
+}
+
 #[test]
 fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
     let ns = format!("t{}/PSM1", std::process::id());
     // The peer: dvrk_ros2 as the driver sees it.
-    let ctx = Context::new().unwrap();
-    let mut node = ctx
-        .new_node(
-            NodeName::new("/", "fake_dvrk").unwrap(),
-            NodeOptions::new().enable_rosout(false),
-        )
-        .unwrap();
+    let (_ctx, mut node) = participant("fake_dvrk");
     let qos = QosProfile::publisher_default()
         .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
         .durability(Durability::Volatile)
@@ -203,13 +209,7 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
     // A second node publishing on servo_jp (another participant, as a teleoperation
     // node or another recorder would be): seen in discovery, and daq's commands are
     // withheld, counted, while it is there.
-    let rival_ctx = Context::new().unwrap();
-    let mut rival_node = rival_ctx
-        .new_node(
-            NodeName::new("/", "rival_controller").unwrap(),
-            NodeOptions::new().enable_rosout(false),
-        )
-        .unwrap();
+    let (rival_ctx, mut rival_node) = participant("rival_controller");
     let rival_topic = rival_node
         .create_topic(&name("servo_jp"), jst(), &qos)
         .unwrap();
