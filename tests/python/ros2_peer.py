@@ -114,7 +114,11 @@ def main():
 
 def listen_wrench(a):
     node = rclpy.create_node("wrench_listener")
-    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+    # A deep reader queue, as a logger's (ros2 bag) is: DDS acknowledges a sample when it
+    # reaches this queue, not when the Python callback takes it, so with 100 (daq's own
+    # window) a spin that lags 125 ms on a loaded machine dropped samples here, in the
+    # listener, and the test blamed daq (CI, 10177 of 10226).
+    qos = QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE,
                      history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
     seen = {"count": 0, "frame_id": None, "max_force_n": 0.0}
 
