@@ -77,6 +77,12 @@ pub struct ActConfig {
     /// inference.
     #[serde(default)]
     pub image_shift: i64,
+    /// Training-time scaling of each sample's wrench by a factor drawn log-uniformly
+    /// from this [min, max] (the raw wrench, so zero stays zero): tissues of other
+    /// stiffness. [1, 1] (the default, and what a config without the key means) trains
+    /// on the forces as recorded; never used at inference.
+    #[serde(default = "unit_range")]
+    pub force_scale: [f64; 2],
     pub state_dim: i64,
     pub force_dim: i64,
     pub lr: f64,
@@ -107,6 +113,7 @@ impl ActConfig {
             image_height: 480,
             image_width: 640,
             image_shift: 0,
+            force_scale: unit_range(),
             state_dim: 14,
             force_dim: 6,
             lr: 1e-5,
@@ -184,11 +191,21 @@ impl ActConfig {
                 self.image_shift
             ));
         }
+        let [lo, hi] = self.force_scale;
+        if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
+            return Err(format!(
+                "force_scale must be [min, max] with 0 < min <= max, is [{lo}, {hi}]"
+            ));
+        }
         if self.image_height < 32 || self.image_width < 32 {
             return Err("images must be at least 32×32 (the backbone's stride)".into());
         }
         Ok(())
     }
+}
+
+fn unit_range() -> [f64; 2] {
+    [1.0, 1.0]
 }
 
 impl Default for ActConfig {

@@ -224,6 +224,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
         if cfg.image_shift > 0 {
             batch.images = crate::augment::random_shift(&batch.images, cfg.image_shift, &mut rng);
         }
+        if cfg.use_force && cfg.force_scale != [1.0, 1.0] {
+            batch.force = crate::augment::random_force_scale(
+                &batch.force,
+                &stats.force,
+                cfg.force_scale,
+                &mut rng,
+            );
+        }
         let (loss, l1) = step(&act, &mut opt, &batch, cfg);
         state.step += 1;
         acc.0 += loss.double_value(&[]);
