@@ -6,6 +6,7 @@
 
 pub mod build;
 pub mod check;
+pub mod dvrk_names;
 pub mod phases;
 /// The recording reader, `schemas::read` (policy reads recordings too); `host::read` is
 /// the path the tool's own code and tests use.

@@ -86,6 +86,16 @@ enum Cmd {
         /// Replace a metadata.yaml that forceact did not write.
         #[arg(long)]
         force: bool,
+        /// Instead, write a copy of the session as a bag under dvrk_ros2's own topic
+        /// names and types into --out (`/PSM1/measured_js` with six joints,
+        /// `/PSM1/jaw/measured_js`, `crtk_msgs/OperatingState`, commands as
+        /// `/PSM1/servo_jp` + `/PSM1/jaw/servo_jp`), for tools written for a dVRK's
+        /// ROS 2 bags.
+        #[arg(long, requires = "out")]
+        dvrk_names: bool,
+        /// Where the --dvrk-names copy goes (a new or empty folder).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Write a synthetic session (values are known functions of time), for tests and
     /// benchmarks.
@@ -289,7 +299,32 @@ fn run() -> Result<ExitCode> {
             size,
             textured,
         } => synth(&out, &session, episodes, duration, &size, textured),
-        Cmd::Rosbag { dir, force } => {
+        Cmd::Rosbag {
+            dir,
+            dvrk_names: true,
+            out: Some(out),
+            ..
+        } => {
+            let r = host::dvrk_names::export(&dir, &out)?;
+            for (f, why) in &r.skipped {
+                eprintln!("left out {f}: {why}");
+            }
+            if r.undecodable > 0 {
+                eprintln!(
+                    "{} messages did not decode as their topic's type: copied unchanged",
+                    r.undecodable
+                );
+            }
+            println!(
+                "{}: {} files, {} messages read, {} written under dvrk_ros2's names",
+                r.out.display(),
+                r.files.len(),
+                r.read,
+                r.written
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Rosbag { dir, force, .. } => {
             let s = host::rosbag::write_metadata(&dir, force)?;
             for (f, why) in &s.skipped {
                 eprintln!("left out {f}: {why}");

@@ -3,7 +3,7 @@
 written independently of rosbag2 and of forceact) and checks that its metadata.yaml
 describes what the MCAP files hold.
 
-usage: check_rosbag.py SESSION_DIR
+usage: check_rosbag.py SESSION_DIR [--dvrk]
 
 Checked:
 * `rosbags.rosbag2.Reader(SESSION_DIR)` accepts the metadata (version, mcap storage,
@@ -13,6 +13,9 @@ Checked:
 * with `AnyReader` (types registered from the files' own message definitions, so the
   custom forceact_msgs decode too) one message of every topic deserialises; joint
   states have 7 finite positions and wrenches finite forces.
+* with --dvrk (a `host rosbag --dvrk-names` copy): no forceact arm topic is left, an
+  arm's joint states have its 6 joints, a `jaw/` one the jaw alone, and operating
+  states are crtk_msgs/msg/OperatingState with a CRTK state word.
 Prints one JSON line: {"topics": {topic: count}, "start_ns", "end_ns", "files"}.
 """
 import json
@@ -25,6 +28,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader
 
 bag = Path(sys.argv[1])
+dvrk = "--dvrk" in sys.argv[2:]
 with Reader(bag) as r:
     declared = {c.topic: c.msgcount for c in r.connections}
     start, end = r.start_time, r.end_time
@@ -43,11 +47,21 @@ with AnyReader([bag]) as ar:
             continue
         msg = ar.deserialize(raw, conn.msgtype)
         if conn.msgtype == "sensor_msgs/msg/JointState":
-            assert len(msg.position) == 7 and all(map(math.isfinite, msg.position)), msg
+            n = 7
+            if dvrk:
+                n = 1 if "/jaw/" in conn.topic else 6
+                assert list(msg.name)[-1] == ("jaw" if n == 1 else "wrist_yaw"), (conn.topic, msg)
+            assert len(msg.position) == n and all(map(math.isfinite, msg.position)), msg
+        if dvrk and conn.topic.endswith("/operating_state"):
+            assert conn.msgtype == "crtk_msgs/msg/OperatingState", conn.msgtype
+            assert msg.state in ("DISABLED", "ENABLED", "PAUSED", "FAULT"), msg
         if conn.msgtype == "geometry_msgs/msg/WrenchStamped":
             f = msg.wrench.force
             assert all(map(math.isfinite, (f.x, f.y, f.z))), msg
         done.add(conn.topic)
     assert done == set(declared), (done, set(declared))
+    if dvrk:
+        left = [t for t in declared if t.startswith(("/psm1/", "/psm2/"))]
+        assert not left, left
 
 print(json.dumps({"topics": declared, "start_ns": start, "end_ns": end, "files": files}))

@@ -340,6 +340,85 @@ fn the_session_folder_is_a_rosbag2_bag(dir: &Path, idx: &SessionIndex) {
     assert!(std::fs::read_to_string(&meta)
         .unwrap()
         .contains("version: 9"));
+    std::fs::remove_file(&meta).unwrap();
+    host::rosbag::write_metadata(dir, false).unwrap();
+    dvrk_names_copy(dir, &py, &want);
+}
+
+/// `host rosbag --dvrk-names`: the session as a bag under dvrk_ros2's names and types,
+/// read by `rosbags` (check_rosbag.py --dvrk). Each recorded joint state is there as
+/// the arm's 6 joints and the jaw, on the same log time, with the same values; each
+/// operating state and servo_jp command once.
+fn dvrk_names_copy(dir: &Path, py: &Path, recorded: &BTreeMap<String, u64>) {
+    use schemas::msgs::sensor_msgs::JointState;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let out = dir.with_file_name(format!(
+        "{}-dvrk",
+        dir.file_name().unwrap().to_string_lossy()
+    ));
+    let r = host::dvrk_names::export(dir, &out).unwrap();
+    assert!(r.skipped.is_empty() && r.undecodable == 0, "{r:?}");
+    let o = Command::new(py)
+        .arg(root.join("tests/python/check_rosbag.py"))
+        .arg(&out)
+        .arg("--dvrk")
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        o.status.success(),
+        "rosbags refused the dvrk_ros2 copy: {text}"
+    );
+    let got: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    let topics: BTreeMap<String, u64> = serde_json::from_value(got["topics"].clone()).unwrap();
+    println!("dvrk_ros2 names: {topics:?}");
+    for (ours, theirs) in [
+        ("/psm1/measured_js", "/PSM1/measured_js"),
+        ("/psm1/measured_js", "/PSM1/jaw/measured_js"),
+        ("/psm2/setpoint_js", "/PSM2/jaw/setpoint_js"),
+        ("/psm1/operating_state", "/PSM1/operating_state"),
+        ("/psm1/servo_jp", "/PSM1/servo_jp"),
+        ("/psm1/servo_jp", "/PSM1/jaw/servo_jp"),
+        ("/ati/wrench", "/ati/wrench"),
+    ] {
+        assert_eq!(
+            topics.get(theirs),
+            recorded.get(ours),
+            "{theirs} against the recorded {ours}"
+        );
+    }
+    // The values: the arm and jaw of each log time together are the recorded 7 joints.
+    let joints = |path: &Path, topics: &[&str]| -> BTreeMap<u64, Vec<f64>> {
+        let bytes = std::fs::read(path).unwrap();
+        let mut by_time: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            if let Some(k) = topics.iter().position(|t| *t == m.channel.topic) {
+                let js: JointState = schemas::cdr::decode(&m.data).unwrap();
+                let v = by_time.entry(m.log_time).or_default();
+                if k == 0 {
+                    v.splice(0..0, js.position);
+                } else {
+                    v.extend(js.position);
+                }
+            }
+        }
+        by_time
+    };
+    for f in &r.files {
+        let ours = joints(&dir.join(f), &["/psm1/measured_js"]);
+        let theirs = joints(
+            &out.join(f),
+            &["/PSM1/measured_js", "/PSM1/jaw/measured_js"],
+        );
+        assert!(!ours.is_empty());
+        assert_eq!(ours, theirs, "{f}");
+    }
+    std::fs::remove_dir_all(&out).unwrap();
 }
 
 /// `host build --action setpoint` of a recorded expert episode: every action row's PSM1

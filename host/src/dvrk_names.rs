@@ -1,0 +1,437 @@
+//! `host rosbag --dvrk-names`: a copy of a session as a rosbag2 bag under the topic names
+//! and types dvrk_ros2 publishes, so a lab's tools written for bags of a dVRK on ROS 2
+//! (jhu-dvrk `data_collection`, the Open-H dVRK recorder) find the arms where they look.
+//!
+//! | forceact | dvrk_ros2 |
+//! |---|---|
+//! | `/psmN/measured_js` (7 joints, jaw last) | `/PSMN/measured_js` (6) + `/PSMN/jaw/measured_js` (1) |
+//! | `/psmN/setpoint_js` | `/PSMN/setpoint_js` + `/PSMN/jaw/setpoint_js` |
+//! | `/psmN/measured_cp` | `/PSMN/measured_cp` (the same `PoseStamped`) |
+//! | `/psmN/operating_state` (`forceact_msgs/ArmState`) | `/PSMN/operating_state` (`crtk_msgs/OperatingState`) |
+//! | `/psmN/servo_jp` (`forceact_msgs/CommandSent`) | `/PSMN/servo_jp` + `/PSMN/jaw/servo_jp` (`JointState`, positions); `move_jp` likewise; `hold` on `/PSMN/hold` (`std_msgs/Empty`) |
+//!
+//! Every other topic (the F/T, the cameras, `/episode`, `/diagnostics`) and every
+//! metadata record is copied as it is; log and publish times are kept. The copy is a bag,
+//! not a forceact session (no session.json): `host build` reads the original.
+
+use std::collections::BTreeMap;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use schemas::msgs::crtk_msgs::OperatingState;
+use schemas::msgs::forceact_msgs::{ArmState, CommandSent};
+use schemas::msgs::sensor_msgs::JointState;
+use schemas::msgs::std_msgs::{Empty, Header};
+use schemas::msgs::RosMessage;
+use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
+use schemas::topics;
+
+/// What `export` wrote.
+#[derive(Debug)]
+pub struct DvrkExport {
+    pub out: PathBuf,
+    /// The MCAP files written, in order.
+    pub files: Vec<String>,
+    /// Messages read, and written (a joint state becomes two).
+    pub read: u64,
+    pub written: u64,
+    /// Messages that did not decode as their topic's type: copied as they are.
+    pub undecodable: u64,
+    /// MCAP files left out, and why (unfinished: `host recover` them first).
+    pub skipped: Vec<(String, String)>,
+}
+
+/// One output channel: dvrk_ros2's topic name and ROS 2 type.
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord)]
+struct Out {
+    topic: String,
+    schema: String,
+}
+
+/// Messages one recorded message becomes.
+type Mapped = Vec<(Out, Vec<u8>)>;
+
+/// The arm's dvrk_ros2 namespace for a forceact topic prefix (`/psm1/` → `/PSM1/`).
+fn namespace(topic: &str) -> Option<(&'static str, &str)> {
+    for (prefix, ns) in [("/psm1/", "/PSM1/"), ("/psm2/", "/PSM2/")] {
+        if let Some(rest) = topic.strip_prefix(prefix) {
+            return Some((ns, rest));
+        }
+    }
+    None
+}
+
+fn out<T: RosMessage>(topic: String) -> Out {
+    Out {
+        topic,
+        schema: T::TYPE_NAME.to_owned(),
+    }
+}
+
+fn cdr<T: serde::Serialize>(m: &T) -> Result<Vec<u8>> {
+    let mut v = Vec::new();
+    schemas::cdr::encode(m, &mut v).context("encoding")?;
+    Ok(v)
+}
+
+/// `array[range]` when the array is as long as the joint names, else empty (ROS allows
+/// empty velocity and effort).
+fn part(v: &[f64], n: usize, r: std::ops::Range<usize>) -> Vec<f64> {
+    if v.len() == n {
+        v[r].to_vec()
+    } else {
+        Vec::new()
+    }
+}
+
+/// A 7-joint state as dvrk_ros2's arm (6) and jaw (1) messages.
+fn split_joints(m: &JointState) -> Option<(JointState, JointState)> {
+    let n = m.name.len();
+    if n != PSM_JOINT_NAMES.len() || m.position.len() != n {
+        return None;
+    }
+    let half = |r: std::ops::Range<usize>| JointState {
+        header: m.header.clone(),
+        name: m.name[r.clone()].to_vec(),
+        position: m.position[r.clone()].to_vec(),
+        velocity: part(&m.velocity, n, r.clone()),
+        effort: part(&m.effort, n, r),
+    };
+    Some((half(0..PSM_JAW), half(PSM_JAW..n)))
+}
+
+/// A command as dvrk_ros2's command topics carry it (positions only, as a client sends).
+fn command(ns: &str, m: &CommandSent) -> Result<Option<Mapped>> {
+    if m.command == "hold" {
+        return Ok(Some(vec![(
+            out::<Empty>(format!("{ns}hold")),
+            cdr(&Empty::default())?,
+        )]));
+    }
+    if !matches!(m.command.as_str(), "servo_jp" | "move_jp")
+        || m.position.len() != PSM_JOINT_NAMES.len()
+    {
+        return Ok(None);
+    }
+    let js = |r: std::ops::Range<usize>| JointState {
+        header: Header {
+            stamp: m.header.stamp,
+            frame_id: String::new(),
+        },
+        name: PSM_JOINT_NAMES[r.clone()]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect(),
+        position: m.position[r].to_vec(),
+        velocity: Vec::new(),
+        effort: Vec::new(),
+    };
+    let c = &m.command;
+    Ok(Some(vec![
+        (out::<JointState>(format!("{ns}{c}")), cdr(&js(0..PSM_JAW))?),
+        (
+            out::<JointState>(format!("{ns}jaw/{c}")),
+            cdr(&js(PSM_JAW..PSM_JOINT_NAMES.len()))?,
+        ),
+    ]))
+}
+
+/// The dvrk_ros2 messages of one recorded message; `None` when it does not decode as its
+/// topic's type (then it is copied as it is, under its own name).
+fn map(topic: &str, schema: &str, data: &[u8]) -> Result<Option<Mapped>> {
+    let Some((ns, rest)) = namespace(topic) else {
+        return Ok(Some(vec![(
+            Out {
+                topic: topic.to_owned(),
+                schema: schema.to_owned(),
+            },
+            data.to_vec(),
+        )]));
+    };
+    let joints = |kind: &str| -> Result<Option<Mapped>> {
+        let Ok(m) = schemas::cdr::decode::<JointState>(data) else {
+            return Ok(None);
+        };
+        let Some((arm, jaw)) = split_joints(&m) else {
+            return Ok(None);
+        };
+        Ok(Some(vec![
+            (out::<JointState>(format!("{ns}{kind}")), cdr(&arm)?),
+            (out::<JointState>(format!("{ns}jaw/{kind}")), cdr(&jaw)?),
+        ]))
+    };
+    match rest {
+        "measured_js" | "setpoint_js" => joints(rest),
+        "operating_state" => {
+            let Ok(m) = schemas::cdr::decode::<ArmState>(data) else {
+                return Ok(None);
+            };
+            let s = OperatingState {
+                header: m.header,
+                state: m.operating_state,
+                is_homed: m.is_homed,
+                is_busy: m.is_busy,
+            };
+            Ok(Some(vec![(
+                out::<OperatingState>(format!("{ns}{rest}")),
+                cdr(&s)?,
+            )]))
+        }
+        "servo_jp" => match schemas::cdr::decode::<CommandSent>(data) {
+            Ok(m) => command(ns, &m),
+            Err(_) => Ok(None),
+        },
+        _ => Ok(Some(vec![(
+            Out {
+                topic: format!("{ns}{rest}"),
+                schema: schema.to_owned(),
+            },
+            data.to_vec(),
+        )])),
+    }
+}
+
+/// Writes the dvrk_ros2-named copy of every finished MCAP file of `dir` into `out` (a new
+/// or empty folder), and its rosbag2 `metadata.yaml`.
+pub fn export(dir: &Path, out: &Path) -> Result<DvrkExport> {
+    if out.exists() && std::fs::read_dir(out)?.next().is_some() {
+        bail!("{} is not empty; give a new folder", out.display());
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot list {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap") && p.is_file())
+        .collect();
+    paths.sort();
+    let mut rep = DvrkExport {
+        out: out.to_owned(),
+        files: Vec::new(),
+        read: 0,
+        written: 0,
+        undecodable: 0,
+        skipped: Vec::new(),
+    };
+    for p in &paths {
+        let name = p
+            .file_name()
+            .and_then(|n| n.to_str())
+            .context("a file name that is not UTF-8")?
+            .to_owned();
+        let buf = crate::read::read_bytes(p)?;
+        let scan = crate::read::scan(p, &buf, None);
+        if !scan.finished || scan.error.is_some() {
+            let why = scan.error.unwrap_or_else(|| "unfinished".into());
+            rep.skipped
+                .push((name, format!("{why}; `host recover` it first")));
+            continue;
+        }
+        let tmp = out.join(format!("{name}.tmp"));
+        let (read, written, bad) =
+            copy_file(&buf, &scan, &tmp).with_context(|| format!("{}", p.display()))?;
+        std::fs::rename(&tmp, out.join(&name))?;
+        rep.read += read;
+        rep.written += written;
+        rep.undecodable += bad;
+        rep.files.push(name);
+    }
+    if rep.files.is_empty() {
+        bail!("{}: no finished MCAP file to export", dir.display());
+    }
+    crate::rosbag::write_metadata(out, false)?;
+    Ok(rep)
+}
+
+/// One file: (messages read, written, undecodable).
+fn copy_file(buf: &[u8], scan: &crate::read::Scan, to: &Path) -> Result<(u64, u64, u64)> {
+    let f = std::fs::File::create(to).with_context(|| format!("cannot create {}", to.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .profile(topics::PROFILE)
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_threads(0)
+        .create(BufWriter::new(f))?;
+    for (name, metadata) in &scan.metadata {
+        w.write_metadata(&mcap::records::Metadata {
+            name: name.clone(),
+            metadata: metadata.clone(),
+        })?;
+    }
+    let mut chans: BTreeMap<Out, (u16, u32)> = BTreeMap::new();
+    let (mut read, mut written, mut bad) = (0, 0, 0);
+    for m in mcap::MessageStream::new(buf)? {
+        let m = m?;
+        read += 1;
+        let schema = m.channel.schema.as_ref().map_or("", |s| s.name.as_str());
+        let msgs = match map(&m.channel.topic, schema, &m.data)? {
+            Some(v) => v,
+            None => {
+                bad += 1;
+                vec![(
+                    Out {
+                        topic: m.channel.topic.clone(),
+                        schema: schema.to_owned(),
+                    },
+                    m.data.to_vec(),
+                )]
+            }
+        };
+        for (o, data) in msgs {
+            let (id, seq) = match chans.get_mut(&o) {
+                Some(c) => c,
+                None => {
+                    let id = new_channel(&mut w, &o, &m.channel)?;
+                    chans.entry(o).or_insert((id, 0))
+                }
+            };
+            *seq += 1;
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: *id,
+                    sequence: *seq,
+                    log_time: m.log_time,
+                    publish_time: m.publish_time,
+                },
+                &data,
+            )?;
+            written += 1;
+        }
+    }
+    w.finish()?;
+    Ok((read, written, bad))
+}
+
+/// A channel for `o`: the schema of its type (from forceact's definitions, else the
+/// source channel's own), the source channel's metadata (the QoS rosbag2 reads).
+fn new_channel<W: std::io::Write + std::io::Seek>(
+    w: &mut mcap::Writer<W>,
+    o: &Out,
+    src: &mcap::Channel,
+) -> Result<u16> {
+    let (encoding, text): (String, Vec<u8>) = match schemas::ros2msg::schema_text(&o.schema) {
+        Some(t) => (topics::SCHEMA_ENCODING.to_owned(), t.into_bytes()),
+        None => match &src.schema {
+            Some(s) => (s.encoding.clone(), s.data.to_vec()),
+            None => (String::new(), Vec::new()),
+        },
+    };
+    let sid = if o.schema.is_empty() {
+        0
+    } else {
+        w.add_schema(&o.schema, &encoding, &text)?
+    };
+    let metadata = if src.metadata.is_empty() {
+        BTreeMap::from([(
+            topics::QOS_METADATA_KEY.to_owned(),
+            topics::QOS_PROFILES.to_owned(),
+        )])
+    } else {
+        src.metadata.clone()
+    };
+    Ok(w.add_channel(sid, &o.topic, &src.message_encoding, &metadata)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use schemas::msgs::builtin_interfaces::Time;
+
+    fn seven() -> JointState {
+        JointState {
+            header: Header {
+                stamp: Time { sec: 3, nanosec: 4 },
+                frame_id: "f".into(),
+            },
+            name: PSM_JOINT_NAMES.iter().map(|s| (*s).to_owned()).collect(),
+            position: (0..7).map(f64::from).collect(),
+            velocity: (10..17).map(f64::from).collect(),
+            effort: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn joint_states_split_into_arm_and_jaw_under_the_arms_namespace() {
+        let data = cdr(&seven()).unwrap();
+        let v = map("/psm2/setpoint_js", JointState::TYPE_NAME, &data)
+            .unwrap()
+            .unwrap();
+        assert_eq!(v.len(), 2);
+        assert_eq!(v[0].0.topic, "/PSM2/setpoint_js");
+        assert_eq!(v[1].0.topic, "/PSM2/jaw/setpoint_js");
+        let arm: JointState = schemas::cdr::decode(&v[0].1).unwrap();
+        let jaw: JointState = schemas::cdr::decode(&v[1].1).unwrap();
+        assert_eq!(arm.name, &PSM_JOINT_NAMES[..6]);
+        assert_eq!(arm.position, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(arm.velocity, [10.0, 11.0, 12.0, 13.0, 14.0, 15.0]);
+        assert!(arm.effort.is_empty());
+        assert_eq!(jaw.name, ["jaw"]);
+        assert_eq!(jaw.position, [6.0]);
+        assert_eq!(jaw.header, seven().header);
+    }
+
+    #[test]
+    fn commands_and_states_take_dvrk_ros2s_types() {
+        let c = CommandSent {
+            header: seven().header,
+            arm: "PSM1".into(),
+            command: "move_jp".into(),
+            seq: 9,
+            position: (0..7).map(f64::from).collect(),
+            inference_ns: 0,
+            deadline_misses: 0,
+        };
+        let v = map("/psm1/servo_jp", CommandSent::TYPE_NAME, &cdr(&c).unwrap())
+            .unwrap()
+            .unwrap();
+        let topics: Vec<_> = v.iter().map(|(o, _)| o.topic.as_str()).collect();
+        assert_eq!(topics, ["/PSM1/move_jp", "/PSM1/jaw/move_jp"]);
+        let hold = CommandSent {
+            command: "hold".into(),
+            position: Vec::new(),
+            ..c
+        };
+        let v = map(
+            "/psm1/servo_jp",
+            CommandSent::TYPE_NAME,
+            &cdr(&hold).unwrap(),
+        )
+        .unwrap()
+        .unwrap();
+        assert_eq!(v[0].0, out::<Empty>("/PSM1/hold".into()));
+        let s = ArmState {
+            header: seven().header,
+            arm: "PSM1".into(),
+            operating_state: "ENABLED".into(),
+            is_homed: true,
+            is_busy: false,
+        };
+        let v = map(
+            "/psm1/operating_state",
+            ArmState::TYPE_NAME,
+            &cdr(&s).unwrap(),
+        )
+        .unwrap()
+        .unwrap();
+        let o: OperatingState = schemas::cdr::decode(&v[0].1).unwrap();
+        assert_eq!(
+            v[0].0,
+            out::<OperatingState>("/PSM1/operating_state".into())
+        );
+        assert_eq!(
+            (o.state.as_str(), o.is_homed, o.is_busy),
+            ("ENABLED", true, false)
+        );
+    }
+
+    #[test]
+    fn other_topics_and_bad_payloads_are_left_as_they_are() {
+        let v = map("/ati/wrench", "geometry_msgs/msg/WrenchStamped", b"xyz")
+            .unwrap()
+            .unwrap();
+        assert_eq!(v[0].0.topic, "/ati/wrench");
+        assert_eq!(v[0].1, b"xyz");
+        assert!(map("/psm1/measured_js", JointState::TYPE_NAME, b"xyz")
+            .unwrap()
+            .is_none());
+    }
+}
