@@ -69,12 +69,14 @@ impl WrenchPublisher {
                 NodeOptions::new().enable_rosout(false),
             )
             .map_err(|e| format!("cannot create the ROS node: {e:?}"))?;
-        // netft_rdt_driver's publisher: reliable, keep last 100; a full window drops
-        // rather than stall (the sample stays in the recording either way).
+        // Reliable, as netft_rdt_driver's publisher; the window keeps the last 1000
+        // samples (over a second at 800 Hz; netft's 100 lost samples to a listener
+        // whose process stalled 125 ms on a loaded machine). A full window drops rather
+        // than stall (the sample stays in the recording either way).
         let qos = QosProfile::publisher_default()
             .reliability_reliable(WhenFull::Fail)
             .durability(Durability::Volatile)
-            .history(History::KeepLast { depth: 100 });
+            .history(History::KeepLast { depth: 1000 });
         let t = node
             .create_topic(
                 &name,

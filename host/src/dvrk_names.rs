@@ -430,6 +430,16 @@ mod tests {
             .unwrap();
         assert_eq!(v[0].0.topic, "/ati/wrench");
         assert_eq!(v[0].1, b"xyz");
+        let v = map(
+            "/psm1/measured_cp",
+            "geometry_msgs/msg/PoseStamped",
+            b"pose",
+        )
+        .unwrap()
+        .unwrap();
+        assert_eq!(v[0].0.topic, "/PSM1/measured_cp");
+        assert_eq!(v[0].0.schema, "geometry_msgs/msg/PoseStamped");
+        assert_eq!(v[0].1, b"pose");
         assert!(map("/psm1/measured_js", JointState::TYPE_NAME, b"xyz")
             .unwrap()
             .is_none());
