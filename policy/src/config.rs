@@ -80,8 +80,10 @@ pub struct ActConfig {
     /// Training-time scaling of each sample's wrench by a factor drawn log-uniformly
     /// from this [min, max] (the raw wrench, so zero stays zero): tissues of other
     /// stiffness. [1, 1] (the default, and what a config without the key means) trains
-    /// on the forces as recorded; never used at inference.
-    #[serde(default = "unit_range")]
+    /// on the forces as recorded; never used at inference. Left out of a written config
+    /// when [1, 1], so checkpoints from before the option compare equal under
+    /// `scripts/experiment --resume`.
+    #[serde(default = "unit_range", skip_serializing_if = "is_unit_range")]
     pub force_scale: [f64; 2],
     pub state_dim: i64,
     pub force_dim: i64,
@@ -208,6 +210,10 @@ fn unit_range() -> [f64; 2] {
     [1.0, 1.0]
 }
 
+fn is_unit_range(r: &[f64; 2]) -> bool {
+    *r == unit_range()
+}
+
 impl Default for ActConfig {
     fn default() -> Self {
         Self::tiny()
@@ -234,6 +240,28 @@ mod tests {
             ..ActConfig::tiny()
         };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn force_scale_is_written_only_when_set_and_checked() {
+        // The unit range is left out: a checkpoint from before the option reads the same.
+        assert!(!toml::to_string(&ActConfig::tiny())
+            .unwrap()
+            .contains("force_scale"));
+        let c = ActConfig {
+            force_scale: [0.5, 3.0],
+            ..ActConfig::tiny()
+        };
+        let text = toml::to_string(&c).unwrap();
+        assert!(text.contains("force_scale = [0.5, 3.0]"), "{text}");
+        assert_eq!(toml::from_str::<ActConfig>(&text).unwrap(), c);
+        for bad in [[0.0, 1.0], [2.0, 1.0], [1.0, f64::INFINITY]] {
+            let c = ActConfig {
+                force_scale: bad,
+                ..ActConfig::tiny()
+            };
+            assert!(c.validate().is_err(), "{bad:?}");
+        }
     }
 
     #[test]
