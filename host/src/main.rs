@@ -94,7 +94,7 @@ enum Cmd {
         #[arg(long, requires = "out")]
         dvrk_names: bool,
         /// Where the --dvrk-names copy goes (a new or empty folder).
-        #[arg(long)]
+        #[arg(long, requires = "dvrk_names")]
         out: Option<PathBuf>,
     },
     /// Write a synthetic session (values are known functions of time), for tests and
