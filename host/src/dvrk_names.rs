@@ -199,12 +199,6 @@ pub fn export(dir: &Path, out: &Path) -> Result<DvrkExport> {
         bail!("{} is not empty; give a new folder", out.display());
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("cannot list {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap") && p.is_file())
-        .collect();
-    paths.sort();
     let mut rep = DvrkExport {
         out: out.to_owned(),
         files: Vec::new(),
@@ -213,29 +207,16 @@ pub fn export(dir: &Path, out: &Path) -> Result<DvrkExport> {
         undecodable: 0,
         skipped: Vec::new(),
     };
-    for p in &paths {
-        let name = p
-            .file_name()
-            .and_then(|n| n.to_str())
-            .context("a file name that is not UTF-8")?
-            .to_owned();
-        let buf = crate::read::read_bytes(p)?;
-        let scan = crate::read::scan(p, &buf, None);
-        if !scan.finished || scan.error.is_some() {
-            let why = scan.error.unwrap_or_else(|| "unfinished".into());
-            rep.skipped
-                .push((name, format!("{why}; `host recover` it first")));
-            continue;
-        }
+    rep.skipped = crate::rosbag::finished_mcaps(dir, |name, buf, scan| {
         let tmp = out.join(format!("{name}.tmp"));
-        let (read, written, bad) =
-            copy_file(&buf, &scan, &tmp).with_context(|| format!("{}", p.display()))?;
-        std::fs::rename(&tmp, out.join(&name))?;
+        let (read, written, bad) = copy_file(buf, scan, &tmp)?;
+        std::fs::rename(&tmp, out.join(name))?;
         rep.read += read;
         rep.written += written;
         rep.undecodable += bad;
-        rep.files.push(name);
-    }
+        rep.files.push(name.to_owned());
+        Ok(None)
+    })?;
     if rep.files.is_empty() {
         bail!("{}: no finished MCAP file to export", dir.display());
     }

@@ -30,30 +30,10 @@ pub fn write_metadata(dir: &Path, force: bool) -> Result<BagSummary> {
             );
         }
     }
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("cannot list {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap") && p.is_file())
-        .collect();
-    paths.sort();
     let mut files = Vec::new();
-    let mut skipped = Vec::new();
-    for p in &paths {
-        let name = p
-            .file_name()
-            .and_then(|n| n.to_str())
-            .context("a file name that is not UTF-8")?
-            .to_owned();
-        let buf = crate::read::read_bytes(p)?;
-        let s = crate::read::scan(p, &buf, None);
-        if !s.finished || s.error.is_some() {
-            let why = s.error.unwrap_or_else(|| "unfinished".into());
-            skipped.push((name, format!("{why}; `host recover` it first")));
-            continue;
-        }
+    let skipped = finished_mcaps(dir, |name, _buf, s| {
         let (Some(start), Some(end)) = (s.start_ns, s.end_ns) else {
-            skipped.push((name, "no messages".into()));
-            continue;
+            return Ok(Some("no messages".into()));
         };
         let topics = s
             .channels
@@ -62,12 +42,13 @@ pub fn write_metadata(dir: &Path, force: bool) -> Result<BagSummary> {
             .map(|c| (c.topic.clone(), (c.schema.clone(), c.count)))
             .collect();
         files.push(BagFile {
-            path: name,
+            path: name.to_owned(),
             start_ns: start,
             duration_ns: end - start,
             topics,
         });
-    }
+        Ok(None)
+    })?;
     if files.is_empty() {
         bail!("{}: no finished MCAP file to describe", dir.display());
     }
@@ -84,4 +65,38 @@ pub fn write_metadata(dir: &Path, force: bool) -> Result<BagSummary> {
         files: files.into_iter().map(|f| f.path).collect(),
         skipped,
     })
+}
+
+/// Calls `each(name, bytes, scan)` for every finished MCAP file of `dir`, in name order,
+/// one file in memory at a time; returns the files left out and why (unfinished or
+/// damaged ones, and those `each` refuses by returning a reason).
+pub(crate) fn finished_mcaps(
+    dir: &Path,
+    mut each: impl FnMut(&str, &[u8], &crate::read::Scan) -> Result<Option<String>>,
+) -> Result<Vec<(String, String)>> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot list {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap") && p.is_file())
+        .collect();
+    paths.sort();
+    let mut skipped = Vec::new();
+    for p in &paths {
+        let name = p
+            .file_name()
+            .and_then(|n| n.to_str())
+            .context("a file name that is not UTF-8")?
+            .to_owned();
+        let buf = crate::read::read_bytes(p)?;
+        let s = crate::read::scan(p, &buf, None);
+        if !s.finished || s.error.is_some() {
+            let why = s.error.unwrap_or_else(|| "unfinished".into());
+            skipped.push((name, format!("{why}; `host recover` it first")));
+            continue;
+        }
+        if let Some(why) = each(&name, &buf, &s).with_context(|| format!("{}", p.display()))? {
+            skipped.push((name, why));
+        }
+    }
+    Ok(skipped)
 }

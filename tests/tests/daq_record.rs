@@ -298,21 +298,7 @@ fn the_session_folder_is_a_rosbag2_bag(dir: &Path, idx: &SessionIndex) {
     let files: Vec<String> = idx.episodes.iter().map(|e| e.file.clone()).collect();
     let meta = dir.join(schemas::rosbag2::METADATA_FILE);
     let check = |what: &str| {
-        let o = Command::new(&py)
-            .arg(root.join("tests/python/check_rosbag.py"))
-            .arg(dir)
-            .output()
-            .unwrap();
-        let text = format!(
-            "{}{}",
-            String::from_utf8_lossy(&o.stdout),
-            String::from_utf8_lossy(&o.stderr)
-        );
-        assert!(
-            o.status.success(),
-            "{what}: rosbags refused the bag: {text}"
-        );
-        let got: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+        let got = rosbags_check(&py, dir, &[], what);
         let topics: BTreeMap<String, u64> = serde_json::from_value(got["topics"].clone()).unwrap();
         assert_eq!(topics, want, "{what}: declared vs session.json");
         let listed: Vec<String> = serde_json::from_value(got["files"].clone()).unwrap();
@@ -345,23 +331,14 @@ fn the_session_folder_is_a_rosbag2_bag(dir: &Path, idx: &SessionIndex) {
     dvrk_names_copy(dir, &py, &want);
 }
 
-/// `host rosbag --dvrk-names`: the session as a bag under dvrk_ros2's names and types,
-/// read by `rosbags` (check_rosbag.py --dvrk). Each recorded joint state is there as
-/// the arm's 6 joints and the jaw, on the same log time, with the same values; each
-/// operating state and servo_jp command once.
-fn dvrk_names_copy(dir: &Path, py: &Path, recorded: &BTreeMap<String, u64>) {
-    use schemas::msgs::sensor_msgs::JointState;
+/// tests/python/check_rosbag.py on the bag `dir` (with `args`): its JSON summary; fails
+/// the test, naming `what`, when rosbags refuses the bag.
+fn rosbags_check(py: &Path, dir: &Path, args: &[&str], what: &str) -> serde_json::Value {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let out = dir.with_file_name(format!(
-        "{}-dvrk",
-        dir.file_name().unwrap().to_string_lossy()
-    ));
-    let r = host::dvrk_names::export(dir, &out).unwrap();
-    assert!(r.skipped.is_empty() && r.undecodable == 0, "{r:?}");
     let o = Command::new(py)
         .arg(root.join("tests/python/check_rosbag.py"))
-        .arg(&out)
-        .arg("--dvrk")
+        .arg(dir)
+        .args(args)
         .output()
         .unwrap();
     let text = format!(
@@ -371,9 +348,24 @@ fn dvrk_names_copy(dir: &Path, py: &Path, recorded: &BTreeMap<String, u64>) {
     );
     assert!(
         o.status.success(),
-        "rosbags refused the dvrk_ros2 copy: {text}"
+        "{what}: rosbags refused the bag: {text}"
     );
-    let got: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    serde_json::from_str(text.lines().last().unwrap()).unwrap()
+}
+
+/// `host rosbag --dvrk-names`: the session as a bag under dvrk_ros2's names and types,
+/// read by `rosbags` (check_rosbag.py --dvrk). Each recorded joint state is there as
+/// the arm's 6 joints and the jaw, on the same log time, with the same values; each
+/// operating state and servo_jp command once.
+fn dvrk_names_copy(dir: &Path, py: &Path, recorded: &BTreeMap<String, u64>) {
+    use schemas::msgs::sensor_msgs::JointState;
+    let out = dir.with_file_name(format!(
+        "{}-dvrk",
+        dir.file_name().unwrap().to_string_lossy()
+    ));
+    let r = host::dvrk_names::export(dir, &out).unwrap();
+    assert!(r.skipped.is_empty() && r.undecodable == 0, "{r:?}");
+    let got = rosbags_check(py, &out, &["--dvrk"], "the dvrk_ros2 copy");
     let topics: BTreeMap<String, u64> = serde_json::from_value(got["topics"].clone()).unwrap();
     println!("dvrk_ros2 names: {topics:?}");
     for (ours, theirs) in [
