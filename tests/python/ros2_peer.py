@@ -14,6 +14,7 @@ With --listen-wrench TOPIC it only subscribes the F/T daq publishes (WrenchStamp
 
 import argparse
 import json
+import os
 import struct
 import sys
 import time
@@ -35,6 +36,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--wait-subscribers", type=float, default=10.0,
                     help="wait at most this long for daq's subscription first")
+    ap.add_argument("--stamps-file", help="with --listen-wrench: the heard header stamps "
+                    "(ns, one per line), rewritten twice a second")
     ap.add_argument("--listen-wrench", metavar="TOPIC",
                     help="only count the WrenchStamped on TOPIC for --seconds, then print "
                          "{count, frame_id, max_force_n} (so far, twice a second)")
@@ -121,12 +124,22 @@ def listen_wrench(a):
     qos = QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE,
                      history=HistoryPolicy.KEEP_LAST, durability=DurabilityPolicy.VOLATILE)
     seen = {"count": 0, "frame_id": None, "max_force_n": 0.0}
+    # Header stamps heard, for the test to count what arrived after discovery matched.
+    stamps = []
+
+    def dump():
+        if a.stamps_file:
+            tmp = a.stamps_file + ".tmp"
+            with open(tmp, "w") as f:
+                f.write("\n".join(map(str, stamps)))
+            os.replace(tmp, a.stamps_file)
 
     def cb(m):
         f = m.wrench.force
         seen["count"] += 1
         seen["frame_id"] = m.header.frame_id
         seen["max_force_n"] = max(seen["max_force_n"], (f.x * f.x + f.y * f.y + f.z * f.z) ** 0.5)
+        stamps.append(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
 
     node.create_subscription(WrenchStamped, a.listen_wrench, cb, qos)
     print(json.dumps({"listening": a.listen_wrench}), flush=True)
@@ -136,6 +149,7 @@ def listen_wrench(a):
         rclpy.spin_once(node, timeout_sec=0.05)
         if time.monotonic() >= next_print:
             # What it heard so far, twice a second: the test may stop it at any time.
+            dump()
             print(json.dumps(seen), flush=True)
             next_print += 0.5
     print(json.dumps(seen), flush=True)

@@ -50,6 +50,7 @@ fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let py = root.join(".venv-ros2/bin/python");
     let topic = format!("/t{pid}/netft_data");
+    let stamps_file = out.path().join("heard_stamps.txt");
     let listener = if py.exists() {
         let mut c = Command::new(&py)
             .arg(root.join("tests/python/ros2_peer.py"))
@@ -58,6 +59,8 @@ fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
                 "unused",
                 "--listen-wrench",
                 &topic,
+                "--stamps-file",
+                stamps_file.to_str().unwrap(),
                 "--seconds",
                 "40",
             ])
@@ -79,6 +82,7 @@ fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
     let mut results = Vec::new();
     let mut recorded_fmax = 0.0;
     let mut recorded_wrench = 0;
+    let mut recorded_stamps: Vec<u64> = Vec::new();
     for arms in ["ros2", "streamer"] {
         let session = format!("r2{pid}{arms}");
         let extra: &[&str] = if arms == "ros2" {
@@ -130,6 +134,7 @@ fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
                 .filter(|m| m.topic == "/ati/wrench")
                 .map(|m| {
                     let w: WrenchStamped = schemas::cdr::decode(&m.data).unwrap();
+                    recorded_stamps.push(w.header.stamp.to_ns());
                     let f = w.wrench.force;
                     (f.x * f.x + f.y * f.y + f.z * f.z).sqrt()
                 })
@@ -148,15 +153,30 @@ fn an_episode_over_ros2_is_recorded_and_judged_as_over_the_streamer() {
             .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
             .expect("the listener's count");
         println!("rclpy heard {heard}; the ros2 episode recorded {recorded_wrench} F/T samples, max |F| {recorded_fmax:.6} N");
-        // daq publishes every sample from its start, the episode's among them. Its writer
-        // keeps the last second of samples for a subscriber that falls behind, and drops
-        // rather than stall beyond that (daq_ros2's CI run under a training job on both
-        // cores heard 79 %): all but 1 % must arrive here.
-        let count = heard["count"].as_u64().unwrap();
+        // daq publishes every sample from its start; what it sent before DDS discovery
+        // matched this subscriber is not delivered (a volatile reader), so the recorded
+        // samples are counted from the first one heard. Its writer keeps the last second
+        // of samples for a subscriber that falls behind, and drops rather than stall
+        // beyond that: all but 1 % of the rest must arrive, and discovery must have
+        // matched within the episode's first tenth.
+        let heard_stamps: Vec<u64> = std::fs::read_to_string(&stamps_file)
+            .unwrap()
+            .lines()
+            .map(|l| l.parse().unwrap())
+            .collect();
+        let first = *heard_stamps.first().expect("the listener heard something");
+        let last = *recorded_stamps.last().unwrap();
+        let due = recorded_stamps.iter().filter(|&&t| t >= first).count() as u64;
+        let got = heard_stamps
+            .iter()
+            .filter(|&&t| t >= first && t <= last)
+            .count() as u64;
+        println!("from the first heard stamp on: {got} heard of {due} recorded");
         assert!(
-            count * 100 >= recorded_wrench * 99,
-            "{heard} vs {recorded_wrench}"
+            due * 10 >= recorded_wrench * 9,
+            "{due} of {recorded_wrench}"
         );
+        assert!(got * 100 >= due * 99, "{heard}: {got} of {due}");
         assert_eq!(heard["frame_id"], "ati_ft");
         let fmax = heard["max_force_n"].as_f64().unwrap();
         // Every recorded sample was published, so the largest force heard is the
