@@ -30,7 +30,7 @@ use serde_json::Value;
 
 use crate::config::StreamerConfig;
 use crate::faults::{Injector, DEVICES};
-use crate::pace::sleep_until;
+use crate::pace::Ticker;
 use crate::ports::StreamerPort;
 use crate::shared::Shared;
 use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
@@ -144,11 +144,11 @@ struct Snap {
 impl Snap {
     /// Arm `arm`'s state now, `t` on the emulator's clock.
     fn take(shared: &Shared, arm: usize) -> Snap {
-        let s = shared.slot();
+        let mut s = shared.slot();
+        s.catch_up();
         let a = s.world.arm(arm);
         Snap {
-            t: (s.episode_start.saturating_duration_since(shared.start)).as_secs_f64()
-                + s.world.time(),
+            t: s.emulator_time(shared.start),
             measured: a.measured,
             velocity: a.velocity,
             effort: a.effort,
@@ -176,29 +176,27 @@ fn streamer_loop(
     let mut inj = Injector::new(key);
     let mut rx = [0u8; RECV_BUFFER];
     let mut out = String::with_capacity(512);
-    let mut t0 = Instant::now();
-    let mut k: u64 = 0;
+    let mut tick = Ticker::new(Duration::from_secs_f64(period));
+    let mut last_t = f64::NAN;
     while !shared.shutdown.load(Ordering::Relaxed) {
         let now = Instant::now();
         inj.refresh(&shared.faults, now);
         if !inj.silent(now) {
             drain_commands(&shared, &sock, &mut rx, arm, &mut dest, &name);
             let snap = Snap::take(&shared, arm);
-            for cmd in 0..5 {
-                out.clear();
-                write_telemetry(&mut out, cmd, &snap);
-                inj.send_to(&sock, out.as_bytes(), dest);
+            // A late wake catches up with wakes in a burst; those within one physics
+            // tick have nothing new, and the real streamer, paced by the arm's
+            // periodic task, never sends one sample twice.
+            if snap.t != last_t {
+                last_t = snap.t;
+                for cmd in 0..5 {
+                    out.clear();
+                    write_telemetry(&mut out, cmd, &snap);
+                    inj.send_to(&sock, out.as_bytes(), dest);
+                }
             }
         }
-        k += 1;
-        let mut next = t0 + Duration::from_secs_f64(k as f64 * period);
-        let now = Instant::now();
-        if next + Duration::from_secs_f64(10.0 * period) < now {
-            t0 = now;
-            k = 0;
-            next = now;
-        }
-        sleep_until(next);
+        tick.wait();
     }
 }
 

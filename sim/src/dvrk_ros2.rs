@@ -33,7 +33,7 @@ use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
 use crate::config::Ros2ArmConfig;
 use crate::error::SimError;
 use crate::faults::Injector;
-use crate::pace::sleep_until;
+use crate::pace::Ticker;
 use crate::shared::Shared;
 use crate::world::{ArmCommand, OpState};
 
@@ -185,88 +185,84 @@ fn arm_loop(shared: Arc<Shared>, pubs: Pubs, subs: Subs, arm: usize, key: &'stat
     let t0 = SystemTime::now() - shared.start.elapsed();
     let mut inj = Injector::new(key);
     let base_frame = format!("PSM{}_base", arm + 1);
-    let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
-    let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
-    let mut start = Instant::now();
-    let mut k: u64 = 0;
+    let mut tick = Ticker::new(Duration::from_secs_f64(period));
+    let mut last_t = f64::NAN;
     while !shared.shutdown.load(Ordering::Relaxed) {
         let now = Instant::now();
         inj.refresh(&shared.faults, now);
         if !inj.silent(now) {
             drain_commands(&shared, &subs, arm);
             let (ts, snap) = {
-                let s = shared.slot();
-                let a = s.world.arm(arm);
-                let t = s
-                    .episode_start
-                    .saturating_duration_since(shared.start)
-                    .as_secs_f64()
-                    + s.world.time();
-                (t, a.clone())
+                let mut s = shared.slot();
+                s.catch_up();
+                (s.emulator_time(shared.start), s.world.arm(arm).clone())
             };
-            let st = stamp(t0, ts);
-            let (state, homed) = match snap.state {
-                OpState::Enabled => ("ENABLED", true),
-                OpState::Fault => ("FAULT", false),
-            };
-            let busy = snap.is_busy();
-            // A publisher with no reader yet, or a full history, is not an error of the
-            // arm: the sample is lost as DDS loses it.
-            let _ = pubs.jaw_measured.publish(joint_state(
-                st,
-                jaw_names,
-                &[snap.jaw],
-                &[snap.jaw_velocity],
-                &[0.0],
-            ));
-            let _ = pubs.jaw_setpoint.publish(joint_state(
-                st,
-                jaw_names,
-                &[snap.jaw_setpoint],
-                &[],
-                &[0.0],
-            ));
-            let _ = pubs.measured.publish(joint_state(
-                st,
-                arm_names,
-                &snap.measured,
-                &snap.velocity,
-                &snap.effort,
-            ));
-            let _ = pubs.setpoint.publish(joint_state(
-                st,
-                arm_names,
-                &snap.setpoint,
-                &snap.setpoint_velocity,
-                &[],
-            ));
-            let _ = pubs.measured_cp.publish(PoseStamped {
-                header: Header {
-                    stamp: st,
-                    frame_id: base_frame.clone(),
-                },
-                pose: tip_pose(&snap),
-            });
-            let _ = pubs.state.publish(OperatingState {
-                header: Header {
-                    stamp: st,
-                    frame_id: String::new(),
-                },
-                state: state.into(),
-                is_homed: homed,
-                is_busy: busy,
-            });
+            // As the UDP streamer: a wake within the tick of the last one (a burst
+            // after a late wake) has nothing new to publish.
+            if ts != last_t {
+                last_t = ts;
+                publish(&pubs, stamp(t0, ts), &snap, &base_frame);
+            }
         }
-        k += 1;
-        let mut next = start + Duration::from_secs_f64(k as f64 * period);
-        let now = Instant::now();
-        if next + Duration::from_secs_f64(10.0 * period) < now {
-            start = now;
-            k = 0;
-            next = now;
-        }
-        sleep_until(next);
+        tick.wait();
     }
+}
+
+/// One period's samples of arm `snap`, all stamped `st`, in the documented order.
+fn publish(pubs: &Pubs, st: Time, snap: &crate::world::Arm, base_frame: &str) {
+    let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
+    let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
+    let (state, homed) = match snap.state {
+        OpState::Enabled => ("ENABLED", true),
+        OpState::Fault => ("FAULT", false),
+    };
+    let busy = snap.is_busy();
+    // A publisher with no reader yet, or a full history, is not an error of the
+    // arm: the sample is lost as DDS loses it.
+    let _ = pubs.jaw_measured.publish(joint_state(
+        st,
+        jaw_names,
+        &[snap.jaw],
+        &[snap.jaw_velocity],
+        &[0.0],
+    ));
+    let _ = pubs.jaw_setpoint.publish(joint_state(
+        st,
+        jaw_names,
+        &[snap.jaw_setpoint],
+        &[],
+        &[0.0],
+    ));
+    let _ = pubs.measured.publish(joint_state(
+        st,
+        arm_names,
+        &snap.measured,
+        &snap.velocity,
+        &snap.effort,
+    ));
+    let _ = pubs.setpoint.publish(joint_state(
+        st,
+        arm_names,
+        &snap.setpoint,
+        &snap.setpoint_velocity,
+        &[],
+    ));
+    let _ = pubs.measured_cp.publish(PoseStamped {
+        header: Header {
+            stamp: st,
+            frame_id: base_frame.to_owned(),
+        },
+        pose: tip_pose(snap),
+    });
+    let _ = pubs.state.publish(OperatingState {
+        header: Header {
+            stamp: st,
+            frame_id: String::new(),
+        },
+        state: state.into(),
+        is_homed: homed,
+        is_busy: busy,
+    });
 }
 
 fn six(p: &[f64]) -> [f64; 6] {

@@ -1,7 +1,7 @@
 //! Pacing of the periodic threads against absolute deadlines.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 static REFUSED: AtomicBool = AtomicBool::new(false);
 
@@ -26,5 +26,37 @@ pub fn sleep_until(deadline: Instant) {
     let now = Instant::now();
     if deadline > now {
         std::thread::sleep(deadline - now);
+    }
+}
+
+/// A periodic deadline: `wait` sleeps until the next multiple of the period. Late by
+/// more than ten periods (the process was suspended), it starts again from now instead
+/// of running the missed periods back to back.
+#[derive(Debug)]
+pub struct Ticker {
+    period: Duration,
+    origin: Instant,
+    k: u32,
+}
+
+impl Ticker {
+    pub fn new(period: Duration) -> Self {
+        Ticker {
+            period,
+            origin: Instant::now(),
+            k: 0,
+        }
+    }
+
+    pub fn wait(&mut self) {
+        self.k += 1;
+        let mut next = self.origin + self.period * self.k;
+        let now = Instant::now();
+        if next + self.period * 10 < now {
+            self.origin = now;
+            self.k = 0;
+            next = now;
+        }
+        sleep_until(next);
     }
 }

@@ -155,18 +155,7 @@ fn spawn_physics(shared: Arc<Shared>) -> JoinHandle<()> {
             while !shared.shutdown.load(Ordering::Relaxed) {
                 {
                     let mut s = shared.slot();
-                    let rate = 1.0 / s.world.dt();
-                    let target = (s.episode_start.elapsed().as_secs_f64() * rate) as u64;
-                    let mut n = 0;
-                    while s.world.tick() < target && n < 200 {
-                        s.world.step();
-                        n += 1;
-                    }
-                    if s.world.tick() < target {
-                        // Far behind (process was suspended): re-anchor instead of racing.
-                        let lag = (target - s.world.tick()) as f64 / rate;
-                        s.episode_start += Duration::from_secs_f64(lag);
-                    }
+                    s.catch_up();
                     *shared.wrench.lock().unwrap_or_else(|e| e.into_inner()) = s.world.wrench();
                 }
                 k += 1;

@@ -4,7 +4,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use crate::config::Scenario;
 use crate::faults::FaultBoard;
@@ -59,6 +59,40 @@ pub struct Slot {
     pub episode_id: u64,
     /// Outcome frozen when the episode was stopped.
     pub final_outcome: Option<Outcome>,
+}
+
+/// Most ticks one catch-up computes; further behind (the process was suspended) the
+/// episode is re-anchored instead of racing through them.
+const MAX_CATCH_UP_TICKS: u32 = 200;
+
+impl Slot {
+    /// Steps the world until its tick count follows wall-clock time since the episode
+    /// started. The physics thread calls it every millisecond; a device thread calls it
+    /// before it reads the world, so what it sends is the state of now even when the
+    /// physics thread was not scheduled (a busy machine) — two reads a period apart
+    /// never report the same tick.
+    pub fn catch_up(&mut self) {
+        let rate = 1.0 / self.world.dt();
+        let target = (self.episode_start.elapsed().as_secs_f64() * rate) as u64;
+        let mut n = 0;
+        while self.world.tick() < target && n < MAX_CATCH_UP_TICKS {
+            self.world.step();
+            n += 1;
+        }
+        if self.world.tick() < target {
+            let lag = (target - self.world.tick()) as f64 / rate;
+            self.episode_start += Duration::from_secs_f64(lag);
+        }
+    }
+
+    /// The current tick's time on the emulator's clock (s since `start`, the origin of
+    /// the dVRK `Timestamp`).
+    pub fn emulator_time(&self, start: Instant) -> f64 {
+        self.episode_start
+            .saturating_duration_since(start)
+            .as_secs_f64()
+            + self.world.time()
+    }
 }
 
 /// State shared by all threads.

@@ -1229,3 +1229,42 @@ fn each_stream_reports_its_coverage_duplicates_and_lost_frames() {
     );
     remove_rings(&session);
 }
+
+/// A rig whose process is not scheduled for a while (a busy CI machine stalled a whole
+/// VM; here SIGSTOP) loses the arm samples of the stall, as a late dVRK would, and never
+/// sends one twice: the simulated streamer's catch-up wakes once read the same physics
+/// tick, and an arm with no fault counted 26 duplicates over eight 40 ms stalls.
+#[test]
+fn a_stalled_rig_loses_arm_samples_and_repeats_none() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("stall");
+    let session = session_name("stall");
+    let mut child = sim_daq(&out.0, &session, &[]);
+    let dir = out.0.join(&session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    assert!(ask(&sock, "start").starts_with("ok"));
+    let pid = child.0.id() as i32;
+    for _ in 0..8 {
+        std::thread::sleep(Duration::from_millis(400));
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
+        std::thread::sleep(Duration::from_millis(40));
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGCONT) }, 0);
+    }
+    std::thread::sleep(Duration::from_millis(400));
+    assert!(ask(&sock, "stop").starts_with("ok"));
+    assert_eq!(ask(&sock, "quit"), "ok quitting");
+    assert!(child.0.wait().unwrap().success());
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    let e = &idx.episodes[0];
+    println!("device_lost {:?}", e.device_lost);
+    for arm in ["/psm1/measured_js", "/psm2/measured_js"] {
+        let h = e.streams[arm];
+        assert_eq!(h.duplicates, 0, "{arm}: {h:?}");
+        // 8 stalls of 4 periods each, less what a late wake still catches.
+        let lost = e.device_lost[arm];
+        assert!((8..=48).contains(&lost), "{arm}: {lost} lost");
+    }
+    remove_rings(&session);
+}
