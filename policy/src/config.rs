@@ -145,10 +145,24 @@ impl ActConfig {
             // Rung 5 of the ladder with 60 demonstrations: held-out z = 0 L1 0.044
             // against 0.065 without, grasps 7/10 against 4/10 (docs/experiment/ladder.md).
             image_shift: 4,
+            // Each sample's wrench up to 3x (a stiffer tissue, never a softer one): on
+            // the 120-demonstration study 94 % / 90 % (seen / unseen) against 86 % / 58 %
+            // unscaled and 72 % / 64 % with [0.5, 3] (docs/experiment/README.md).
+            force_scale: [1.0, 3.0],
             lr: 1e-4,
             lr_backbone: 1e-4,
             batch_size: 8,
             ..Self::paper()
+        }
+    }
+
+    /// The no-force baseline of this config: no wrench token, and so nothing for
+    /// `force_scale` to scale (left at [1, 1], out of the written config).
+    pub fn without_force(self) -> Self {
+        ActConfig {
+            use_force: false,
+            force_scale: unit_range(),
+            ..self
         }
     }
 
@@ -245,9 +259,14 @@ mod tests {
     #[test]
     fn force_scale_is_written_only_when_set_and_checked() {
         // The unit range is left out: a checkpoint from before the option reads the same.
-        assert!(!toml::to_string(&ActConfig::tiny())
+        assert!(!toml::to_string(&ActConfig::paper())
             .unwrap()
             .contains("force_scale"));
+        // A no-force policy has no wrench to scale, whatever the preset says.
+        let noforce = ActConfig::tiny().without_force();
+        assert!(!noforce.use_force);
+        assert!(!toml::to_string(&noforce).unwrap().contains("force_scale"));
+        assert_eq!(ActConfig::tiny().force_scale, [1.0, 3.0]);
         let c = ActConfig {
             force_scale: [0.5, 3.0],
             ..ActConfig::tiny()

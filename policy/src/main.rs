@@ -194,6 +194,9 @@ enum Cmd {
         /// config that train would use.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// The config of the no-force baseline (`policy train --no-force`).
+        #[arg(long)]
+        no_force: bool,
     },
 }
 
@@ -504,8 +507,15 @@ fn main() -> Result<()> {
                 bail!("the runner would not see what the dataset holds (see the figures above)");
             }
         }
-        Cmd::Config { preset: p, config } => {
-            let (cfg, _) = with_overrides(preset(&p)?, config.as_deref())?;
+        Cmd::Config {
+            preset: p,
+            config,
+            no_force,
+        } => {
+            let (mut cfg, _) = with_overrides(preset(&p)?, config.as_deref())?;
+            if no_force {
+                cfg = cfg.without_force();
+            }
             print!("{}", toml::to_string(&cfg)?);
         }
         Cmd::Train {
@@ -526,7 +536,7 @@ fn main() -> Result<()> {
         } => {
             let (mut cfg, norm_given) = with_overrides(preset(&p)?, config.as_deref())?;
             if no_force {
-                cfg.use_force = false;
+                cfg = cfg.without_force();
             }
             if pretrained.is_some() && !norm_given {
                 // ImageNet weights come with their batch-norm statistics (ACT's way).
