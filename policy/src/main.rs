@@ -339,6 +339,14 @@ fn session_name(session_dir: &std::path::Path) -> Result<String> {
 
 /// `cfg` with the fields of the TOML file at `path` over it; and whether the file names
 /// `backbone_norm`.
+/// The config `policy train` trains and `policy config` prints: the preset, the file's
+/// fields over it, and for the no-force baseline `without_force` (one function, so the two
+/// commands cannot disagree; `scripts/experiment --resume` compares them).
+fn train_config(p: &str, path: Option<&Path>, no_force: bool) -> Result<(ActConfig, bool)> {
+    let (cfg, norm_given) = with_overrides(preset(p)?, path)?;
+    Ok((if no_force { cfg.without_force() } else { cfg }, norm_given))
+}
+
 fn with_overrides(cfg: ActConfig, path: Option<&Path>) -> Result<(ActConfig, bool)> {
     let Some(path) = path else {
         return Ok((cfg, false));
@@ -512,10 +520,7 @@ fn main() -> Result<()> {
             config,
             no_force,
         } => {
-            let (mut cfg, _) = with_overrides(preset(&p)?, config.as_deref())?;
-            if no_force {
-                cfg = cfg.without_force();
-            }
+            let (cfg, _) = train_config(&p, config.as_deref(), no_force)?;
             print!("{}", toml::to_string(&cfg)?);
         }
         Cmd::Train {
@@ -534,10 +539,7 @@ fn main() -> Result<()> {
             resume,
             pretrained,
         } => {
-            let (mut cfg, norm_given) = with_overrides(preset(&p)?, config.as_deref())?;
-            if no_force {
-                cfg = cfg.without_force();
-            }
+            let (mut cfg, norm_given) = train_config(&p, config.as_deref(), no_force)?;
             if pretrained.is_some() && !norm_given {
                 // ImageNet weights come with their batch-norm statistics (ACT's way).
                 cfg.backbone_norm = policy::config::BackboneNorm::FrozenBatch;
