@@ -54,6 +54,15 @@ fn until<T>(secs: u64, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
     }
 }
 
+/// The QoS dvrk_ros2 publishes `operating_state` with: a latched event publisher
+/// (cisst-ros `AddPublisherFromEventWrite`, `latch = true`, queue 1), published on change.
+fn latched() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
+        .durability(Durability::TransientLocal)
+        .history(History::KeepLast { depth: 1 })
+}
+
 /// A DDS participant of its own with one node `name` (another process, as DDS sees it).
 fn participant(name: &str) -> (Context, ros2_client::Node) {
     let ctx = Context::new().unwrap();
@@ -90,7 +99,7 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
         .create_topic(
             &name("operating_state"),
             MessageTypeName::new("crtk_msgs", "OperatingState"),
-            &qos,
+            &latched(),
         )
         .unwrap();
     let op: Publisher<OperatingState> = node.create_publisher(&st_topic, None).unwrap();
@@ -269,4 +278,96 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
         s.wrong_type, 0,
         "the wrong-typed publisher left with its node"
     );
+}
+
+/// dvrk_ros2 publishes the operating state only when it changes. An arm enabled before
+/// daq started has published ENABLED once, before daq's reader existed: the driver must
+/// still learn it (from the latched publisher's history), put it in the state ring with
+/// the arm's samples, and command the arm.
+#[test]
+fn an_arm_enabled_before_daq_started_is_known_enabled_and_commanded() {
+    let ns = format!("late{}/PSM1", std::process::id());
+    let (_ctx, mut node) = participant("dvrk_enabled_earlier");
+    let qos = QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 });
+    let name = |t: &str| match t.rsplit_once('/') {
+        Some((a, b)) => Name::new(&format!("/{ns}/{a}"), b).unwrap(),
+        None => Name::new(&format!("/{ns}"), t).unwrap(),
+    };
+    let jst = || MessageTypeName::new("sensor_msgs", "JointState");
+    let st_topic = node
+        .create_topic(
+            &name("operating_state"),
+            MessageTypeName::new("crtk_msgs", "OperatingState"),
+            &latched(),
+        )
+        .unwrap();
+    let op: Publisher<OperatingState> = node.create_publisher(&st_topic, None).unwrap();
+    // Once, with no reader on the topic yet.
+    op.publish(state("ENABLED")).unwrap();
+    let mut publ = |t: &str| -> Publisher<JointState> {
+        let topic = node.create_topic(&name(t), jst(), &qos).unwrap();
+        node.create_publisher(&topic, None).unwrap()
+    };
+    let measured = publ("measured_js");
+    let jaw = publ("jaw/measured_js");
+    let servo_topic = node.create_topic(&name("servo_jp"), jst(), &qos).unwrap();
+    let servo: Subscription<JointState> = node.create_subscription(&servo_topic, None).unwrap();
+
+    let state_ring = Producer::heap(1024).unwrap();
+    let mut s_reader = state_ring.handle().reader(Start::Oldest);
+    let rings = PsmRings {
+        measured: Producer::heap(1024).unwrap(),
+        setpoint: Producer::heap(1024).unwrap(),
+        state: state_ring,
+    };
+    let mut cmd_ring = Producer::<CommandSample>::heap(64).unwrap();
+    let cmds = PsmCommands {
+        input: cmd_ring.handle().reader(Start::Next),
+        sent: Producer::heap(64).unwrap(),
+    };
+    let mut cfg = Ros2PsmConfig::new(Arm::Psm1);
+    cfg.namespace = ns.clone();
+    let drv = Ros2PsmDriver::start(cfg, rings, Producer::heap(64).unwrap(), Some(cmds)).unwrap();
+    let stats = drv.stats().clone();
+
+    // The arm streams its joints; the state is not published again.
+    let (arm_names, jaw_names) = (&PSM_JOINT_NAMES[..PSM_JAW], &PSM_JOINT_NAMES[PSM_JAW..]);
+    let mut t = 200.0;
+    let mut states = Vec::new();
+    until(20, "ENABLED in the state ring", || {
+        t += 0.01;
+        jaw.publish(js(jaw_names, &[0.3], t)).unwrap();
+        measured.publish(js(arm_names, &[0.0; 6], t)).unwrap();
+        while let Some(r) = s_reader.try_next() {
+            states.push(r.sample);
+        }
+        (states.len() >= 3).then_some(())
+    });
+    assert!(
+        states
+            .iter()
+            .all(|s| s.state == schemas::OperatingState::Enabled as u32),
+        "{states:?}"
+    );
+    assert!(
+        states.windows(2).all(|w| w[0].t_mono_ns <= w[1].t_mono_ns),
+        "state stamps go back: {states:?}"
+    );
+    let c = CommandSample {
+        t_mono_ns: schemas::clock::mono_now_ns(),
+        seq: 1,
+        position: [0.01, 0.02, 0.13, 0.04, 0.05, 0.06, 0.5],
+        arm: Arm::Psm1 as u32,
+        kind: CommandKind::ServoJp as u32,
+        ..Default::default()
+    };
+    cmd_ring.push(&c);
+    let got = until(10, "servo_jp at the arm", || servo.take().unwrap());
+    assert_eq!(got.0.position, c.position[..PSM_JAW].to_vec());
+    let s = drv.stop().unwrap();
+    assert_eq!(s.commands_not_enabled, 0);
+    assert_eq!(stats.commands_sent.load(Ordering::Relaxed), 1);
 }

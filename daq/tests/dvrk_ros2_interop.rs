@@ -11,6 +11,7 @@ use daq::drivers::dvrk::{PsmCommands, PsmRings};
 use daq::drivers::dvrk_ros2::{Ros2PsmConfig, Ros2PsmDriver};
 use daq::ring::{Producer, Start};
 use ros2_client::dds::Publisher;
+use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{Context, MessageTypeName, Name, NodeName, NodeOptions, QosProfile};
 use schemas::msgs::crtk_msgs::OperatingState;
 use schemas::msgs::std_msgs::Header;
@@ -71,7 +72,11 @@ fn rclpy_publishes_what_daq_records_and_receives_what_daq_sends() {
         .create_topic(
             &Name::new(&format!("/{ns}"), "operating_state").unwrap(),
             MessageTypeName::new("crtk_msgs", "OperatingState"),
-            &QosProfile::publisher_default(),
+            // As dvrk_ros2 publishes it: latched (transient local, keep last 1).
+            &QosProfile::publisher_default()
+                .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
+                .durability(Durability::TransientLocal)
+                .history(History::KeepLast { depth: 1 }),
         )
         .unwrap();
     let state: Publisher<OperatingState> = node.create_publisher(&topic, None).unwrap();

@@ -3,8 +3,13 @@
 //!
 //! - Published every period (10 ms), in this order: `jaw/measured_js`,
 //!   `jaw/setpoint_js`, `measured_js`, `setpoint_js` (`sensor_msgs/msg/JointState`, the
-//!   dVRK's joint names) and `operating_state` (`crtk_msgs/msg/OperatingState`). The
-//!   header stamp is the ROS time (wall clock) of the physics tick the state comes from.
+//!   dVRK's joint names) and `measured_cp` (`geometry_msgs/msg/PoseStamped`). The header
+//!   stamp is the ROS time (wall clock) of the physics tick the state comes from.
+//! - `operating_state` (`crtk_msgs/msg/OperatingState`) as the dVRK publishes it: when
+//!   the state, homed or busy flag changes (and once at start), from a latched publisher
+//!   (reliable, transient local, keep last 1), so a subscriber that joins later still
+//!   gets the current state. cisst-ros bridges the arm's `operating_state` write event
+//!   with `AddPublisherFromEventWrite`, whose default is `latch = true`, queue 1.
 //! - Subscribed: `servo_jp`, `jaw/servo_jp`, `move_jp`, `jaw/move_jp`
 //!   (`sensor_msgs/msg/JointState`; the positions are used, names and the other arrays
 //!   ignored as dvrk_ros2 does) and `hold` (`std_msgs/msg/Empty`), drained once per
@@ -42,6 +47,15 @@ fn qos() -> QosProfile {
         .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
         .durability(Durability::Volatile)
         .history(History::KeepLast { depth: 10 })
+}
+
+/// The QoS of `operating_state`: a latched event publisher (ROS 2's latching is transient
+/// local durability).
+fn latched_qos() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
+        .durability(Durability::TransientLocal)
+        .history(History::KeepLast { depth: 1 })
 }
 
 struct Pubs {
@@ -97,7 +111,7 @@ pub(crate) fn spawn(shared: Arc<Shared>, rc: &Ros2ArmConfig) -> Result<JoinHandl
         .create_topic(
             &name("operating_state")?,
             MessageTypeName::new("crtk_msgs", "OperatingState"),
-            &q,
+            &latched_qos(),
         )
         .map_err(|e| err("operating_state", format!("{e:?}")))?;
     let state = node
@@ -187,6 +201,7 @@ fn arm_loop(shared: Arc<Shared>, pubs: Pubs, subs: Subs, arm: usize, key: &'stat
     let base_frame = format!("PSM{}_base", arm + 1);
     let mut tick = Ticker::new(Duration::from_secs_f64(period));
     let mut last_t = f64::NAN;
+    let mut last_state = None;
     while !shared.shutdown.load(Ordering::Relaxed) {
         let now = Instant::now();
         inj.refresh(&shared.faults, now);
@@ -201,15 +216,22 @@ fn arm_loop(shared: Arc<Shared>, pubs: Pubs, subs: Subs, arm: usize, key: &'stat
             // after a late wake) has nothing new to publish.
             if ts != last_t {
                 last_t = ts;
-                publish(&pubs, stamp(t0, ts), &snap, &base_frame);
+                publish(&pubs, stamp(t0, ts), &snap, &base_frame, &mut last_state);
             }
         }
         tick.wait();
     }
 }
 
-/// One period's samples of arm `snap`, all stamped `st`, in the documented order.
-fn publish(pubs: &Pubs, st: Time, snap: &crate::world::Arm, base_frame: &str) {
+/// One period's samples of arm `snap`, all stamped `st`, in the documented order; the
+/// operating state only when it differs from `last_state` (what was published last).
+fn publish(
+    pubs: &Pubs,
+    st: Time,
+    snap: &crate::world::Arm,
+    base_frame: &str,
+    last_state: &mut Option<(&'static str, bool, bool)>,
+) {
     let arm_names = &PSM_JOINT_NAMES[..PSM_JAW];
     let jaw_names = &PSM_JOINT_NAMES[PSM_JAW..];
     let (state, homed) = match snap.state {
@@ -254,7 +276,10 @@ fn publish(pubs: &Pubs, st: Time, snap: &crate::world::Arm, base_frame: &str) {
         },
         pose: tip_pose(snap),
     });
-    let _ = pubs.state.publish(OperatingState {
+    if *last_state == Some((state, homed, busy)) {
+        return;
+    }
+    let sent = pubs.state.publish(OperatingState {
         header: Header {
             stamp: st,
             frame_id: String::new(),
@@ -263,6 +288,9 @@ fn publish(pubs: &Pubs, st: Time, snap: &crate::world::Arm, base_frame: &str) {
         is_homed: homed,
         is_busy: busy,
     });
+    if sent.is_ok() {
+        *last_state = Some((state, homed, busy));
+    }
 }
 
 fn six(p: &[f64]) -> [f64; 6] {

@@ -5,7 +5,8 @@
 //!   `setpoint_js`, `jaw/setpoint_js` (`sensor_msgs/msg/JointState`) and
 //!   `operating_state` (`crtk_msgs/msg/OperatingState`), and `measured_cp`
 //!   (`geometry_msgs/msg/PoseStamped`, into its own pose ring). Each sample is stamped on
-//!   arrival and goes through the same decoder as the streamer's datagrams
+//!   arrival (RustDDS's reception stamp, taken as its receive thread handles the
+//!   datagram, moved onto `CLOCK_MONOTONIC`) and goes through the same decoder as the streamer's datagrams
 //!   ([`PsmDecoder::telemetry`]): the jaw joined to its arm, the header stamp kept as the
 //!   device time (its offset onto `CLOCK_MONOTONIC` estimated the same way), gaps in it
 //!   counted as loss. So the rings are filled exactly as the streamer transport fills
@@ -26,9 +27,16 @@
 //! - A publisher of another type on a subscribed topic never matches in DDS, so it would
 //!   show only as silence; the same discovery check names it (`wrong_type`, logged with
 //!   the topic and both types).
+//! - `operating_state` is published by dvrk_ros2 only when it changes, latched; the
+//!   driver keeps the last one and puts it in the state ring with each `measured_js`, as
+//!   each streamer datagram carries the state.
 //! - QoS: subscriptions best effort (they match dvrk_ros2's reliable publishers and any
-//!   best-effort one), volatile, keep last; publishers reliable (they match reliable and
-//!   best-effort subscriptions), volatile.
+//!   best-effort one), volatile, keep last, but `operating_state` reliable and transient
+//!   local (the latched publisher's last sample reaches a daq started after it);
+//!   publishers reliable (they match reliable and best-effort subscriptions), volatile.
+//! - A period's topics arrive as one burst: the telemetry thread wakes on the first,
+//!   reads them all `BURST` (0.5 ms) later, and reads only the topics that woke it (fewer wakes
+//!   of this thread and of RustDDS's; the stamps are the reception's, so unmoved).
 //!
 //! RustDDS serialises into a fresh buffer per sample, so unlike the streamer transport
 //! this path allocates per message; the cost is measured beside the streamer's in the
@@ -45,7 +53,7 @@ use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
     Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile,
 };
-use schemas::clock::mono_now_ns;
+use schemas::clock::{mono_now_ns, wall_now_ns};
 use schemas::msgs::builtin_interfaces::Time;
 use schemas::msgs::crtk_msgs::OperatingState as OperatingStateRos;
 use schemas::msgs::geometry_msgs::PoseStamped;
@@ -108,6 +116,18 @@ fn reader_qos() -> QosProfile {
         .reliability_best_effort()
         .durability(Durability::Volatile)
         .history(History::KeepLast { depth: 32 })
+}
+
+/// The QoS of `operating_state`. dvrk_ros2 publishes it only when the state changes, from
+/// a latched publisher (cisst-ros `AddPublisherFromEventWrite`: `latch = true`, queue 1;
+/// latching is ROS 2's transient-local durability). So daq asks for the publisher's last
+/// sample when they match: a volatile reader would never learn the state of an arm
+/// enabled before daq started, and daq would never command it.
+fn state_qos() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(5)))
+        .durability(Durability::TransientLocal)
+        .history(History::KeepLast { depth: 1 })
 }
 
 /// The QoS of the command publishers: reliable matches reliable and best-effort readers.
@@ -209,7 +229,7 @@ impl Ros2PsmDriver {
             .create_topic(
                 &cfg.name("operating_state").map_err(err)?,
                 MessageTypeName::new("crtk_msgs", "OperatingState"),
-                &rq,
+                &state_qos(),
             )
             .map_err(|e| err(format!("topic operating_state: {e:?}")))?;
         let state = node
@@ -398,10 +418,12 @@ const JAW_WAIT: Duration = Duration::from_millis(2);
 const JAWS_KEPT: usize = 64;
 
 /// The recent jaws of one kind (measured or setpoint) with their arrival stamps, and an
-/// arm sample waiting for its jaw. Allocated once.
+/// arm sample waiting for its jaw: its arrival stamp and when this thread took it (the
+/// wait runs from then: a sample can have waited in its queue longer than the wait).
+/// Allocated once.
 struct Jaws {
     recent: std::collections::VecDeque<(JointStateMsg<'static>, u64)>,
-    held: Option<(JointState, u64)>,
+    held: Option<(JointState, u64, u64)>,
 }
 
 impl Jaws {
@@ -435,22 +457,65 @@ impl Jaws {
     }
 }
 
-/// The next sample of `sub` and its arrival stamp; a sample that does not deserialise is
-/// counted and ends this round (the next wake reads on).
+/// The next sample of `sub` and its arrival stamp, while `pending` (its topic woke the
+/// poll and is not yet drained). The queue found empty clears `pending`; a sample that
+/// does not deserialise is counted and ends this round with `pending` kept, so the next
+/// round (soon: see the poll's wait) reads on. Why the flag: each `take` is two or three
+/// syscalls on RustDDS's notification socket, so reading only the topics that woke the
+/// poll, instead of all six at each wake, is most of the thread's cost (measured).
 fn take<M: serde::de::DeserializeOwned + 'static>(
     sub: &Sub<M>,
+    pending: &mut bool,
     stats: &PsmStats,
 ) -> Option<(M, u64)> {
+    if !*pending {
+        return None;
+    }
     match sub.take() {
-        Ok(Some((m, _))) => {
+        Ok(Some((m, info))) => {
             inc(&stats.datagrams, 1);
-            Some((m, mono_now_ns()))
+            Some((
+                m,
+                arrival_ns(info.received_timestamp().map(|t| t.to_nanos())),
+            ))
         }
-        Ok(None) => None,
+        Ok(None) => {
+            *pending = false;
+            None
+        }
         Err(_) => {
             inc(&stats.malformed, 1);
             None
         }
+    }
+}
+
+/// The longest a sample is believed to have waited in its queue; an older reception
+/// stamp means the wall clock stepped since, and the take time stands instead.
+const MAX_QUEUED: u64 = 2_000_000_000;
+
+/// A sample's arrival stamp (`CLOCK_MONOTONIC` ns) from RustDDS's reception stamp (Unix
+/// ns, taken by the participant's receive thread as the datagram is handled): the take
+/// time less the time the sample waited. So the stamp is the arrival, however late the
+/// telemetry thread reads the queue (it waits for a period's burst, below).
+fn arrival_ns(received_unix_ns: Option<i64>) -> u64 {
+    let (mono, wall) = (mono_now_ns(), wall_now_ns());
+    let waited = received_unix_ns.map(|r| i128::from(wall) - i128::from(r));
+    match waited {
+        Some(w) if (0..=i128::from(MAX_QUEUED)).contains(&w) => mono.saturating_sub(w as u64),
+        _ => mono,
+    }
+}
+
+/// An `operating_state` as the decoder's message.
+fn state_msg(m: &OperatingStateRos) -> OperatingStateMsg<'_> {
+    OperatingStateMsg {
+        state: &m.state,
+        sub_state: None,
+        is_homed: m.is_homed,
+        is_busy: m.is_busy,
+        timestamp: seconds(m.header.stamp),
+        valid: true,
     }
 }
 
@@ -469,6 +534,14 @@ fn pose_sample(m: &PoseStamped, t_ns: u64) -> PoseSample {
         _reserved: 0,
     }
 }
+
+/// The subscribed topics, one poll token each.
+const TOPICS: usize = 6;
+
+/// How long after a period's first sample the telemetry thread reads the queues: longer
+/// than a burst of the arm's topics takes to arrive (about 0.1 ms on loopback), short
+/// beside the 10 ms period. It delays the samples' reaching the rings, not their stamps.
+const BURST: Duration = Duration::from_micros(500);
 
 fn telemetry_loop(
     cfg: Ros2PsmConfig,
@@ -490,6 +563,7 @@ fn telemetry_loop(
     };
     let readable = mio1::Interest::READABLE;
     let reg = poll.registry();
+    // The tokens index `pending` below.
     let registered = [
         reg.register(&mut subs.measured, mio1::Token(0), readable),
         reg.register(&mut subs.jaw_measured, mio1::Token(1), readable),
@@ -516,9 +590,15 @@ fn telemetry_loop(
     let mut silent_logged = false;
     // Per kind (measured, setpoint): the recent jaws, and an arm sample waiting for its.
     let mut jaws = [Jaws::new(), Jaws::new()];
+    // Per poll token: the topic woke the poll and its queue is not known to be empty.
+    // All set at first, so samples queued before the registration are read.
+    let mut pending = [true; TOPICS];
+    // The arm's last operating state (dvrk_ros2 publishes it on change only).
+    let mut last_state: Option<OperatingStateRos> = None;
+    let mut state_t = 0u64;
     while !control.stop.load(Ordering::Relaxed) {
-        // While an arm sample waits for its jaw, wake again soon.
-        let wait = if jaws.iter().any(|j| j.held.is_some()) {
+        // While an arm sample waits for its jaw, or a queue is left unread, wake again soon.
+        let wait = if jaws.iter().any(|j| j.held.is_some()) || pending.iter().any(|&p| p) {
             JAW_WAIT
         } else {
             Duration::from_millis(50)
@@ -526,22 +606,70 @@ fn telemetry_loop(
         if poll.poll(&mut events, Some(wait)).is_err() {
             inc(&stats.recv_errors, 1);
         }
+        let woken = !events.is_empty();
+        for e in events.iter() {
+            if let Some(p) = pending.get_mut(e.token().0) {
+                *p = true;
+            }
+        }
+        // The arm publishes a period's topics as one burst: let the rest of it land
+        // before reading, so the period costs two wakes instead of one per topic (in
+        // this thread and in RustDDS's, which otherwise wakes it for every sample). The
+        // stamps are the reception's (`arrival_ns`), so waiting moves none of them.
+        if woken && !BURST.is_zero() {
+            std::thread::sleep(BURST);
+            if poll.poll(&mut events, Some(Duration::ZERO)).is_err() {
+                inc(&stats.recv_errors, 1);
+            }
+            for e in events.iter() {
+                if let Some(p) = pending.get_mut(e.token().0) {
+                    *p = true;
+                }
+            }
+        }
+        let [p_measured, p_jaw_measured, p_setpoint, p_jaw_setpoint, p_state, p_cp] = &mut pending;
         // An arm sample joins the jaw of its own period (the same header stamp). Over
         // DDS the two topics need not arrive in the order they were sent, nor together:
         // the recent jaws are kept by stamp, an arm sample takes the one of its stamp,
         // and one whose jaw is not in yet waits for it up to JAW_WAIT (keeping its own
         // arrival stamp), then goes with the nearest jaw there is (counted
         // `jaw_mismatch` by the decoder).
-        for (k, (jaw_sub, arm_sub)) in [
-            (&subs.jaw_measured, &subs.measured),
-            (&subs.jaw_setpoint, &subs.setpoint),
+        // The state is published only when it changes: it goes to the ring when it
+        // arrives and again with each measured sample below (as the streamer's datagrams
+        // carry it), so the ring is the same whichever transport fills it. Its stamps
+        // never go back (a state that arrived after this period's joints). The command
+        // gate sees it at once.
+        while let Some((m, t)) = take(&subs.state, p_state, &stats) {
+            let code = OperatingState::from_crtk(&m.state).map_or(0, |s| s as u32);
+            control.state.store(code, Ordering::Release);
+            state_t = state_t.max(t);
+            dec.telemetry(
+                Telemetry::OperatingState(state_msg(&m)),
+                state_t,
+                &mut rings,
+            );
+            last_state = Some(m);
+        }
+        for (k, (jaw_sub, jaw_pending, arm_sub, arm_pending)) in [
+            (
+                &subs.jaw_measured,
+                p_jaw_measured,
+                &subs.measured,
+                p_measured,
+            ),
+            (
+                &subs.jaw_setpoint,
+                p_jaw_setpoint,
+                &subs.setpoint,
+                p_setpoint,
+            ),
         ]
         .into_iter()
         .enumerate()
         {
             let measured = k == 0;
             let j = &mut jaws[k];
-            while let Some((m, t)) = take(jaw_sub, &stats) {
+            while let Some((m, t)) = take(jaw_sub, jaw_pending, &stats) {
                 match joint_msg(&m, jaw_names) {
                     Some(msg) => j.add(msg, t),
                     None => inc(&stats.wrong_shape, 1),
@@ -565,43 +693,34 @@ fn telemetry_loop(
                     Telemetry::SetpointJs(arm)
                 };
                 dec.telemetry(arm, t, &mut rings);
+                if let (true, Some(m)) = (measured, &last_state) {
+                    state_t = state_t.max(t);
+                    dec.telemetry(Telemetry::OperatingState(state_msg(m)), state_t, &mut rings);
+                }
             };
             let now = mono_now_ns();
-            if let Some((m, t)) = j.held.take() {
+            if let Some((m, t, since)) = j.held.take() {
                 if j.newest_stamp() >= seconds(m.header.stamp)
-                    || now.saturating_sub(t) >= nanos(JAW_WAIT)
+                    || now.saturating_sub(since) >= nanos(JAW_WAIT)
                 {
                     push(&m, t, j, &mut dec);
                 } else {
-                    j.held = Some((m, t));
+                    j.held = Some((m, t, since));
                 }
             }
-            while let Some((m, t)) = take(arm_sub, &stats) {
+            while let Some((m, t)) = take(arm_sub, arm_pending, &stats) {
                 // A newer arm sample: the one waiting goes with the jaws there are.
-                if let Some((h, ht)) = j.held.take() {
+                if let Some((h, ht, _)) = j.held.take() {
                     push(&h, ht, j, &mut dec);
                 }
                 if j.newest_stamp() >= seconds(m.header.stamp) {
                     push(&m, t, j, &mut dec);
                 } else {
-                    j.held = Some((m, t));
+                    j.held = Some((m, t, now));
                 }
             }
         }
-        while let Some((m, t)) = take(&subs.state, &stats) {
-            let code = OperatingState::from_crtk(&m.state).map_or(0, |s| s as u32);
-            control.state.store(code, Ordering::Release);
-            let msg = OperatingStateMsg {
-                state: &m.state,
-                sub_state: None,
-                is_homed: m.is_homed,
-                is_busy: m.is_busy,
-                timestamp: seconds(m.header.stamp),
-                valid: true,
-            };
-            dec.telemetry(Telemetry::OperatingState(msg), t, &mut rings);
-        }
-        while let Some((m, t)) = take(&subs.measured_cp, &stats) {
+        while let Some((m, t)) = take(&subs.measured_cp, p_cp, &stats) {
             let p = pose_sample(&m, t);
             if p.valid == 0 {
                 inc(&stats.invalid, 1);
