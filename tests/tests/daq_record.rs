@@ -1268,3 +1268,51 @@ fn a_stalled_rig_loses_arm_samples_and_repeats_none() {
     }
     remove_rings(&session);
 }
+
+/// Ctrl-Z without the monitor (SIGTSTP) does not suspend daq. A stopped recorder loses
+/// the devices' data, and a stop and continue ends RustDDS's event loops (their poll
+/// returns EINTR; measured: the ROS 2 arms then stayed silent for the rest of the
+/// session). The arms stream on through three of them, and the episode has their
+/// samples to its end.
+#[test]
+fn ctrl_z_does_not_suspend_a_recording_over_ros2() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = TempDir::new("tstp");
+    let session = session_name("tstp");
+    let mut child = sim_daq(&out.0, &session, &["--sim-arms", "ros2", "--no-camera"]);
+    let dir = out.0.join(&session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    assert!(ask(&sock, "start").starts_with("ok"));
+    let pid = child.0.id() as i32;
+    for _ in 0..3 {
+        std::thread::sleep(Duration::from_millis(300));
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGTSTP) }, 0);
+    }
+    // The process state (proc(5): the field after the name) is not T, stopped.
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let state = stat.rsplit_once(") ").unwrap().1.chars().next().unwrap();
+    assert_ne!(state, 'T', "daq was suspended: {stat}");
+    // Recording goes on after the signals.
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(ask(&sock, "stop").starts_with("ok"));
+    assert_eq!(ask(&sock, "quit"), "ok quitting");
+    assert!(child.0.wait().unwrap().success());
+    let idx: SessionIndex =
+        serde_json::from_slice(&std::fs::read(dir.join(rec::SESSION_INDEX)).unwrap()).unwrap();
+    let e = &idx.episodes[0];
+    for arm in ["/psm1/measured_js", "/psm2/measured_js"] {
+        let n = e.messages[arm] as f64;
+        let h = e.streams[arm];
+        println!("{arm}: {n} in {:.2} s, {h:?}", e.duration_s);
+        assert!(
+            n >= 0.9 * 100.0 * e.duration_s,
+            "{arm}: {n} in {} s",
+            e.duration_s
+        );
+        // Samples to the episode's end, not up to the first Ctrl-Z.
+        let last = h.last_s.unwrap();
+        assert!(last >= e.duration_s - 0.1, "{arm}: last sample at {last} s");
+    }
+    remove_rings(&session);
+}

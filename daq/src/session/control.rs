@@ -217,13 +217,26 @@ fn peer_may_drive(conn: &UnixStream, group: Option<&LabGroup>) -> bool {
 /// lost terminal) into `quit`: the open episode is closed as `stop` closes it, its index
 /// entry written, the rings and the socket removed, and daq exits 0. A signal while
 /// quitting asks again, which changes nothing.
+///
+/// SIGTSTP (Ctrl-Z without the monitor) does not suspend daq: a stopped recorder loses
+/// the devices' data (their UDP buffers overflow), and RustDDS's event loops end on the
+/// EINTR a stop-and-continue gives their poll (measured: the ROS 2 arms stayed silent
+/// for the rest of the session), so it is refused with a warning. SIGSTOP cannot be
+/// refused; the arms' silence is then logged and in the episode's health.
 pub fn serve_signals(tx: CommandTx) -> std::io::Result<()> {
-    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
-    let mut signals = signal_hook::iterator::Signals::new([SIGTERM, SIGINT, SIGHUP])?;
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM, SIGTSTP};
+    let mut signals = signal_hook::iterator::Signals::new([SIGTERM, SIGINT, SIGHUP, SIGTSTP])?;
     std::thread::Builder::new()
         .name("control-signals".into())
         .spawn(move || {
             for sig in signals.forever() {
+                if sig == SIGTSTP {
+                    tracing::warn!(
+                        "Ctrl-Z (SIGTSTP) ignored: daq does not suspend while recording \
+                         (devices' data would be lost); Ctrl-C or `quit` ends the session"
+                    );
+                    continue;
+                }
                 tracing::warn!("signal {sig}: closing the session as `quit` does");
                 if tx.send((Command::Quit, None)).is_err() {
                     break;
