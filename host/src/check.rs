@@ -141,16 +141,19 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
         path: path.to_owned(),
         ..Findings::default()
     };
-    let buf = match read::read_bytes(path) {
-        Ok(b) => b,
+    // Coverage and stereo pairing need the frames' times, not their bytes.
+    let mut st = read::Streams {
+        images: read::Images::TimesOnly,
+        ..read::Streams::default()
+    };
+    let s = match read::scan_file(path, Some(&mut st)) {
+        Ok(s) => s,
         Err(e) => {
             // Through anyhow, so that the cause (the OS error) is printed too.
             f.errors.push(format!("{:#}", anyhow::Error::from(e)));
             return f;
         }
     };
-    let mut st = read::Streams::default();
-    let s = read::scan(path, &buf, Some(&mut st));
     if let Some(e) = &s.error {
         f.errors.push(e.clone());
         if s.channels.is_empty() {
@@ -206,8 +209,9 @@ fn check_streams(f: &mut Findings, s: &Scan, ex: &Expect) {
         ),
     ];
     for (what, topics, (lo, hi)) in need {
-        let present = topics.iter().find_map(|t| s.channel(*t));
-        let Some(c) = present.filter(|c| c.count > 0) else {
+        // Either topic of a camera may carry it (a writer may register both).
+        let present: Vec<_> = topics.iter().filter_map(|t| s.channel(*t)).collect();
+        let Some(c) = present.iter().copied().find(|c| c.count > 0) else {
             f.errors.push(format!(
                 "missing stream: {what} ({}){}",
                 topics
@@ -215,7 +219,7 @@ fn check_streams(f: &mut Findings, s: &Scan, ex: &Expect) {
                     .map(|t| t.name())
                     .collect::<Vec<_>>()
                     .join(" or "),
-                if present.is_some() {
+                if !present.is_empty() {
                     ": the channel has no messages"
                 } else {
                     ""

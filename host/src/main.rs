@@ -347,8 +347,7 @@ fn run() -> Result<ExitCode> {
 fn inspect(files: &[PathBuf], json: bool) -> Result<ExitCode> {
     let mut bad = false;
     for f in files {
-        let buf = host::read::read_bytes(f)?;
-        let s = host::read::scan(f, &buf, None);
+        let s = host::read::scan_file(f, None)?;
         bad |= s.error.is_some() && s.channels.is_empty();
         if json {
             println!("{}", serde_json::to_string_pretty(&s)?);

@@ -221,7 +221,7 @@ pub struct Rollout {
 
 /// Loads a rollout recording (unfinished files are read as far as they go).
 pub fn load_rollout(path: &Path) -> Result<Rollout> {
-    let (scan, st) = crate::read::load_with(path, true, true)?;
+    let (scan, st) = crate::read::load_with(path, true, crate::read::Images::Skip)?;
     if st.wrench_raw.is_empty() {
         bail!("{}: no /ati/wrench messages", path.display());
     }

@@ -97,6 +97,8 @@ fn host_mcap_readers_survive_anything_with_bounded_memory() {
     .unwrap();
     let valid = file.into_inner();
     let path = Path::new("fuzz.mcap");
+    let dir = tempfile::tempdir().unwrap();
+    let on_disk = dir.path().join("fuzz.mcap");
     let (mut messages, mut recovered) = (0usize, 0usize);
     for i in 0..rounds() / 20 {
         let d = if i % 10 == 0 {
@@ -112,6 +114,11 @@ fn host_mcap_readers_survive_anything_with_bounded_memory() {
         }
         let mut streams = schemas::read::Streams::default();
         let s = schemas::read::scan(path, &d, Some(&mut streams));
+        // The reader that streams the file record by record finds the same.
+        std::fs::write(&on_disk, &d).unwrap();
+        let mut from_file = schemas::read::Streams::default();
+        let sf = schemas::read::scan_file(&on_disk, Some(&mut from_file)).unwrap();
+        same_scan(&s, &sf, &streams, &from_file);
         let n: u64 = s.channels.values().map(|c| c.count).sum();
         assert!(
             n as usize <= d.len() / 8,
@@ -140,4 +147,27 @@ fn host_mcap_readers_survive_anything_with_bounded_memory() {
     // Some mutations leave most of the file readable: the readers were exercised.
     assert!(messages > 0 && recovered > 0);
     assert!(peak < 400.0, "peak RSS {peak:.0} MB");
+}
+
+/// What `scan` of a buffer and `scan_file` of the same bytes found must agree.
+fn same_scan(
+    a: &schemas::read::Scan,
+    b: &schemas::read::Scan,
+    sa: &schemas::read::Streams,
+    sb: &schemas::read::Streams,
+) {
+    let counts = |s: &schemas::read::Scan| {
+        s.channels
+            .values()
+            .map(|c| (c.id, c.count, c.bytes, c.decode_errors))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        (a.finished, a.chunks, a.attachments, &a.error, &a.metadata),
+        (b.finished, b.chunks, b.attachments, &b.error, &b.metadata)
+    );
+    assert_eq!(counts(a), counts(b));
+    assert_eq!(sa.input.wrench.len(), sb.input.wrench.len());
+    assert_eq!(sa.input.left.len(), sb.input.left.len());
+    assert_eq!(sa.events, sb.events);
 }

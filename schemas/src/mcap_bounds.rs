@@ -168,8 +168,19 @@ const FOOTER_LEN: usize = 1 + 8 + 20;
 /// readers that seek to the footer from the end (the Python `mcap` library, Foxglove)
 /// refuse both.
 pub fn ending(buf: &[u8]) -> Result<(), String> {
-    let n = buf.len();
-    if n < MAGIC_LEN + FOOTER_LEN + MAGIC_LEN || buf[n - MAGIC_LEN..] != buf[..MAGIC_LEN] {
+    ending_of(buf.get(..MAGIC_LEN).unwrap_or_default(), buf, 0)
+}
+
+/// [`ending`] of a file whose first bytes are `head` and whose bytes from offset
+/// `tail_at` to its end are `tail` (a reader that does not hold the whole file reads
+/// these two). The summary must lie in `tail`.
+pub fn ending_of(head: &[u8], tail: &[u8], tail_at: u64) -> Result<(), String> {
+    let n = tail.len();
+    if n < FOOTER_LEN + MAGIC_LEN
+        || tail_at as usize + n < MAGIC_LEN + FOOTER_LEN + MAGIC_LEN
+        || head.len() < MAGIC_LEN
+        || tail[n - MAGIC_LEN..] != head[..MAGIC_LEN]
+    {
         return Err(
             "the file does not end with the MCAP closing magic (cut off, or bytes \
                     appended after its footer)"
@@ -177,7 +188,7 @@ pub fn ending(buf: &[u8]) -> Result<(), String> {
         );
     }
     let at = n - MAGIC_LEN - FOOTER_LEN;
-    let f = &buf[at..n - MAGIC_LEN];
+    let f = &tail[at..n - MAGIC_LEN];
     let u64_at = |i: usize| u64::from_le_bytes(f[i..i + 8].try_into().unwrap_or_default());
     if f[0] != OP_FOOTER || u64_at(1) != 20 {
         return Err(
@@ -188,16 +199,23 @@ pub fn ending(buf: &[u8]) -> Result<(), String> {
     }
     let (summary_start, offsets_start) = (u64_at(9), u64_at(17));
     let crc = u32::from_le_bytes(f[25..29].try_into().unwrap_or_default());
-    let inside = |o: u64| o == 0 || (MAGIC_LEN as u64..=at as u64).contains(&o);
+    let at_abs = tail_at + at as u64;
+    let inside = |o: u64| o == 0 || (MAGIC_LEN as u64..=at_abs).contains(&o);
     if !inside(summary_start) || !inside(offsets_start) {
         return Err(format!(
             "the footer points outside the file (summary at {summary_start}, offsets at \
-             {offsets_start}; the footer is at {at})"
+             {offsets_start}; the footer is at {at_abs})"
         ));
     }
     if summary_start != 0 && crc != 0 {
+        let Some(from) = summary_start.checked_sub(tail_at) else {
+            return Err(format!(
+                "the footer's summary (at {summary_start}) starts before the data end \
+                 (at {tail_at})"
+            ));
+        };
         // From the summary's start through the footer's summary_offset_start field.
-        let covered = &buf[summary_start as usize..at + 9 + 16];
+        let covered = &tail[from as usize..at + 9 + 16];
         let actual = crc32fast::hash(covered);
         if actual != crc {
             return Err(format!(

@@ -146,8 +146,21 @@ pub struct Streams {
     pub events: Vec<(u64, String)>,
     /// Forces (fx, fy, fz) with their times, for reports.
     pub wrench_raw: Vec<WrenchIn>,
-    /// Do not keep camera frames (reports need only the F/T).
-    pub skip_images: bool,
+    /// What of the camera frames is kept.
+    pub images: Images,
+}
+
+/// What a reading keeps of the camera frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Images {
+    /// Every frame's bytes (builds).
+    #[default]
+    Keep,
+    /// Each frame's time, with an empty image (validation: coverage and stereo pairing
+    /// need only the times), so a long recording's frames are not held in memory.
+    TimesOnly,
+    /// No frames (reports need only the F/T).
+    Skip,
 }
 
 /// Reads a whole file into memory.
@@ -196,32 +209,10 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
                 break;
             }
         };
-        match rec {
-            Record::Chunk { header, data } => {
-                let inner = match mcap::read::ChunkReader::new(header, &data) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        s.error = Some(format!("chunk {}: {e}", s.chunks));
-                        break;
-                    }
-                };
-                let mut bad = None;
-                for r in inner {
-                    match r {
-                        Ok(r) => on_record(&mut s, &mut schemas, &mut dec, r),
-                        Err(e) => {
-                            bad = Some(e);
-                            break;
-                        }
-                    }
-                }
-                if let Some(e) = bad {
-                    s.error = Some(format!("chunk {} is damaged: {e}", s.chunks));
-                    break;
-                }
-                s.chunks += 1;
-            }
-            Record::DataEnd(_) | Record::Footer(_) => {
+        match top_record(&mut s, &mut schemas, &mut dec, rec) {
+            Top::Go => {}
+            Top::Stop => break,
+            Top::End => {
                 // Finished only if the footer and closing magic end the file.
                 match crate::mcap_bounds::ending(buf) {
                     Ok(()) => s.finished = true,
@@ -229,7 +220,6 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
                 }
                 break;
             }
-            r => on_record(&mut s, &mut schemas, &mut dec, r),
         }
     }
     if let Some(why) = distrust {
@@ -237,6 +227,165 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
     }
     finish_stats(&mut s);
     s
+}
+
+/// After a top-level record: read on, stop (the reason is in the scan), or the data
+/// section ended (a DataEnd or Footer record).
+enum Top {
+    Go,
+    Stop,
+    End,
+}
+
+fn top_record(
+    s: &mut Scan,
+    schemas: &mut BTreeMap<u16, String>,
+    dec: &mut Decoder,
+    rec: Record,
+) -> Top {
+    match rec {
+        Record::Chunk { header, data } => {
+            let inner = match mcap::read::ChunkReader::new(header, &data) {
+                Ok(r) => r,
+                Err(e) => {
+                    s.error = Some(format!("chunk {}: {e}", s.chunks));
+                    return Top::Stop;
+                }
+            };
+            for r in inner {
+                match r {
+                    Ok(r) => on_record(s, schemas, dec, r),
+                    Err(e) => {
+                        s.error = Some(format!("chunk {} is damaged: {e}", s.chunks));
+                        return Top::Stop;
+                    }
+                }
+            }
+            s.chunks += 1;
+            Top::Go
+        }
+        Record::DataEnd(_) | Record::Footer(_) => Top::End,
+        r => {
+            on_record(s, schemas, dec, r);
+            Top::Go
+        }
+    }
+}
+
+/// [`scan`] reading the file itself, one top-level record at a time: memory holds one
+/// record (a chunk: daq writes 1 MiB ones; at most [`MAX_CHUNK_BYTES`] are believed)
+/// and what `streams` keeps, however long the recording. The same checks as [`scan`]'s
+/// ([`crate::mcap_bounds`]) are made on each record before it is parsed, so the two
+/// find the same (`host/tests/fuzz_mcap.rs` compares them); an attachment is counted
+/// and skipped, not read.
+///
+/// [`MAX_CHUNK_BYTES`]: crate::mcap_bounds::MAX_CHUNK_BYTES
+pub fn scan_file(path: &Path, streams: Option<&mut Streams>) -> Result<Scan, ReadError> {
+    use std::io::Read;
+    const OP_CHUNK: u8 = 0x06;
+    const OP_ATTACHMENT: u8 = 0x09;
+    const OP_DATA_END: u8 = 0x0F;
+    let io = |source| ReadError::Io {
+        path: path.to_owned(),
+        what: "cannot read",
+        source,
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let size = file.metadata().map_err(io)?.len();
+    let mut f = std::io::BufReader::with_capacity(1 << 16, file);
+    let mut s = Scan {
+        path: path.to_owned(),
+        size,
+        ..Scan::default()
+    };
+    let mut dec = Decoder { streams };
+    let mut magic = [0u8; 8];
+    if size < 8 || f.read_exact(&mut magic).is_err() || magic != *mcap::MAGIC {
+        s.error = Some("not an MCAP file (no MCAP magic at the start)".into());
+        return Ok(s);
+    }
+    let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
+    let mut distrust = None;
+    let mut body = Vec::new();
+    let mut pos = 8u64;
+    while pos < size {
+        let eof = || {
+            format!(
+                "stopped after {} complete chunks: {}",
+                s.chunks,
+                mcap::McapError::UnexpectedEof
+            )
+        };
+        if size - pos < 9 {
+            s.error = Some(eof());
+            break;
+        }
+        let mut head = [0u8; 9];
+        f.read_exact(&mut head).map_err(io)?;
+        let op = head[0];
+        let len = u64::from_le_bytes(head[1..9].try_into().unwrap_or_default());
+        let left = size - pos - 9;
+        if len > left {
+            if op == OP_DATA_END {
+                // As the library says it (its length limit is the file's size).
+                s.error = Some(if len > size {
+                    let e = mcap::McapError::RecordTooLarge { opcode: op, len };
+                    format!("stopped after {} complete chunks: {e}", s.chunks)
+                } else {
+                    eof()
+                });
+            } else {
+                // Cut off (a crash's open chunk) or lying: nothing is allocated for it.
+                distrust = Some(format!(
+                    "record at byte {pos} declares {len} bytes, {} are left (cut off)",
+                    size - pos
+                ));
+            }
+            break;
+        }
+        if op == OP_ATTACHMENT {
+            s.attachments += 1;
+            f.seek_relative(len as i64).map_err(io)?;
+            pos += 9 + len;
+            continue;
+        }
+        body.clear();
+        body.resize(len as usize, 0);
+        f.read_exact(&mut body).map_err(io)?;
+        if op == OP_CHUNK {
+            if let Some(reason) = crate::mcap_bounds::chunk_problem(&body) {
+                distrust = Some(format!("chunk at byte {pos}: {reason}"));
+                break;
+            }
+        }
+        pos += 9 + len;
+        let rec = match mcap::parse_record(op, &body) {
+            Ok(r) => r,
+            Err(e) => {
+                s.error = Some(format!("stopped after {} complete chunks: {e}", s.chunks));
+                break;
+            }
+        };
+        match top_record(&mut s, &mut schemas, &mut dec, rec) {
+            Top::Go => {}
+            Top::Stop => break,
+            Top::End => {
+                // The summary and footer follow: read them to check how the file ends.
+                let mut tail = Vec::new();
+                f.read_to_end(&mut tail).map_err(io)?;
+                match crate::mcap_bounds::ending_of(&magic, &tail, pos) {
+                    Ok(()) => s.finished = true,
+                    Err(why) => s.error = Some(why),
+                }
+                break;
+            }
+        }
+    }
+    if let Some(why) = distrust {
+        s.error.get_or_insert(why);
+    }
+    finish_stats(&mut s);
+    Ok(s)
 }
 
 fn on_record(s: &mut Scan, schemas: &mut BTreeMap<u16, String>, dec: &mut Decoder, r: Record) {
@@ -384,13 +533,20 @@ fn decode_joints(
     Ok(m.header.stamp.to_ns())
 }
 
-/// Keeps a camera frame, unless the caller skips images (reports need only the F/T).
+/// Keeps a camera frame, or its time, as the caller asked ([`Images`]).
 fn push_frame(streams: Option<&mut Streams>, left: bool, t: u64, frame: FrameData) {
-    if let Some(st) = streams.filter(|s| !s.skip_images) {
-        let f = FrameIn {
-            t_ns: t,
-            image: Arc::new(frame),
+    if let Some(st) = streams.filter(|s| s.images != Images::Skip) {
+        let image = match st.images {
+            Images::TimesOnly => {
+                let empty = st.input.left.first().or(st.input.right.first());
+                empty.map_or_else(
+                    || Arc::new(FrameData::Jpeg(Vec::new())),
+                    |f| f.image.clone(),
+                )
+            }
+            _ => Arc::new(frame),
         };
+        let f = FrameIn { t_ns: t, image };
         if left {
             st.input.left.push(f);
         } else {
@@ -420,21 +576,20 @@ fn finish_stats(s: &mut Scan) {
 /// Reads and decodes a recording completely; an unfinished or damaged file is an error
 /// (naming the file) unless `allow_unfinished`.
 pub fn load(path: &Path, allow_unfinished: bool) -> Result<(Scan, Streams), ReadError> {
-    load_with(path, allow_unfinished, false)
+    load_with(path, allow_unfinished, Images::Keep)
 }
 
-/// [`load`], optionally without the camera frames.
+/// [`load`], keeping of the camera frames what `images` says.
 pub fn load_with(
     path: &Path,
     allow_unfinished: bool,
-    skip_images: bool,
+    images: Images,
 ) -> Result<(Scan, Streams), ReadError> {
-    let buf = read_bytes(path)?;
     let mut st = Streams {
-        skip_images,
+        images,
         ..Streams::default()
     };
-    let scan = scan(path, &buf, Some(&mut st));
+    let scan = scan_file(path, Some(&mut st))?;
     if let Some(e) = &scan.error {
         if !allow_unfinished || scan.channels.is_empty() {
             return Err(ReadError::Damaged {

@@ -121,7 +121,7 @@ fn a_fixed_pose_reaches_the_simulator_and_the_metadata() {
 
     // The episode says which world it was recorded in.
     let file = dir.join(rec::episode_file_name(&session, 0));
-    let (scan, _) = schemas::read::load_with(&file, false, true).unwrap();
+    let (scan, _) = schemas::read::load_with(&file, false, schemas::read::Images::Skip).unwrap();
     let world = &scan.metadata[rec::META_WORLD];
     assert_eq!(world[rec::KEY_SEED], "21");
     assert_eq!(world[rec::KEY_MATERIAL], "seen");

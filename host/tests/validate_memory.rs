@@ -1,0 +1,54 @@
+//! `host validate` and `host inspect` read a recording record by record and keep no
+//! camera frame's bytes: their peak memory does not grow with the recording. A 20 s
+//! 320×240 stereo episode of raw frames is 276 MB of pixels (the chunks compress them);
+//! each command, run as a child process, must stay well under that. Before, validation
+//! read the whole file into memory and kept every frame (a 1.6 GB recording: 3.3 GB
+//! peak). Alone in its test binary, so the children's peak RSS is the commands'.
+
+use host::synth::{self, SynthSpec};
+
+fn children_peak_rss_mb() -> f64 {
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: getrusage writes one rusage into the pointer we pass.
+    assert_eq!(
+        unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) },
+        0
+    );
+    ru.ru_maxrss as f64 / 1024.0 // kB on Linux
+}
+
+#[test]
+fn validation_memory_does_not_grow_with_the_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let (width, height) = (320, 240);
+    let spec = SynthSpec {
+        duration_s: 20.0,
+        width,
+        height,
+        raw_encoding: Some("rgb8".into()),
+        ..SynthSpec::default()
+    };
+    let sess = synth::write_session(dir.path(), "long", &[spec]).unwrap();
+    let file = sess.join("long_ep0000.mcap");
+    let size_mb = std::fs::metadata(&file).unwrap().len() as f64 / 1e6;
+    for cmd in ["validate", "inspect"] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_host"))
+            .arg(cmd)
+            .arg(&file)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "host {cmd}: {text}");
+        if cmd == "inspect" {
+            // Every frame was read.
+            assert!(text.contains("/camera/left"), "{text}");
+        }
+    }
+    let pixels_mb = (20.0 * 30.0 * 2.0 * (width * height * 3) as f64) / 1e6;
+    let peak = children_peak_rss_mb();
+    eprintln!("{size_mb:.0} MB file, {pixels_mb:.0} MB of pixels, peak RSS {peak:.0} MB");
+    assert!(
+        peak < pixels_mb / 3.0,
+        "peak RSS {peak:.0} MB for {pixels_mb:.0} MB of frames: frames are held"
+    );
+}
