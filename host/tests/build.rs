@@ -853,3 +853,31 @@ fn a_damaged_session_json_does_not_stop_the_build() {
     assert_eq!((s.converted, s.failed), (2, 0), "{:?}", s.outcomes);
     assert_eq!(s.skipped_by_filter, 2);
 }
+
+/// Loose files (no session.json): the label filter reads each file's label from its
+/// summary's metadata (`forceact.episode`), without reading the file through.
+#[test]
+fn loose_files_are_filtered_by_the_label_in_their_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut files = Vec::new();
+    for (ep, label) in [
+        (0, Label::Success),
+        (1, Label::Failure),
+        (2, Label::Success),
+    ] {
+        let f = dir.path().join(format!("loose_{ep}.mcap"));
+        synth::write_episode(&f, &spec(ep, label)).unwrap();
+        files.push(f);
+    }
+    let out = dir.path().join("ds");
+    let mut o = opts(files, &out, FtWindow::Seconds(0.05));
+    o.format = Format::Act;
+    o.success_only = true;
+    let s = build(&o).unwrap();
+    assert_eq!(
+        (s.converted, s.skipped_by_filter),
+        (2, 1),
+        "{:#?}",
+        s.outcomes
+    );
+}

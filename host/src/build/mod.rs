@@ -224,29 +224,65 @@ fn outcomes(
     (outcomes, ok)
 }
 
-/// The label of a file from its summary's metadata (cheap), else a full scan.
+/// The label of a file from its summary's metadata (cheap: the footer, the summary and
+/// one metadata record are read), else from a pass over the file without its frames.
 fn quick_label(path: &Path) -> Label {
-    let Ok(buf) = read::read_bytes(path) else {
-        return Label::Unlabelled;
+    if let Some(l) = summary_label(path) {
+        return l;
+    }
+    let mut st = read::Streams {
+        images: read::Images::Skip,
+        ..read::Streams::default()
     };
-    if let Ok(Some(sum)) = mcap::Summary::read(&buf) {
-        for mi in &sum.metadata_indexes {
-            if mi.name == schemas::recording::META_EPISODE {
-                if let Ok(m) = mcap::read::metadata(&buf, mi) {
-                    if let Some(l) = m
-                        .metadata
-                        .get(schemas::recording::KEY_LABEL)
-                        .and_then(|l| Label::parse(l))
-                    {
-                        return l;
-                    }
-                }
+    match read::scan_file(path, Some(&mut st)) {
+        Ok(s) => read::label_of(&s, Some(&st)),
+        Err(_) => Label::Unlabelled,
+    }
+}
+
+/// The `label` of the file's `forceact.episode` metadata, found through its summary.
+fn summary_label(path: &Path) -> Option<Label> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).ok()?;
+    let size = f.metadata().ok()?.len();
+    // No record is believed longer than the file (a lying length is not allocated).
+    let limit = usize::try_from(size).ok()?;
+    let opts = SummaryReaderOptions::default()
+        .with_file_size(size)
+        .with_record_length_limit(limit);
+    let mut r = SummaryReader::new_with_options(opts);
+    while let Some(ev) = r.next_event() {
+        match ev.ok()? {
+            SummaryReadEvent::ReadRequest(n) => {
+                let buf = r.insert(n);
+                let k = f.read(buf).ok()?;
+                r.notify_read(k);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let at = f.seek(to).ok()?;
+                r.notify_seeked(at);
             }
         }
     }
-    let mut st = read::Streams::default();
-    let s = read::scan(path, &buf, Some(&mut st));
-    read::label_of(&s, Some(&st))
+    let summary = r.finish()?;
+    let index = summary
+        .metadata_indexes
+        .iter()
+        .find(|mi| mi.name == schemas::recording::META_EPISODE)?;
+    if index.offset.checked_add(index.length)? > size || index.length < 9 {
+        return None;
+    }
+    let mut record = vec![0u8; usize::try_from(index.length).ok()?];
+    f.seek(SeekFrom::Start(index.offset)).ok()?;
+    f.read_exact(&mut record).ok()?;
+    match mcap::parse_record(record[0], &record[9..]).ok()? {
+        mcap::records::Record::Metadata(m) => m
+            .metadata
+            .get(schemas::recording::KEY_LABEL)
+            .and_then(|l| Label::parse(l)),
+        _ => None,
+    }
 }
 
 /// Reads, aligns and decodes one recording, writing its ACT file when `act` is given
