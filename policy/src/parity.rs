@@ -25,6 +25,11 @@ pub fn replay(recording: &Path, pre: PreprocessConfig, hw: (u32, u32)) -> Result
                 "{}: raw frames; the runner takes JPEG cameras",
                 recording.display()
             ),
+            // read::load keeps the frames' bytes; said, not assumed.
+            FrameData::InFile { .. } => bail!(
+                "{}: a frame was left in the file; read it with FrameSource",
+                recording.display()
+            ),
         }
     };
     let mut items: Vec<(u64, Item)> = Vec::new();

@@ -136,6 +136,14 @@ pub enum FrameData {
         step: u32,
         data: Vec<u8>,
     },
+    /// A frame left in its recording ([`Images::InFile`]): the file offset of the chunk
+    /// record that holds it, its record's ordinal in the chunk, and whether it is a raw
+    /// `Image` (else a `CompressedImage`). [`FrameSource::get`] reads it.
+    InFile {
+        chunk_at: u64,
+        record: u32,
+        raw: bool,
+    },
 }
 
 /// The decoded streams of a recording (images still encoded).
@@ -161,6 +169,10 @@ pub enum Images {
     TimesOnly,
     /// No frames (reports need only the F/T).
     Skip,
+    /// Where each frame is in the file ([`FrameData::InFile`]), read again when it is
+    /// needed ([`FrameSource`]): a build holds a few frames at a time, not the episode's.
+    /// Only [`scan_file`] knows where records are; [`scan`] of a buffer keeps the bytes.
+    InFile,
 }
 
 /// Reads a whole file into memory.
@@ -174,6 +186,8 @@ pub fn read_bytes(path: &Path) -> Result<Vec<u8>, ReadError> {
 
 struct Decoder<'a> {
     streams: Option<&'a mut Streams>,
+    /// The current record's chunk (file offset) and ordinal in it, when reading a file.
+    at: Option<(u64, u32)>,
 }
 
 /// Passes over `buf`. With `streams`, decodes the known topics into it.
@@ -183,7 +197,7 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
         size: buf.len() as u64,
         ..Scan::default()
     };
-    let mut dec = Decoder { streams };
+    let mut dec = Decoder { streams, at: None };
     if buf.len() < 8 || &buf[..8] != mcap::MAGIC {
         s.error = Some("not an MCAP file (no MCAP magic at the start)".into());
         return s;
@@ -209,7 +223,7 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
                 break;
             }
         };
-        match top_record(&mut s, &mut schemas, &mut dec, rec) {
+        match top_record(&mut s, &mut schemas, &mut dec, rec, None) {
             Top::Go => {}
             Top::Stop => break,
             Top::End => {
@@ -237,11 +251,14 @@ enum Top {
     End,
 }
 
+/// `chunk_at`: the record's offset in the file, when reading a file (frames can then be
+/// left there, [`Images::InFile`]).
 fn top_record(
     s: &mut Scan,
     schemas: &mut BTreeMap<u16, String>,
     dec: &mut Decoder,
     rec: Record,
+    chunk_at: Option<u64>,
 ) -> Top {
     match rec {
         Record::Chunk { header, data } => {
@@ -252,9 +269,13 @@ fn top_record(
                     return Top::Stop;
                 }
             };
-            for r in inner {
+            for (i, r) in inner.enumerate() {
                 match r {
-                    Ok(r) => on_record(s, schemas, dec, r),
+                    Ok(r) => {
+                        dec.at = chunk_at.map(|c| (c, i as u32));
+                        on_record(s, schemas, dec, r);
+                        dec.at = None;
+                    }
                     Err(e) => {
                         s.error = Some(format!("chunk {} is damaged: {e}", s.chunks));
                         return Top::Stop;
@@ -298,7 +319,7 @@ pub fn scan_file(path: &Path, streams: Option<&mut Streams>) -> Result<Scan, Rea
         size,
         ..Scan::default()
     };
-    let mut dec = Decoder { streams };
+    let mut dec = Decoder { streams, at: None };
     let mut magic = [0u8; 8];
     if size < 8 || f.read_exact(&mut magic).is_err() || magic != *mcap::MAGIC {
         s.error = Some("not an MCAP file (no MCAP magic at the start)".into());
@@ -358,6 +379,7 @@ pub fn scan_file(path: &Path, streams: Option<&mut Streams>) -> Result<Scan, Rea
                 break;
             }
         }
+        let at = pos;
         pos += 9 + len;
         let rec = match mcap::parse_record(op, &body) {
             Ok(r) => r,
@@ -366,7 +388,7 @@ pub fn scan_file(path: &Path, streams: Option<&mut Streams>) -> Result<Scan, Rea
                 break;
             }
         };
-        match top_record(&mut s, &mut schemas, &mut dec, rec) {
+        match top_record(&mut s, &mut schemas, &mut dec, rec, Some(at)) {
             Top::Go => {}
             Top::Stop => break,
             Top::End => {
@@ -424,7 +446,7 @@ fn on_record(s: &mut Scan, schemas: &mut BTreeMap<u16, String>, dec: &mut Decode
             c.times.push(t);
             if let Some(topic) = Topic::from_name(&c.topic) {
                 if c.schema == topic.schema_name() {
-                    match decode(topic, t, &data, dec.streams.as_deref_mut()) {
+                    match decode(topic, t, &data, dec.streams.as_deref_mut(), dec.at) {
                         Ok(Some(stamp)) if stamp != t => c.stamp_mismatch += 1,
                         Ok(_) => {}
                         Err(_) => c.decode_errors += 1,
@@ -446,6 +468,7 @@ fn decode(
     t: u64,
     data: &[u8],
     streams: Option<&mut Streams>,
+    at: Option<(u64, u32)>,
 ) -> Result<Option<u64>, MessageError> {
     Ok(match topic {
         Topic::AtiWrench => Some(decode_wrench(t, data, streams)?),
@@ -462,7 +485,7 @@ fn decode(
         Topic::CameraLeftCompressed | Topic::CameraRightCompressed => {
             let m: CompressedImage = crate::cdr::decode(data)?;
             let left = topic == Topic::CameraLeftCompressed;
-            push_frame(streams, left, t, FrameData::Jpeg(m.data));
+            push_frame(streams, left, t, FrameData::Jpeg(m.data), at, false);
             Some(m.header.stamp.to_ns())
         }
         Topic::CameraLeftRaw | Topic::CameraRightRaw => {
@@ -475,7 +498,7 @@ fn decode(
                 step: m.step,
                 data: m.data,
             };
-            push_frame(streams, topic == Topic::CameraLeftRaw, t, frame);
+            push_frame(streams, topic == Topic::CameraLeftRaw, t, frame, at, true);
             Some(stamp)
         }
         Topic::Episode => {
@@ -533,17 +556,30 @@ fn decode_joints(
     Ok(m.header.stamp.to_ns())
 }
 
-/// Keeps a camera frame, or its time, as the caller asked ([`Images`]).
-fn push_frame(streams: Option<&mut Streams>, left: bool, t: u64, frame: FrameData) {
+/// Keeps a camera frame, its time, or where it is (`at`: chunk offset, record ordinal),
+/// as the caller asked ([`Images`]).
+fn push_frame(
+    streams: Option<&mut Streams>,
+    left: bool,
+    t: u64,
+    frame: FrameData,
+    at: Option<(u64, u32)>,
+    raw: bool,
+) {
     if let Some(st) = streams.filter(|s| s.images != Images::Skip) {
-        let image = match st.images {
-            Images::TimesOnly => {
+        let image = match (st.images, at) {
+            (Images::TimesOnly, _) => {
                 let empty = st.input.left.first().or(st.input.right.first());
                 empty.map_or_else(
                     || Arc::new(FrameData::Jpeg(Vec::new())),
                     |f| f.image.clone(),
                 )
             }
+            (Images::InFile, Some((chunk_at, record))) => Arc::new(FrameData::InFile {
+                chunk_at,
+                record,
+                raw,
+            }),
             _ => Arc::new(frame),
         };
         let f = FrameIn { t_ns: t, image };
@@ -570,6 +606,117 @@ fn finish_stats(s: &mut Scan) {
             let median = d[d.len() / 2];
             c.gaps = d.iter().filter(|g| **g > 3 * median.max(1)).count() as u64;
         }
+    }
+}
+
+/// Reads the frames a reading left in the file ([`Images::InFile`]). The chunk holding a
+/// frame is read and decompressed once while the frames asked for come from it (frames
+/// are asked for in time order, and a chunk holds many), with the same bounds checks as
+/// a reading's.
+pub struct FrameSource {
+    path: PathBuf,
+    file: std::fs::File,
+    size: u64,
+    /// The chunk last read: its offset and its records' messages by ordinal.
+    chunk: Option<(u64, Vec<Option<Vec<u8>>>)>,
+}
+
+impl FrameSource {
+    pub fn open(path: &Path) -> Result<Self, ReadError> {
+        let io = |source| ReadError::Io {
+            path: path.to_owned(),
+            what: "cannot read",
+            source,
+        };
+        let file = std::fs::File::open(path).map_err(io)?;
+        let size = file.metadata().map_err(io)?.len();
+        Ok(FrameSource {
+            path: path.to_owned(),
+            file,
+            size,
+            chunk: None,
+        })
+    }
+
+    /// `frame` itself, or, if it was left in the file, the frame read from there.
+    pub fn get(&mut self, frame: &Arc<FrameData>) -> Result<Arc<FrameData>, ReadError> {
+        let FrameData::InFile {
+            chunk_at,
+            record,
+            raw,
+        } = **frame
+        else {
+            return Ok(frame.clone());
+        };
+        let path = self.path.clone();
+        let damaged = |reason: String| ReadError::Damaged {
+            path,
+            reason: format!(
+                "the frame in record {record} of the chunk at byte {chunk_at}: {reason}"
+            ),
+        };
+        if self.chunk.as_ref().map(|c| c.0) != Some(chunk_at) {
+            match self.read_chunk(chunk_at) {
+                Ok(messages) => self.chunk = Some((chunk_at, messages)),
+                Err(why) => return Err(damaged(why)),
+            }
+        }
+        let Some(data) = self
+            .chunk
+            .as_ref()
+            .and_then(|(_, m)| m.get(record as usize))
+            .and_then(|m| m.as_deref())
+        else {
+            return Err(damaged("no such message".into()));
+        };
+        let frame = if raw {
+            let m: Image = crate::cdr::decode(data).map_err(|e| damaged(e.to_string()))?;
+            FrameData::Raw {
+                width: m.width,
+                height: m.height,
+                encoding: m.encoding,
+                step: m.step,
+                data: m.data,
+            }
+        } else {
+            let m: CompressedImage =
+                crate::cdr::decode(data).map_err(|e| damaged(e.to_string()))?;
+            FrameData::Jpeg(m.data)
+        };
+        Ok(Arc::new(frame))
+    }
+
+    /// The messages of the chunk record at `at`, by record ordinal (None: not a message).
+    fn read_chunk(&mut self, at: u64) -> Result<Vec<Option<Vec<u8>>>, String> {
+        use std::io::{Read, Seek, SeekFrom};
+        let mut head = [0u8; 9];
+        self.file
+            .seek(SeekFrom::Start(at))
+            .and_then(|_| self.file.read_exact(&mut head))
+            .map_err(|e| e.to_string())?;
+        let len = u64::from_le_bytes(head[1..9].try_into().unwrap_or_default());
+        if head[0] != 0x06 || len > self.size.saturating_sub(at + 9) {
+            return Err("not a chunk record (the file changed since it was read?)".into());
+        }
+        let mut body = vec![0u8; len as usize];
+        self.file.read_exact(&mut body).map_err(|e| e.to_string())?;
+        if let Some(why) = crate::mcap_bounds::chunk_problem(&body) {
+            return Err(why);
+        }
+        let Record::Chunk { header, data } =
+            mcap::parse_record(0x06, &body).map_err(|e| e.to_string())?
+        else {
+            return Err("not a chunk record".into());
+        };
+        let reader = mcap::read::ChunkReader::new(header, &data).map_err(|e| e.to_string())?;
+        let mut out = Vec::new();
+        for r in reader {
+            out.push(match r.map_err(|e| e.to_string())? {
+                Record::Message { data, .. } => Some(data.into_owned()),
+                _ => None,
+            });
+        }
+        Ok(out)
     }
 }
 

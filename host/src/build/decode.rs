@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use schemas::frames::{with_decoder, JpegError};
 use schemas::preprocess::Observation;
-use schemas::read::FrameData;
+use schemas::read::{FrameData, FrameSource};
 
 /// Frames decoded per block. Memory stays at 2 × BLOCK frames per episode in flight
 /// whatever the episode's length (a 10-minute 640×480 episode is 33 GB of pixels), and a
@@ -18,11 +18,16 @@ use schemas::read::FrameData;
 const BLOCK: usize = 32;
 
 /// The frame's recorded size (a JPEG's from its header alone).
-pub(super) fn frame_size(path: &Path, what: &str, f: &FrameData) -> Result<(u32, u32)> {
-    Ok(match f {
+pub(super) fn frame_size(path: &Path, what: &str, f: &Arc<FrameData>) -> Result<(u32, u32)> {
+    let f = FrameSource::open(path)?.get(f)?;
+    Ok(match &*f {
         FrameData::Jpeg(b) => with_decoder(|d| d.dimensions(b))
             .with_context(|| format!("{}: {what}", path.display()))?,
         FrameData::Raw { width, height, .. } => (*width, *height),
+        FrameData::InFile { .. } => bail!(
+            "{}: {what} was not read from the file (a bug: FrameSource::get first)",
+            path.display()
+        ),
     })
 }
 
@@ -113,6 +118,10 @@ fn decode_into(
                     .with_context(|| format!("{}: {what}", path.display()))
             }
         }
+        FrameData::InFile { .. } => bail!(
+            "{}: {what} was not read from the file (a bug: FrameSource::get first)",
+            path.display()
+        ),
     }
 }
 
@@ -129,19 +138,27 @@ pub(super) fn for_each_block(
     let px = size.0 as usize * size.1 as usize * 3;
     let mut left = vec![0u8; BLOCK.min(obs.len()) * px];
     let mut right = left.clone();
+    // Frames left in the recording are read a block at a time, in order (one chunk
+    // holds many), then decoded in parallel.
+    let mut source = FrameSource::open(path)?;
+    let mut frames = Vec::with_capacity(BLOCK);
     for (b, block) in obs.chunks(BLOCK).enumerate() {
+        frames.clear();
+        for o in block {
+            frames.push((source.get(&o.left)?, source.get(&o.right)?));
+        }
         let (l, r) = (
             &mut left[..block.len() * px],
             &mut right[..block.len() * px],
         );
         l.par_chunks_mut(px)
             .zip(r.par_chunks_mut(px))
-            .zip(block.par_iter())
-            .try_for_each(|((l, r), o)| -> Result<()> {
+            .zip(block.par_iter().zip(frames.par_iter()))
+            .try_for_each(|((l, r), (o, (fl, fr)))| -> Result<()> {
                 let left = format!("left frame {}", o.left_index);
-                decode_into(path, &left, &o.left, size, resize, l)?;
+                decode_into(path, &left, fl, size, resize, l)?;
                 let right = format!("right frame at {} ns", o.t_right_ns);
-                decode_into(path, &right, &o.right, size, resize, r)
+                decode_into(path, &right, fr, size, resize, r)
             })?;
         sink(b * BLOCK, l, r)?;
     }

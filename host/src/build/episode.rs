@@ -77,7 +77,8 @@ pub(super) struct Prepared {
 /// Reads and aligns the recording at `path`; its image size is `opts.resize` or the
 /// first left frame's.
 pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
-    let (scan, streams) = read::load(path, false)?;
+    // Frames stay in the file until their block is decoded (decode::for_each_block).
+    let (scan, streams) = read::load_with(path, false, read::Images::InFile)?;
     // A stream that stopped (or began late) would become frames with stale joints or
     // images: such an episode is refused, as `host validate` reports it.
     let mut gaps = crate::check::coverage_errors(
