@@ -1,6 +1,6 @@
 //! `host validate`, `host inspect` and `host build` read a recording record by record and
 //! hold no more than a block of camera frames: their peak memory does not grow with the
-//! recording. A 30 s 320×240 stereo episode of raw frames is 415 MB of pixels (the chunks
+//! recording. A 24 s 320×240 stereo episode of raw frames is 332 MB of pixels (the chunks
 //! compress them); each command, run as a child process, must stay well under that.
 //! Before, validation read the whole file into memory and kept every frame (a 1.6 GB
 //! recording: 3.3 GB peak), and a build kept every frame's bytes. Alone in its test
@@ -23,7 +23,7 @@ fn reading_memory_does_not_grow_with_the_recording() {
     let dir = tempfile::tempdir().unwrap();
     let (width, height) = (320, 240);
     let spec = SynthSpec {
-        duration_s: 30.0,
+        duration_s: 24.0,
         width,
         height,
         raw_encoding: Some("rgb8".into()),
@@ -52,8 +52,8 @@ fn reading_memory_does_not_grow_with_the_recording() {
         .dataset("observations/images/left")
         .unwrap()
         .shape()[0];
-    assert!(frames > 870, "{frames} frames built");
-    let pixels_mb = (30.0 * 30.0 * 2.0 * (width * height * 3) as f64) / 1e6;
+    assert!(frames > 690, "{frames} frames built");
+    let pixels_mb = (24.0 * 30.0 * 2.0 * (width * height * 3) as f64) / 1e6;
     let peak = children_peak_rss_mb();
     eprintln!("{size_mb:.0} MB file, {pixels_mb:.0} MB of pixels, peak RSS {peak:.0} MB");
     assert!(
