@@ -6,8 +6,8 @@
 //!   `operating_state` (`crtk_msgs/msg/OperatingState`), and `measured_cp`
 //!   (`geometry_msgs/msg/PoseStamped`, into its own pose ring). Each sample is stamped on
 //!   arrival (RustDDS's reception stamp, taken as its receive thread handles the
-//!   datagram, moved onto `CLOCK_MONOTONIC`) and goes through the same decoder as the streamer's datagrams
-//!   ([`PsmDecoder::telemetry`]): the jaw joined to its arm, the header stamp kept as the
+//!   datagram, moved onto `CLOCK_MONOTONIC`) and goes through the same decoder as the
+//!   streamer's datagrams ([`PsmDecoder::telemetry`]): the jaw joined to its arm, the header stamp kept as the
 //!   device time (its offset onto `CLOCK_MONOTONIC` estimated the same way), gaps in it
 //!   counted as loss. So the rings are filled exactly as the streamer transport fills
 //!   them, and the runner and host cannot tell which transport was used.
@@ -35,8 +35,9 @@
 //!   local (the latched publisher's last sample reaches a daq started after it);
 //!   publishers reliable (they match reliable and best-effort subscriptions), volatile.
 //! - A period's topics arrive as one burst: the telemetry thread wakes on the first,
-//!   reads them all `BURST` (0.5 ms) later, and reads only the topics that woke it (fewer wakes
-//!   of this thread and of RustDDS's; the stamps are the reception's, so unmoved).
+//!   reads them all `BURST` (0.5 ms) later, and reads only the topics that woke it
+//!   (fewer wakes of this thread and of RustDDS's; the stamps are the reception's, so
+//!   unmoved).
 //!
 //! RustDDS serialises into a fresh buffer per sample, so unlike the streamer transport
 //! this path allocates per message; the cost is measured beside the streamer's in the
@@ -628,17 +629,12 @@ fn telemetry_loop(
             }
         }
         let [p_measured, p_jaw_measured, p_setpoint, p_jaw_setpoint, p_state, p_cp] = &mut pending;
-        // An arm sample joins the jaw of its own period (the same header stamp). Over
-        // DDS the two topics need not arrive in the order they were sent, nor together:
-        // the recent jaws are kept by stamp, an arm sample takes the one of its stamp,
-        // and one whose jaw is not in yet waits for it up to JAW_WAIT (keeping its own
-        // arrival stamp), then goes with the nearest jaw there is (counted
-        // `jaw_mismatch` by the decoder).
         // The state is published only when it changes: it goes to the ring when it
         // arrives and again with each measured sample below (as the streamer's datagrams
         // carry it), so the ring is the same whichever transport fills it. Its stamps
-        // never go back (a state that arrived after this period's joints). The command
-        // gate sees it at once.
+        // never go back: a repeat is stamped no earlier than the state's own arrival
+        // (it may have come after this period's joints). The command gate sees it at
+        // once.
         while let Some((m, t)) = take(&subs.state, p_state, &stats) {
             let code = OperatingState::from_crtk(&m.state).map_or(0, |s| s as u32);
             control.state.store(code, Ordering::Release);
@@ -650,6 +646,12 @@ fn telemetry_loop(
             );
             last_state = Some(m);
         }
+        // An arm sample joins the jaw of its own period (the same header stamp). Over
+        // DDS the two topics need not arrive in the order they were sent, nor together:
+        // the recent jaws are kept by stamp, an arm sample takes the one of its stamp,
+        // and one whose jaw is not in yet waits for it up to JAW_WAIT (keeping its own
+        // arrival stamp), then goes with the nearest jaw there is (counted
+        // `jaw_mismatch` by the decoder).
         for (k, (jaw_sub, jaw_pending, arm_sub, arm_pending)) in [
             (
                 &subs.jaw_measured,
