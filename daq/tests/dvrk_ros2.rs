@@ -63,6 +63,26 @@ fn latched() -> QosProfile {
         .history(History::KeepLast { depth: 1 })
 }
 
+/// The QoS of dvrk_ros2's periodic topics and command subscriptions (rclcpp's default).
+fn volatile() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 })
+}
+
+/// The ROS name of the arm's topic `t` (`jaw/measured_js`, …) under namespace `ns`.
+fn topic_name(ns: &str, t: &str) -> Name {
+    match t.rsplit_once('/') {
+        Some((a, b)) => Name::new(&format!("/{ns}/{a}"), b).unwrap(),
+        None => Name::new(&format!("/{ns}"), t).unwrap(),
+    }
+}
+
+fn joint_state_type() -> MessageTypeName {
+    MessageTypeName::new("sensor_msgs", "JointState")
+}
+
 /// A DDS participant of its own with one node `name` (another process, as DDS sees it).
 fn participant(name: &str) -> (Context, ros2_client::Node) {
     let ctx = Context::new().unwrap();
@@ -80,15 +100,9 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
     let ns = format!("t{}/PSM1", std::process::id());
     // The peer: dvrk_ros2 as the driver sees it.
     let (_ctx, mut node) = participant("fake_dvrk");
-    let qos = QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
-        .durability(Durability::Volatile)
-        .history(History::KeepLast { depth: 10 });
-    let name = |t: &str| match t.rsplit_once('/') {
-        Some((a, b)) => Name::new(&format!("/{ns}/{a}"), b).unwrap(),
-        None => Name::new(&format!("/{ns}"), t).unwrap(),
-    };
-    let jst = || MessageTypeName::new("sensor_msgs", "JointState");
+    let qos = volatile();
+    let name = |t: &str| topic_name(&ns, t);
+    let jst = joint_state_type;
     let mut publ = |t: &str| -> Publisher<JointState> {
         let topic = node.create_topic(&name(t), jst(), &qos).unwrap();
         node.create_publisher(&topic, None).unwrap()
@@ -288,15 +302,9 @@ fn a_dvrk_ros2_peer_fills_the_rings_and_receives_only_enabled_commands() {
 fn an_arm_enabled_before_daq_started_is_known_enabled_and_commanded() {
     let ns = format!("late{}/PSM1", std::process::id());
     let (_ctx, mut node) = participant("dvrk_enabled_earlier");
-    let qos = QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::Wait(Duration::from_millis(10)))
-        .durability(Durability::Volatile)
-        .history(History::KeepLast { depth: 10 });
-    let name = |t: &str| match t.rsplit_once('/') {
-        Some((a, b)) => Name::new(&format!("/{ns}/{a}"), b).unwrap(),
-        None => Name::new(&format!("/{ns}"), t).unwrap(),
-    };
-    let jst = || MessageTypeName::new("sensor_msgs", "JointState");
+    let qos = volatile();
+    let name = |t: &str| topic_name(&ns, t);
+    let jst = joint_state_type;
     let st_topic = node
         .create_topic(
             &name("operating_state"),

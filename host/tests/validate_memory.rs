@@ -8,15 +8,8 @@
 
 use host::synth::{self, SynthSpec};
 
-fn children_peak_rss_mb() -> f64 {
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: getrusage writes one rusage into the pointer we pass.
-    assert_eq!(
-        unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) },
-        0
-    );
-    ru.ru_maxrss as f64 / 1024.0 // kB on Linux
-}
+mod common;
+use common::children_peak_rss_mb;
 
 #[test]
 fn reading_memory_does_not_grow_with_the_recording() {

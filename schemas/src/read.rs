@@ -228,19 +228,30 @@ pub fn scan(path: &Path, buf: &[u8], streams: Option<&mut Streams>) -> Scan {
             Top::Stop => break,
             Top::End => {
                 // Finished only if the footer and closing magic end the file.
-                match crate::mcap_bounds::ending(buf) {
-                    Ok(()) => s.finished = true,
-                    Err(why) => s.error = Some(why),
-                }
+                set_ending(&mut s, crate::mcap_bounds::ending(buf));
                 break;
             }
         }
     }
+    close(&mut s, distrust);
+    s
+}
+
+/// A finished file, or why its ending is not one.
+fn set_ending(s: &mut Scan, ending: Result<(), String>) {
+    match ending {
+        Ok(()) => s.finished = true,
+        Err(why) => s.error = Some(why),
+    }
+}
+
+/// The end of a pass: an untrusted record is the error if nothing else was, and the
+/// channels' statistics.
+fn close(s: &mut Scan, distrust: Option<String>) {
     if let Some(why) = distrust {
         s.error.get_or_insert(why);
     }
-    finish_stats(&mut s);
-    s
+    finish_stats(s);
 }
 
 /// After a top-level record: read on, stop (the reason is in the scan), or the data
@@ -395,18 +406,12 @@ pub fn scan_file(path: &Path, streams: Option<&mut Streams>) -> Result<Scan, Rea
                 // The summary and footer follow: read them to check how the file ends.
                 let mut tail = Vec::new();
                 f.read_to_end(&mut tail).map_err(io)?;
-                match crate::mcap_bounds::ending_of(&magic, &tail, pos) {
-                    Ok(()) => s.finished = true,
-                    Err(why) => s.error = Some(why),
-                }
+                set_ending(&mut s, crate::mcap_bounds::ending_of(&magic, &tail, pos));
                 break;
             }
         }
     }
-    if let Some(why) = distrust {
-        s.error.get_or_insert(why);
-    }
-    finish_stats(&mut s);
+    close(&mut s, distrust);
     Ok(s)
 }
 

@@ -515,6 +515,17 @@ fn sim_daq(out: &Path, session: &str, extra: &[&str]) -> Reap {
     Reap(daq(&args).spawn().unwrap())
 }
 
+/// [`sim_daq`] with an episode started through its control socket: the process, the
+/// session folder and the socket.
+fn sim_episode(out: &Path, session: &str, extra: &[&str]) -> (Reap, PathBuf, PathBuf) {
+    let child = sim_daq(out, session, extra);
+    let dir = out.join(session);
+    let sock = dir.join("control.sock");
+    wait_for(&sock, 20);
+    assert!(ask(&sock, "start").starts_with("ok"));
+    (child, dir, sock)
+}
+
 /// (name, scheduling policy, real-time priority) of every thread of process `pid`.
 fn threads(pid: u32) -> Vec<(String, u32, u32)> {
     let mut v = Vec::new();
@@ -1239,11 +1250,7 @@ fn a_stalled_rig_loses_arm_samples_and_repeats_none() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("stall");
     let session = session_name("stall");
-    let mut child = sim_daq(&out.0, &session, &[]);
-    let dir = out.0.join(&session);
-    let sock = dir.join("control.sock");
-    wait_for(&sock, 20);
-    assert!(ask(&sock, "start").starts_with("ok"));
+    let (mut child, dir, sock) = sim_episode(&out.0, &session, &[]);
     let pid = child.0.id() as i32;
     for _ in 0..8 {
         std::thread::sleep(Duration::from_millis(400));
@@ -1279,11 +1286,8 @@ fn ctrl_z_does_not_suspend_a_recording_over_ros2() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let out = TempDir::new("tstp");
     let session = session_name("tstp");
-    let mut child = sim_daq(&out.0, &session, &["--sim-arms", "ros2", "--no-camera"]);
-    let dir = out.0.join(&session);
-    let sock = dir.join("control.sock");
-    wait_for(&sock, 20);
-    assert!(ask(&sock, "start").starts_with("ok"));
+    let (mut child, dir, sock) =
+        sim_episode(&out.0, &session, &["--sim-arms", "ros2", "--no-camera"]);
     let pid = child.0.id() as i32;
     for _ in 0..3 {
         std::thread::sleep(Duration::from_millis(300));

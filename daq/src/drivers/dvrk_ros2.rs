@@ -544,6 +544,15 @@ const TOPICS: usize = 6;
 /// beside the 10 ms period. It delays the samples' reaching the rings, not their stamps.
 const BURST: Duration = Duration::from_micros(500);
 
+/// Marks the topics whose notification is among `events` as to be read.
+fn mark_pending(events: &mio1::Events, pending: &mut [bool; TOPICS]) {
+    for e in events.iter() {
+        if let Some(p) = pending.get_mut(e.token().0) {
+            *p = true;
+        }
+    }
+}
+
 fn telemetry_loop(
     cfg: Ros2PsmConfig,
     ctx: &Context,
@@ -608,11 +617,7 @@ fn telemetry_loop(
             inc(&stats.recv_errors, 1);
         }
         let woken = !events.is_empty();
-        for e in events.iter() {
-            if let Some(p) = pending.get_mut(e.token().0) {
-                *p = true;
-            }
-        }
+        mark_pending(&events, &mut pending);
         // The arm publishes a period's topics as one burst: let the rest of it land
         // before reading, so the period costs two wakes instead of one per topic (in
         // this thread and in RustDDS's, which otherwise wakes it for every sample). The
@@ -622,11 +627,7 @@ fn telemetry_loop(
             if poll.poll(&mut events, Some(Duration::ZERO)).is_err() {
                 inc(&stats.recv_errors, 1);
             }
-            for e in events.iter() {
-                if let Some(p) = pending.get_mut(e.token().0) {
-                    *p = true;
-                }
-            }
+            mark_pending(&events, &mut pending);
         }
         let [p_measured, p_jaw_measured, p_setpoint, p_jaw_setpoint, p_state, p_cp] = &mut pending;
         // The state is published only when it changes: it goes to the ring when it
