@@ -91,6 +91,28 @@ pub struct ActConfig {
     pub lr_backbone: f64,
     pub weight_decay: f64,
     pub batch_size: i64,
+    /// Per-camera image normalisation, in camera order (left, right), for a policy
+    /// trained elsewhere: a LeRobot checkpoint normalises each camera by its dataset's
+    /// statistics. `None` (the default, and what a config without the key means; left
+    /// out of a written config) is ImageNet's for every camera, as ACT.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_norm: Option<Vec<ImageNorm>>,
+}
+
+/// One camera's normalisation: `(pixel - mean) / std` per RGB channel, pixels in [0, 1].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageNorm {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl ImageNorm {
+    /// ImageNet's statistics, which ACT applies to every camera.
+    pub const IMAGENET: ImageNorm = ImageNorm {
+        mean: [0.485, 0.456, 0.406],
+        std: [0.229, 0.224, 0.225],
+    };
 }
 
 impl ActConfig {
@@ -122,6 +144,7 @@ impl ActConfig {
             lr_backbone: 1e-5,
             weight_decay: 1e-4,
             batch_size: 8,
+            image_norm: None,
         }
     }
 
@@ -212,6 +235,14 @@ impl ActConfig {
             return Err(format!(
                 "force_scale must be [min, max] with 0 < min <= max, is [{lo}, {hi}]"
             ));
+        }
+        if let Some(n) = &self.image_norm {
+            if n.iter()
+                .flat_map(|c| c.std)
+                .any(|s| !(s > 0.0 && s.is_finite()))
+            {
+                return Err("image_norm std must be finite and > 0".into());
+            }
         }
         if self.image_height < 32 || self.image_width < 32 {
             return Err("images must be at least 32×32 (the backbone's stride)".into());

@@ -10,6 +10,7 @@ pub mod dataset;
 pub mod device;
 pub mod ensemble;
 pub mod interp;
+pub mod lerobot;
 pub mod model;
 pub mod parity;
 pub mod plot;

@@ -204,7 +204,10 @@ enum Cmd {
 #[derive(clap::Args)]
 struct PolicyArgs {
     /// A `policy train` checkpoint folder: its best/ checkpoint (lowest validation L1
-    /// at z = 0) is run when it has one, else the folder's own (last) checkpoint.
+    /// at z = 0) is run when it has one, else the folder's own (last) checkpoint. Or a
+    /// LeRobot ACT checkpoint trained on a `host build --format lerobot` dataset: its
+    /// `pretrained_model/` folder (config.json, model.safetensors, the processors), or
+    /// the `lerobot-train` checkpoint folder holding it.
     #[arg(long, conflicts_with = "torchscript")]
     checkpoint: Option<PathBuf>,
     /// Run the last checkpoint of the --checkpoint folder, not its best/ one.
@@ -270,9 +273,8 @@ fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
     let (policy, chunk, hw): (Box<dyn ChunkPolicy>, usize, (u32, u32)) =
         match (a.checkpoint, a.torchscript) {
             (Some(dir), _) => {
-                let dir = policy::checkpoint::pick(&dir, a.last);
+                let (dir, l) = policy::model::load_checkpoint(&dir, a.last, device)?;
                 tracing::info!("policy checkpoint {}", dir.display());
-                let l = policy::checkpoint::load(&dir, device)?;
                 // Either convention is an absolute joint goal per arm, sent as servo_jp;
                 // which one the policy learnt is said where the operator sees it.
                 tracing::info!(

@@ -8,11 +8,14 @@
 //! - returns float32 (B, chunk, 14), normalised; the runner de-normalises.
 //!
 //! The statistics file is this crate's `stats.json` (`{"qpos": {"mean": [...], "std":
-//! [...]}, "action": ..., "force": ...}`). To run original ACT or LeRobot ACT, wrap the
-//! trained module in a `torch.nn.Module` with this signature, `torch.jit.trace` it, and
-//! write its normalisation statistics in that form (see tests/python/trace_tiny_policy.py).
+//! [...]}, "action": ..., "force": ...}`). To run original ACT, wrap the trained module
+//! in a `torch.nn.Module` with this signature, `torch.jit.trace` it, and write its
+//! normalisation statistics in that form (see tests/python/trace_tiny_policy.py). A
+//! LeRobot ACT checkpoint needs none of that: [`load_checkpoint`] reads it as it is.
 
 use crate::act::{Act, ActInput};
+use crate::checkpoint::{CheckpointError, Loaded};
+use crate::lerobot::LerobotError;
 use crate::stats::NormStats;
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
@@ -30,6 +33,65 @@ pub trait ChunkPolicy {
 }
 
 /// ACT trained by `policy train`.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error(transparent)]
+    Lerobot(#[from] Box<LerobotError>),
+}
+
+/// What `--checkpoint DIR` runs: a LeRobot ACT checkpoint when `dir` is (or holds, as
+/// `pretrained_model/`) one, else a `policy train` folder's best/ checkpoint, or its last
+/// with `last`. Returns the folder loaded from.
+pub fn load_checkpoint(
+    dir: &Path,
+    last: bool,
+    device: Device,
+) -> Result<(PathBuf, Loaded), LoadError> {
+    match crate::lerobot::find(dir) {
+        Some(lr) => {
+            let l = crate::lerobot::load(&lr, device).map_err(Box::new)?;
+            Ok((lr, l))
+        }
+        None => {
+            let dir = crate::checkpoint::pick(dir, last);
+            let l = crate::checkpoint::load(&dir, device)?;
+            Ok((dir, l))
+        }
+    }
+}
+
+/// One query as the runner makes it: the raw joints and wrench normalised by the
+/// policy's statistics, `images` (1, cams, 3, H, W) in [0, 1], the chunk denormalised
+/// out: `chunk × 14` joint goals, row-major.
+pub fn predict_goals(
+    policy: &dyn ChunkPolicy,
+    images: &Tensor,
+    qpos: &[f32; 14],
+    force: &[f32; 6],
+) -> Result<Vec<f32>, tch::TchError> {
+    let (stats, dev) = (policy.stats(), policy.device());
+    let mut q = *qpos;
+    stats.qpos.normalize(&mut q);
+    let mut f = *force;
+    stats.force.normalize(&mut f);
+    let out = policy.predict(
+        &images.to_device(dev),
+        &Tensor::from_slice(&q).view([1, 14]).to_device(dev),
+        &Tensor::from_slice(&f).view([1, 6]).to_device(dev),
+    )?;
+    let mut a: Vec<f32> = out
+        .to_device(Device::Cpu)
+        .to_kind(Kind::Float)
+        .flatten(0, -1)
+        .try_into()?;
+    for row in a.chunks_exact_mut(14) {
+        stats.action_out(row, qpos);
+    }
+    Ok(a)
+}
+
 pub struct NativePolicy {
     pub act: Act,
     pub stats: NormStats,

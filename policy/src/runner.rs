@@ -504,27 +504,11 @@ fn query(
     obs: &Observation<Arc<[u8]>>,
     hw: (u32, u32),
 ) -> Result<Vec<f64>> {
-    let stats = policy.stats();
-    let dev = policy.device();
     let inp = obs_inputs(obs, hw)?;
-    let images = Tensor::stack(&[image_tensor(&inp.left), image_tensor(&inp.right)], 0)
-        .unsqueeze(0)
-        .to_device(dev);
-    let mut q = inp.qpos;
-    stats.qpos.normalize(&mut q);
-    let mut f = inp.force;
-    stats.force.normalize(&mut f);
-    let qpos = Tensor::from_slice(&q).view([1, 14]).to_device(dev);
-    let force = Tensor::from_slice(&f).view([1, 6]).to_device(dev);
-    let out = policy
-        .predict(&images, &qpos, &force)
-        .context("running the policy")?
-        .to_device(tch::Device::Cpu)
-        .to_kind(Kind::Float);
-    let mut a: Vec<f32> = out.flatten(0, -1).try_into()?;
-    for row in a.chunks_exact_mut(14) {
-        stats.action_out(row, &inp.qpos);
-    }
+    let images =
+        Tensor::stack(&[image_tensor(&inp.left), image_tensor(&inp.right)], 0).unsqueeze(0);
+    let a = crate::model::predict_goals(policy, &images, &inp.qpos, &inp.force)
+        .context("running the policy")?;
     Ok(a.iter().map(|v| *v as f64).collect())
 }
 

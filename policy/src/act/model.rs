@@ -7,12 +7,8 @@
 use super::backbone::ResNet18;
 use super::position::{sine_2d, sinusoid_table};
 use super::transformer::{Decoder, Encoder};
-use crate::config::ActConfig;
+use crate::config::{ActConfig, ImageNorm};
 use tch::{nn, nn::Module, Device, Kind, Tensor};
-
-/// ImageNet statistics, applied inside the model as ACT does.
-const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// What the model predicts, plus the CVAE posterior at training time.
 pub struct ActOutput {
@@ -52,8 +48,9 @@ pub struct Act {
     enc_action_proj: nn::Linear,
     latent_proj: nn::Linear,
     cvae: Encoder,
-    img_mean: Tensor,
-    img_std: Tensor,
+    /// Per camera (mean, std), each (1, 3, 1, 1); one entry means every camera (ACT's
+    /// ImageNet statistics).
+    img_norm: Vec<(Tensor, Tensor)>,
 }
 
 impl Act {
@@ -136,12 +133,16 @@ impl Act {
                 cfg.dim_feedforward,
                 cfg.dropout,
             ),
-            img_mean: Tensor::from_slice(&IMAGENET_MEAN)
-                .view([1, 3, 1, 1])
-                .to_device(dev),
-            img_std: Tensor::from_slice(&IMAGENET_STD)
-                .view([1, 3, 1, 1])
-                .to_device(dev),
+            img_norm: cfg
+                .image_norm
+                .as_deref()
+                .unwrap_or(std::slice::from_ref(&ImageNorm::IMAGENET))
+                .iter()
+                .map(|n| {
+                    let t = |v: &[f32; 3]| Tensor::from_slice(v).view([1, 3, 1, 1]).to_device(dev);
+                    (t(&n.mean), t(&n.std))
+                })
+                .collect(),
             cfg: cfg.clone(),
         })
     }
@@ -161,7 +162,13 @@ impl Act {
         let mut feats = Vec::new();
         let mut poss = Vec::new();
         for c in 0..cams {
-            let x = (images.select(1, c) - &self.img_mean) / &self.img_std;
+            // Per-camera statistics come with a checkpoint that names its cameras, and the
+            // loader checks they are the runner's two.
+            let (mean, std) = self
+                .img_norm
+                .get(c as usize)
+                .unwrap_or_else(|| self.img_norm.last().expect("at least one"));
+            let x = (images.select(1, c) - mean) / std;
             let f = self.input_proj.forward(&self.backbone.forward(&x));
             let (h, w) = (f.size()[2], f.size()[3]);
             poss.push(sine_2d(self.cfg.hidden_dim, h, w, self.device()));
