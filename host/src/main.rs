@@ -73,6 +73,36 @@ enum Cmd {
         #[arg(short, long)]
         out: PathBuf,
     },
+    /// Convert a LeRobot v3.0 dataset into ACT HDF5, for `policy train --data OUT/act`.
+    ///
+    /// Reads LEROBOT_DIR (the folder holding meta/info.json, data/ and videos/, or a
+    /// `host build` output holding lerobot/) and writes, as `host build --format act`:
+    ///   OUT/act/episode_N.hdf5       one per episode, N = the dataset's episode_index
+    ///   OUT/act/dataset_stats.json   ACT's normalisation statistics
+    ///
+    /// Example:
+    ///   host convert ds/lerobot --out ds2
+    ///   policy train --data ds2/act ...
+    ///
+    /// What goes where:
+    ///   observation.state (14)                 -> /observations/qpos
+    ///   observation.velocity (14)              -> /observations/qvel (zeros if absent)
+    ///   observation.environment_state (6),
+    ///     else observation.force (6)           -> /observations/force
+    ///   action (14)                            -> /action
+    ///   observation.images.left/right (video)  -> /observations/images/left/right (RGB)
+    ///   timestamp                              -> /observations/t_ns (ns from the
+    ///                                             episode's first frame)
+    ///
+    /// Every episode is kept, failures too, as `host build` keeps them (--success-only
+    /// drops them). The attributes (action convention, F/T window, ...) come from
+    /// info.json's forceact block; a dataset without it gets `unknown` ones and a
+    /// warning: give --action so that `policy train` accepts it.
+    ///
+    /// Exit status 0 when every episode converted, 2 otherwise; a missing or misshaped
+    /// key is named, with what the dataset has instead.
+    #[command(verbatim_doc_comment)]
+    Convert(ConvertArgs),
     /// Rollouts to the paper's Tables I/II and Figures 3/4 (PNG, SVG, Markdown, CSV).
     Report(host::report::ReportArgs),
     /// Write rosbag2's metadata.yaml into a session folder, so `ros2 bag info` and
@@ -149,6 +179,33 @@ struct ValidateArgs {
     /// Print findings as JSON.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Args, Debug)]
+struct ConvertArgs {
+    /// The LeRobot v3.0 dataset: the folder holding meta/, data/ and videos/.
+    #[arg(value_name = "LEROBOT_DIR")]
+    input: PathBuf,
+    /// Output folder; OUT/act is created (it must not exist or be empty).
+    #[arg(short, long)]
+    out: PathBuf,
+    /// What the dataset's action is, when info.json does not say (a dataset not written
+    /// by host build): `next-measured` (the measured joints at the next frame) or
+    /// `setpoint` (the commanded joints). Refused if it contradicts the dataset.
+    #[arg(long, value_parser = ["next-measured", "setpoint"])]
+    action: Option<String>,
+    /// Only episodes labelled success (forceact/label), as `host build --success-only`.
+    #[arg(long)]
+    success_only: bool,
+    /// Value of the ACT `sim` attribute (as `host build --act-sim`).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    act_sim: bool,
+    /// Worker threads (default: all cores).
+    #[arg(short, long)]
+    jobs: Option<usize>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Args, Debug)]
@@ -278,6 +335,7 @@ fn run() -> Result<ExitCode> {
             force,
         } => recover(input, output, json, force),
         Cmd::Build(args) => build(*args),
+        Cmd::Convert(args) => convert(args),
         Cmd::Merge { shards, out } => {
             let t0 = std::time::Instant::now();
             let s = host::build::merge(&shards, &out)?;
@@ -546,6 +604,44 @@ fn build(a: BuildArgs) -> Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+fn convert(a: ConvertArgs) -> Result<ExitCode> {
+    if let Some(j) = a.jobs {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(j)
+            .build_global()?;
+    }
+    let opts = host::build::ConvertOpts {
+        action: a
+            .action
+            .as_deref()
+            .map(|s| ActionConvention::parse(s).context("--action"))
+            .transpose()?,
+        act_sim: a.act_sim,
+        success_only: a.success_only,
+        progress: !a.quiet,
+        ..host::build::ConvertOpts::new(a.input, a.out.clone())
+    };
+    let t0 = std::time::Instant::now();
+    let s = host::build::lerobot_to_act(&opts)?;
+    for w in &s.warnings {
+        eprintln!("host convert: warning: {w}");
+    }
+    println!(
+        "{} episodes ({} frames{}) of {} -> {} in {:.3} s",
+        s.episodes.len(),
+        s.frames,
+        if s.skipped > 0 {
+            format!(", {} not labelled success left out", s.skipped)
+        } else {
+            String::new()
+        },
+        s.dataset.display(),
+        a.out.join("act").display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 /// `build --read-only`, the benchmark's baseline: reads (and with `decode_images`

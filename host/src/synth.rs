@@ -66,6 +66,9 @@ pub struct SynthSpec {
     /// The `forceact.latency` record: the offsets daq would have taken off the stamps
     /// (the stamps written are the spec's times whatever this says).
     pub latency: schemas::latency::Latencies,
+    /// Frame `i` shows the picture of frame `i + image_offset` (colour and texture; its
+    /// time is unchanged), so that episodes can differ in their images.
+    pub image_offset: usize,
 }
 
 impl Default for SynthSpec {
@@ -97,6 +100,7 @@ impl Default for SynthSpec {
             device_lost: Vec::new(),
             ended_by: rec::EndedBy::Operator,
             latency: Default::default(),
+            image_offset: 0,
         }
     }
 }
@@ -547,6 +551,7 @@ fn encode_frame(
     buf: &mut Vec<u8>,
 ) -> Result<Topic> {
     let frame_id = if eye == 0 { "left" } else { "right" };
+    let i = i + spec.image_offset;
     Ok(if let Some(enc) = &spec.raw_encoding {
         let m = raw_image(
             header(t, frame_id),

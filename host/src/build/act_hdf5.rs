@@ -6,6 +6,7 @@
 use std::path::Path;
 
 use anyhow::Result;
+use schemas::latency::Latencies;
 use schemas::preprocess::{OBSERVATION_CONVENTION, QPOS_DIM, WRENCH_DIM};
 use schemas::read::Found;
 use serde_json::json;
@@ -22,6 +23,78 @@ fn str_attr(loc: &hdf5::Location, name: &str, v: &str) -> Result<()> {
     Ok(())
 }
 
+/// An ACT episode without its images: what the file's datasets hold, from a build
+/// ([`Episode`]) or from `host convert` (rows read back from a LeRobot dataset).
+pub(super) struct ActRows<'a> {
+    pub(super) frames: usize,
+    pub(super) width: u32,
+    pub(super) height: u32,
+    /// `frames × 14`, `frames × 14`, `frames × 6`, `frames × 14`, row-major.
+    pub(super) qpos: &'a [f32],
+    pub(super) qvel: &'a [f32],
+    pub(super) force: &'a [f32],
+    pub(super) action: &'a [f32],
+    /// One stamp per frame (`/observations/t_ns`).
+    pub(super) t_ns: &'a [u64],
+}
+
+impl<'a> From<&'a Episode> for ActRows<'a> {
+    fn from(e: &'a Episode) -> Self {
+        ActRows {
+            frames: e.frames,
+            width: e.width,
+            height: e.height,
+            qpos: &e.qpos,
+            qvel: &e.qvel,
+            force: &e.force,
+            action: &e.action,
+            t_ns: &e.t_ns,
+        }
+    }
+}
+
+/// The file's attributes, in the order they are written.
+#[derive(Clone, Debug)]
+pub(super) struct ActAttrs {
+    /// ACT's `sim` flag (`--act-sim`).
+    pub(super) sim: bool,
+    pub(super) action_convention: String,
+    /// The convention's short name (`next-measured`, `setpoint`), what `policy train`
+    /// reads.
+    pub(super) action: String,
+    pub(super) observation_convention: String,
+    pub(super) ft_window: String,
+    /// Where the episode came from (a build: the recording's file name).
+    pub(super) source: String,
+    /// The device latencies the rows were aligned with (JSON, ns per source).
+    pub(super) latency_ns: String,
+    /// Further string attributes, written last (`host convert` says what its t_ns are).
+    pub(super) extra: Vec<(&'static str, String)>,
+}
+
+impl ActAttrs {
+    /// A build's attributes for the episode read from `source`.
+    fn of_build(source: &Path, opts: &BuildOpts, latency: &Latencies) -> Result<Self> {
+        Ok(ActAttrs {
+            sim: opts.act_sim,
+            action_convention: opts.action.describe().into(),
+            action: opts.action.as_str().into(),
+            observation_convention: OBSERVATION_CONVENTION.into(),
+            ft_window: opts.preprocess.ft_window.describe(),
+            source: source
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            latency_ns: serde_json::to_string(latency)?,
+            extra: Vec::new(),
+        })
+    }
+}
+
+/// Where an ACT file's images go: blocks of whole frames, in row order, as (first row,
+/// left pixels, right pixels), each `rows × height × width × 3` bytes.
+pub(super) type ImageSink<'s> = dyn FnMut(usize, &[u8], &[u8]) -> Result<()> + 's;
+
 /// Writes episode `ep` (read from `source`, its frames decoded from `p`) to `path`,
 /// through `path.hdf5.part` renamed when complete.
 pub(super) fn write_act(
@@ -31,30 +104,61 @@ pub(super) fn write_act(
     source: &Path,
     opts: &BuildOpts,
 ) -> Result<()> {
+    let attrs = ActAttrs::of_build(source, opts, &p.meta.latency)?;
+    write_episode(path, &ActRows::from(ep), &attrs, |sink| {
+        p.for_each_block(source, opts.resize.is_some(), sink)
+    })
+}
+
+/// Writes one ACT file at `path` (through `path.hdf5.part`, renamed when complete):
+/// `rows` and `attrs`, and the images `images` hands to its sink, which must cover every
+/// row in order.
+pub(super) fn write_episode(
+    path: &Path,
+    rows: &ActRows,
+    attrs: &ActAttrs,
+    images: impl FnOnce(&mut ImageSink) -> Result<()>,
+) -> Result<()> {
     let tmp = path.with_extension("hdf5.part");
     let r = (|| -> Result<()> {
         // Objects are created in this order (rows, image datasets, action, then the
         // pixels), which fixes the file's bytes.
         let f = hdf5::File::create(&tmp)?;
-        write_attrs(&f, source, opts)?;
-        // The device latencies the rows were aligned with, ns per source.
-        str_attr(&f, "latency_ns", &serde_json::to_string(&p.meta.latency)?)?;
+        write_attrs(&f, attrs)?;
         let obs = f.create_group("observations")?;
-        write_observations(&obs, ep)?;
-        let images = image_datasets(&obs, ep)?;
+        write_observations(&obs, rows)?;
+        let images_ds = image_datasets(&obs, rows)?;
         f.new_dataset_builder()
-            .with_data(&rows(&ep.action, ep.frames, QPOS_DIM)?)
+            .with_data(&to_rows(rows.action, rows.frames, QPOS_DIM)?)
             .create("action")?;
         // The images, a block at a time as they are decoded.
-        let (h, w) = (ep.height as usize, ep.width as usize);
-        p.for_each_block(source, opts.resize.is_some(), |row, l, r| {
+        let (h, w) = (rows.height as usize, rows.width as usize);
+        let mut next = 0;
+        images(&mut |row, l, r| {
             let m = l.len() / (h * w * 3);
-            for (ds, px) in [(&images.0, l), (&images.1, r)] {
+            anyhow::ensure!(
+                row == next && l.len() == m * h * w * 3 && r.len() == l.len(),
+                "image block at row {row} of {} and {} bytes (expected row {next}, {w}x{h} frames)",
+                l.len(),
+                r.len()
+            );
+            anyhow::ensure!(
+                row + m <= rows.frames,
+                "images past the episode's {} rows",
+                rows.frames
+            );
+            for (ds, px) in [(&images_ds.0, l), (&images_ds.1, r)] {
                 let arr = ndarray::ArrayView4::from_shape((m, h, w, 3), px)?;
                 ds.write_slice(&arr, ndarray::s![row..row + m, .., .., ..])?;
             }
+            next = row + m;
             Ok(())
         })?;
+        anyhow::ensure!(
+            next == rows.frames,
+            "images for {next} of {} rows",
+            rows.frames
+        );
         f.close()?;
         Ok(())
     })();
@@ -66,51 +170,48 @@ pub(super) fn write_act(
     Ok(())
 }
 
-/// The file's attributes: sim flag, conventions, F/T window, source file name.
-fn write_attrs(f: &hdf5::File, source: &Path, opts: &BuildOpts) -> Result<()> {
-    f.new_attr::<bool>()
-        .create("sim")?
-        .write_scalar(&opts.act_sim)?;
-    str_attr(f, "action_convention", opts.action.describe())?;
-    str_attr(f, "action", opts.action.as_str())?;
-    str_attr(f, "observation_convention", OBSERVATION_CONVENTION)?;
-    str_attr(f, "ft_window", &opts.preprocess.ft_window.describe())?;
-    str_attr(
-        f,
-        "source",
-        &source
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-    )
+/// The file's attributes: sim flag, conventions, F/T window, source, latencies.
+fn write_attrs(f: &hdf5::File, a: &ActAttrs) -> Result<()> {
+    f.new_attr::<bool>().create("sim")?.write_scalar(&a.sim)?;
+    str_attr(f, "action_convention", &a.action_convention)?;
+    str_attr(f, "action", &a.action)?;
+    str_attr(f, "observation_convention", &a.observation_convention)?;
+    str_attr(f, "ft_window", &a.ft_window)?;
+    str_attr(f, "source", &a.source)?;
+    str_attr(f, "latency_ns", &a.latency_ns)?;
+    for (k, v) in &a.extra {
+        str_attr(f, k, v)?;
+    }
+    Ok(())
 }
 
 /// `v` as `n` rows of `d`.
-fn rows(v: &[f32], n: usize, d: usize) -> Result<ndarray::Array2<f32>> {
+fn to_rows(v: &[f32], n: usize, d: usize) -> Result<ndarray::Array2<f32>> {
     Ok(ndarray::ArrayView2::from_shape((n, d), v)?.to_owned())
 }
 
 /// `/observations/{qpos,qvel,force,t_ns}`.
-fn write_observations(obs: &hdf5::Group, ep: &Episode) -> Result<()> {
+fn write_observations(obs: &hdf5::Group, ep: &ActRows) -> Result<()> {
     let n = ep.frames;
     obs.new_dataset_builder()
-        .with_data(&rows(&ep.qpos, n, QPOS_DIM)?)
+        .with_data(&to_rows(ep.qpos, n, QPOS_DIM)?)
         .create("qpos")?;
     obs.new_dataset_builder()
-        .with_data(&rows(&ep.qvel, n, QPOS_DIM)?)
+        .with_data(&to_rows(ep.qvel, n, QPOS_DIM)?)
         .create("qvel")?;
     obs.new_dataset_builder()
-        .with_data(&rows(&ep.force, n, WRENCH_DIM)?)
+        .with_data(&to_rows(ep.force, n, WRENCH_DIM)?)
         .create("force")?;
+    anyhow::ensure!(ep.t_ns.len() == n, "{} stamps for {n} rows", ep.t_ns.len());
     obs.new_dataset_builder()
-        .with_data(&ndarray::ArrayView1::from(&ep.t_ns[..]))
+        .with_data(&ndarray::ArrayView1::from(ep.t_ns))
         .create("t_ns")?;
     Ok(())
 }
 
 /// `/observations/images/{left,right}`, empty: one chunk per frame, filled as the frames
 /// are decoded.
-fn image_datasets(obs: &hdf5::Group, ep: &Episode) -> Result<(hdf5::Dataset, hdf5::Dataset)> {
+fn image_datasets(obs: &hdf5::Group, ep: &ActRows) -> Result<(hdf5::Dataset, hdf5::Dataset)> {
     let imgs = obs.create_group("images")?;
     let (n, h, w) = (ep.frames, ep.height as usize, ep.width as usize);
     let image_ds = |name: &str| {
@@ -126,27 +227,63 @@ fn image_datasets(obs: &hdf5::Group, ep: &Episode) -> Result<(hdf5::Dataset, hdf
 
 /// `dataset_stats.json` of the episodes `eps` (in episode order).
 pub(super) fn write_act_stats(dir: &Path, eps: &[(usize, &Found, &Episode)]) -> Result<()> {
-    let mut q = Feat::new(QPOS_DIM);
-    let mut a = Feat::new(QPOS_DIM);
-    let mut fo = Feat::new(WRENCH_DIM);
+    let mut s = ActStats::default();
     for (_, _, e) in eps {
-        q.merge(&Feat::of_rows(&e.qpos, QPOS_DIM));
-        a.merge(&Feat::of_rows(&e.action, QPOS_DIM));
-        fo.merge(&Feat::of_rows(&e.force, WRENCH_DIM));
+        s.add(&ActRows::from(*e));
     }
-    let clip = |v: Vec<f64>| v.into_iter().map(|x| x.max(1e-2)).collect::<Vec<_>>();
-    let stats = json!({
-        "note": "ACT get_norm_stats: mean and unbiased std (ddof=1) over all frames of all episodes, std clipped at 1e-2",
-        "episodes": eps.len(),
-        "frames": q.n,
-        "qpos_mean": q.mean, "qpos_std": clip(q.std_sample()),
-        "action_mean": a.mean, "action_std": clip(a.std_sample()),
-        "force_mean": fo.mean, "force_std": clip(fo.std_sample()),
-        "example_qpos": eps.first().map(|e| e.2.qpos[..QPOS_DIM].to_vec()),
-    });
-    std::fs::write(
-        dir.join("dataset_stats.json"),
-        serde_json::to_vec_pretty(&stats)?,
-    )?;
-    Ok(())
+    s.write(dir)
+}
+
+/// The statistics of `dataset_stats.json`, episode by episode (in episode order: the
+/// numbers depend on it in their last bits).
+pub(super) struct ActStats {
+    episodes: usize,
+    qpos: Feat,
+    action: Feat,
+    force: Feat,
+    example_qpos: Option<Vec<f32>>,
+}
+
+impl Default for ActStats {
+    fn default() -> Self {
+        ActStats {
+            episodes: 0,
+            qpos: Feat::new(QPOS_DIM),
+            action: Feat::new(QPOS_DIM),
+            force: Feat::new(WRENCH_DIM),
+            example_qpos: None,
+        }
+    }
+}
+
+impl ActStats {
+    pub(super) fn add(&mut self, e: &ActRows) {
+        self.episodes += 1;
+        self.qpos.merge(&Feat::of_rows(e.qpos, QPOS_DIM));
+        self.action.merge(&Feat::of_rows(e.action, QPOS_DIM));
+        self.force.merge(&Feat::of_rows(e.force, WRENCH_DIM));
+        if self.example_qpos.is_none() {
+            self.example_qpos = e.qpos.get(..QPOS_DIM).map(<[f32]>::to_vec);
+        }
+    }
+
+    /// Writes `dir/dataset_stats.json`.
+    pub(super) fn write(&self, dir: &Path) -> Result<()> {
+        let clip = |v: Vec<f64>| v.into_iter().map(|x| x.max(1e-2)).collect::<Vec<_>>();
+        let (q, a, fo) = (&self.qpos, &self.action, &self.force);
+        let stats = json!({
+            "note": "ACT get_norm_stats: mean and unbiased std (ddof=1) over all frames of all episodes, std clipped at 1e-2",
+            "episodes": self.episodes,
+            "frames": q.n,
+            "qpos_mean": q.mean, "qpos_std": clip(q.std_sample()),
+            "action_mean": a.mean, "action_std": clip(a.std_sample()),
+            "force_mean": fo.mean, "force_std": clip(fo.std_sample()),
+            "example_qpos": self.example_qpos,
+        });
+        std::fs::write(
+            dir.join("dataset_stats.json"),
+            serde_json::to_vec_pretty(&stats)?,
+        )?;
+        Ok(())
+    }
 }

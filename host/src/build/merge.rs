@@ -13,15 +13,14 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use arrow_array::cast::AsArray;
-use arrow_array::types::{Float32Type, Float64Type, Int64Type};
-use arrow_array::{Array, ArrayRef, RecordBatch};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use arrow_array::types::{Float32Type, Int64Type};
 use schemas::recording::Label;
 use serde::Serialize;
 
 use super::episode::{EpisodeMeta, EpisodeView};
 use super::lerobot_features::{CAMERAS, VECTORS};
 use super::lerobot_v3::{splits, Incoming, Settings, Writer};
+use super::parquet_read::{col, float, floats, int, read_parquet, text};
 use super::stats::{Feat, Quant, QUANTILES};
 use super::video::{read_clips, Clip};
 
@@ -53,66 +52,6 @@ fn dataset_dir(d: &Path) -> PathBuf {
     } else {
         d.to_path_buf()
     }
-}
-
-fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
-    let f =
-        std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
-    let r = ParquetRecordBatchReaderBuilder::try_new(f)
-        .with_context(|| format!("{}: not parquet", path.display()))?
-        .build()?;
-    r.collect::<Result<Vec<_>, _>>()
-        .with_context(|| format!("{}: cannot read", path.display()))
-}
-
-fn col<'a>(b: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
-    b.column_by_name(name)
-        .with_context(|| format!("no column {name}"))
-}
-
-fn int(b: &RecordBatch, name: &str, r: usize) -> Result<usize> {
-    let c = col(b, name)?
-        .as_primitive_opt::<Int64Type>()
-        .with_context(|| format!("{name} is not int64"))?;
-    Ok(c.value(r) as usize)
-}
-
-fn float(b: &RecordBatch, name: &str, r: usize) -> Result<f64> {
-    let c = col(b, name)?
-        .as_primitive_opt::<Float64Type>()
-        .with_context(|| format!("{name} is not float64"))?;
-    Ok(c.value(r))
-}
-
-fn text(b: &RecordBatch, name: &str, r: usize) -> Result<Option<String>> {
-    let c = col(b, name)?
-        .as_string_opt::<i32>()
-        .with_context(|| format!("{name} is not a string"))?;
-    Ok((!c.is_null(r)).then(|| c.value(r).to_string()))
-}
-
-/// Every float64 of row `r` of a (nested) list column, in order.
-fn floats(b: &RecordBatch, name: &str, r: usize) -> Result<Vec<f64>> {
-    fn flat(a: &dyn Array, out: &mut Vec<f64>) -> Result<()> {
-        if let Some(l) = a.as_list_opt::<i32>() {
-            for i in 0..l.len() {
-                flat(l.value(i).as_ref(), out)?;
-            }
-        } else if let Some(f) = a.as_primitive_opt::<Float64Type>() {
-            out.extend(f.values().iter());
-        } else if let Some(f) = a.as_primitive_opt::<Int64Type>() {
-            out.extend(f.values().iter().map(|v| *v as f64));
-        } else {
-            bail!("not a list of numbers");
-        }
-        Ok(())
-    }
-    let c = col(b, name)?
-        .as_list_opt::<i32>()
-        .with_context(|| format!("{name} is not a list"))?;
-    let mut out = Vec::new();
-    flat(c.value(r).as_ref(), &mut out).with_context(|| name.to_string())?;
-    Ok(out)
 }
 
 /// The episodes of one shard (`meta/episodes/*/*.parquet`).

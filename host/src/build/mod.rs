@@ -17,8 +17,10 @@
 //! statistics), `decode` (frames to pixels), `episode` (one episode read, aligned and
 //! its rows), `act_hdf5` (the ACT writer), `lerobot_features` (what the LeRobot writers
 //! share), `video` (MP4 through FFmpeg), `lerobot_v21` and `lerobot_v3` (the LeRobot
-//! writers), `merge` (`host merge`: v3.0 shards into one dataset through the v3.0
-//! writer).
+//! writers), `parquet_read` (LeRobot parquet files read back), `merge` (`host merge`:
+//! v3.0 shards into one dataset through the v3.0 writer), `video_decode` (MP4 back to
+//! pixels), `from_lerobot` (`host convert`: a v3.0 dataset into ACT HDF5 through the
+//! ACT writer).
 
 use std::path::{Path, PathBuf};
 
@@ -32,16 +34,20 @@ use serde::Serialize;
 mod act_hdf5;
 mod decode;
 mod episode;
+mod from_lerobot;
 mod lerobot_features;
 pub mod lerobot_v21;
 pub mod lerobot_v3;
 mod merge;
 mod opts;
+mod parquet_read;
 mod stats;
 pub mod video;
+pub mod video_decode;
 
 pub use episode::EpisodeView;
 use episode::{prepare, Episode};
+pub use from_lerobot::{lerobot_to_act, ConvertOpts, ConvertSummary, SchemaMismatch};
 pub use merge::{merge, MergeSummary};
 pub use opts::{BuildOpts, Format, Vcodec, VideoOpts};
 pub use stats::Feat;

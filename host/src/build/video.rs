@@ -1,7 +1,8 @@
 //! Camera streams as MP4 for LeRobot v3.0, through FFmpeg's libraries (the same encoders
 //! LeRobot drives through PyAV): [`ClipEncoder`] encodes one episode's frames of one
 //! camera into packets held in memory, [`Mp4File`] appends clips, in episode order, to
-//! one MP4 that holds many episodes.
+//! one MP4 that holds many episodes. Decoding them back to pixels (`host convert`) is
+//! `video_decode`'s.
 //!
 //! Every clip comes from a fresh encoder, so it begins with a key frame and depends on no
 //! other episode: clips are encoded in parallel, and a file of clips is the same whether
@@ -67,7 +68,8 @@ impl Default for VideoOpts {
 /// The pixel format written (LeRobot's `video.pix_fmt`).
 pub const PIX_FMT: &str = "yuv420p";
 
-fn init() {
+/// FFmpeg's global set-up, once per process (the decoder's too).
+pub(super) fn init() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // FFmpeg's global state; an error here would reappear as an encoder error.
