@@ -11,6 +11,7 @@ pub mod device;
 pub mod ensemble;
 pub mod interp;
 pub mod lerobot;
+pub mod lerobot_data;
 pub mod model;
 pub mod parity;
 pub mod plot;

@@ -26,9 +26,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Train ACT on an ACT HDF5 dataset (the folder `host build --format act` wrote).
+    /// Train ACT on an ACT HDF5 dataset (the folder `host build --format act` wrote), or
+    /// on a LeRobot v3.0 dataset (`host build --format lerobot`, `host merge`, or one
+    /// from elsewhere with forceact's features), which `host convert` turns into ACT
+    /// HDF5 once, in OUT/dataset-act/ (reused by --resume and later runs).
     Train {
-        /// Dataset folder with episode_*.hdf5.
+        /// Dataset folder: episode_*.hdf5, or a LeRobot v3.0 dataset (meta/info.json).
         #[arg(long)]
         data: PathBuf,
         /// Checkpoint folder (weights, config, statistics, loss history, loss.svg).
@@ -553,6 +556,11 @@ fn main() -> Result<()> {
                 .resolve()
                 .map_err(anyhow::Error::msg)?;
             let out = out.unwrap_or_else(|| policy::train::default_out(&data, cfg.use_force));
+            let data = if policy::lerobot_data::is_v3(&data) {
+                policy::lerobot_data::prepare(&data, &out)?
+            } else {
+                data
+            };
             let state = train(&TrainOptions {
                 data,
                 cameras,
