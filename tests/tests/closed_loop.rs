@@ -175,17 +175,125 @@ fn runner_commands_move_the_simulated_arm_and_are_recorded() {
 /// F/T tared at every start (the board's 1.47 N weight must not read as tool force).
 #[test]
 fn rollouts_are_daq_episodes_judged_by_the_simulator() {
-    rollouts_judged("roll", "streamer", 2);
+    rollouts_judged("roll", "streamer", 2, tiny);
 }
 
 /// The same over ROS 2: the simulated dVRK serves dvrk_ros2's CRTK topics, daq's ROS 2
 /// transport fills the rings the runner reads and publishes its servo_jp.
 #[test]
 fn a_rollout_over_ros2_is_a_judged_daq_episode() {
-    rollouts_judged("rollros", "ros2", 1);
+    rollouts_judged("rollros", "ros2", 1, tiny);
 }
 
-fn rollouts_judged(tag: &str, arms: &str, n: u32) {
+/// The policy of a rollout test, its chunk and its image size (width, height).
+type Served = (NativePolicy, usize, (u32, u32));
+
+/// The untrained tiny ACT of [`model`], placed at the arms' start.
+fn tiny(sp1: [f64; 7], sp2: [f64; 7]) -> Served {
+    (model(sp1, sp2), 5, (64, 48))
+}
+
+/// A policy trained by LeRobot serves a judged rollout through the loader `policy run
+/// --checkpoint` and `policy rollout --checkpoint` use, given the `lerobot-train` output
+/// folder: LeRobot's own ACT (PyPI `lerobot`, `.venv-lerobot`), 2 CPU steps on a LeRobot
+/// v3.0 dataset that `host build` made from a `daq record --sim` episode (64x64 video).
+/// Its parity with LeRobot's `select_action` is policy/tests/lerobot_checkpoint.rs's.
+#[test]
+fn a_lerobot_trained_act_serves_a_judged_rollout() {
+    let py = repo().join(".venv-lerobot/bin/python");
+    if !py.exists() {
+        eprintln!(
+            "SKIPPED: {} is absent (scripts/setup makes it with lerobot from PyPI)",
+            py.display()
+        );
+        return;
+    }
+    let work = tempfile::tempdir().unwrap();
+    let demo = format!("lrdemo{}", std::process::id());
+    {
+        let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
+        let daq = Command::new(DAQ)
+            .args([
+                "record",
+                "--sim",
+                "--no-tui",
+                "--episodes",
+                "1",
+                "--duration",
+                "3",
+            ])
+            .args(["--pause", "0", "--session", &demo, "--out"])
+            .arg(work.path())
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .output()
+            .unwrap();
+        assert!(
+            daq.status.success(),
+            "daq: {}",
+            String::from_utf8_lossy(&daq.stderr)
+        );
+    }
+    let ds = work.path().join("ds");
+    let built = host::build::build(&host::build::BuildOpts {
+        format: host::build::Format::Lerobot,
+        resize: Some((64, 64)),
+        progress: false,
+        ..host::build::BuildOpts::new(vec![work.path().join(&demo)], ds.clone())
+    })
+    .unwrap();
+    assert_eq!(built.converted, 1, "{:#?}", built.outcomes);
+    let train = work.path().join("lerobot-train");
+    let o = Command::new(&py)
+        .arg(repo().join("tests/python/lerobot_act_trains.py"))
+        .arg(ds.join("lerobot"))
+        .arg(&train)
+        .arg("2")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() && text.contains("lerobot_act_trains: ok"),
+        "{text}"
+    );
+    // Loaded before the rig starts: reading and building 50 M parameters beside a
+    // starting debug-build daq starved its simulated F/T web server past the driver's
+    // 4 s calibration timeout on this 2-core machine.
+    // One libtorch thread, as `policy rollout` runs (--threads 1): a second one fights
+    // the debug-build rig for the two cores (a 40 ms query took 4 s with two).
+    tch::set_num_threads(1);
+    let started = Instant::now();
+    let (dir, l) = policy::model::load_checkpoint(&train, false, Device::Cpu).unwrap();
+    eprintln!(
+        "LeRobot checkpoint loaded in {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    assert_eq!(dir, train.join("pretrained_model"));
+    assert!(l.config.use_force);
+    let served = (
+        NativePolicy {
+            act: l.act,
+            stats: l.stats,
+            vs: l.vs,
+        },
+        l.config.chunk_size as usize,
+        (l.config.image_width as u32, l.config.image_height as u32),
+    );
+    rollouts_judged("rolllr", "streamer", 1, move |_, _| served);
+}
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn rollouts_judged(
+    tag: &str,
+    arms: &str,
+    n: u32,
+    serve: impl FnOnce([f64; 7], [f64; 7]) -> Served,
+) {
     let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
     let out = tempfile::tempdir().unwrap();
     let session = format!("{tag}{}", std::process::id());
@@ -205,8 +313,9 @@ fn rollouts_judged(tag: &str, arms: &str, n: u32) {
         ],
     );
     let (sp1, sp2) = start_pose(&session);
-    let p = model(sp1, sp2);
-    let cfg = loop_config(&session);
+    let (p, chunk, hw) = serve(sp1, sp2);
+    let mut cfg = loop_config(&session);
+    cfg.image_hw = hw;
     let dir = out.path().join(&session);
     let opts = policy::rollout::RolloutOptions {
         session_dir: dir.clone(),
@@ -216,7 +325,18 @@ fn rollouts_judged(tag: &str, arms: &str, n: u32) {
     let stop = AtomicBool::new(false);
     let mut seen = Vec::new();
     let results =
-        policy::rollout::rollouts(&p, 5, &cfg, &opts, &stop, |r| seen.push(r.rollout)).unwrap();
+        match policy::rollout::rollouts(&p, chunk, &cfg, &opts, &stop, |r| seen.push(r.rollout)) {
+            Ok(r) => r,
+            Err(e) => {
+                let mut daq = daq;
+                let _ = daq.kill();
+                let o = daq.wait_with_output().unwrap();
+                panic!(
+                    "rollouts: {e:#}\ndaq: {}",
+                    String::from_utf8_lossy(&o.stderr)
+                );
+            }
+        };
     assert_eq!(seen, (0..n).collect::<Vec<_>>());
     let ctl = policy::rollout::DaqControl::connect(&dir, Duration::from_secs(5)).unwrap();
     assert!(ctl.send("quit").unwrap().starts_with("ok"));
@@ -232,6 +352,7 @@ fn rollouts_judged(tag: &str, arms: &str, n: u32) {
     assert_eq!(idx.episodes.len(), n as usize);
     assert_eq!(idx.tissue, "unseen");
     for (r, e) in results.iter().zip(&idx.episodes) {
+        eprintln!("{tag}: {r:?}");
         assert_eq!(r.episode, Some(e.episode));
         // The judge labelled it (an untrained model lifts nothing: a failure).
         assert_eq!(e.label, schemas::recording::Label::Failure, "{r:?}");
@@ -257,14 +378,27 @@ fn rollouts_judged(tag: &str, arms: &str, n: u32) {
                 _ => {}
             }
         }
-        assert!(servo > 0, "no commands recorded in {}", e.file);
+        assert!(servo > 0, "no commands recorded in {}: {r:?}", e.file);
         // Skip the first 0.2 s: the tare averages the first samples after the start.
         let tail = &forces[forces.len().min(200)..];
-        let mean = tail.iter().sum::<f64>() / tail.len().max(1) as f64;
-        assert!(
-            !tail.is_empty() && mean < 0.3,
-            "mean |F| {mean:.3} N in {}",
-            e.file
-        );
+        assert!(!tail.is_empty(), "no F/T after the tare in {}", e.file);
+        let outcome = r.outcome.as_ref().expect("the simulator judged it");
+        match outcome.first_contact_s {
+            // Never touched the tissue: the tared wrench stays near zero.
+            None => {
+                let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+                assert!(mean < 0.3, "mean |F| {mean:.3} N in {}", e.file);
+            }
+            // A policy that reached the tissue (LeRobot's, trained on a demonstration)
+            // pressed on it: the F/T saw it as the judge did.
+            Some(_) => {
+                let max = tail.iter().copied().fold(0.0, f64::max);
+                assert!(
+                    (max - outcome.max_force_n).abs() < 0.5 && max > 0.1,
+                    "max |F| {max:.3} N recorded, {:.3} N judged",
+                    outcome.max_force_n
+                );
+            }
+        }
     }
 }
