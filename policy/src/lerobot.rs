@@ -7,8 +7,10 @@
 //! The two models are the same network (LeRobot's `modeling_act.py` is DETR/ACT, as
 //! ours): the weights map name by name, `nn.MultiheadAttention`'s packed `in_proj`
 //! splits into our q, k and v. What the conversion must take from the checkpoint rather
-//! than assume is the normalisation: LeRobot normalises each camera by its dataset's
-//! statistics (ours: ImageNet's), computes `(x - mean) / (std + eps)` in and
+//! than assume is the normalisation: LeRobot normalises each camera by the statistics
+//! saved with the checkpoint (ImageNet's when `lerobot-train` ran with its default
+//! `dataset.use_imagenet_stats`, the dataset's own otherwise; ours: always ImageNet's),
+//! computes `(x - mean) / (std + eps)` in and
 //! `y · std + mean` out, and leaves a feature type without an entry in
 //! `normalization_mapping` as it is — with ACT's default mapping, that is the F/T in
 //! `observation.environment_state` (type `ENV`).
@@ -20,6 +22,7 @@ use crate::act::{sinusoid_table, Act};
 use crate::checkpoint::Loaded;
 use crate::config::{ActConfig, BackboneNorm, ImageNorm};
 use crate::stats::{ActionFrame, MeanStd, NormStats};
+use schemas::preprocess::ActionConvention;
 use serde::Deserialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -29,6 +32,8 @@ pub const CONFIG: &str = "config.json";
 pub const WEIGHTS: &str = "model.safetensors";
 pub const PREPROCESSOR: &str = "policy_preprocessor.json";
 pub const POSTPROCESSOR: &str = "policy_postprocessor.json";
+/// What `lerobot-train` saves beside the policy: its whole training config.
+pub const TRAIN_CONFIG: &str = "train_config.json";
 
 /// The cameras the runner feeds, in its order, as LeRobot names them.
 pub const CAMERAS: [&str; 2] = ["observation.images.left", "observation.images.right"];
@@ -498,12 +503,32 @@ fn norm_stats(
             action,
             force,
             action_frame: ActionFrame::Absolute,
-            // A LeRobot checkpoint does not say how its dataset's actions were made; both
-            // conventions are joint goals the runner sends as servo_jp.
-            convention: Default::default(),
+            convention: convention(dir),
         },
         images,
     ))
+}
+
+/// What the dataset's action was (`host build --action`), as far as the checkpoint
+/// tells: `lerobot-train` saves its `train_config.json` beside the weights, whose
+/// `dataset.root` is the dataset, whose `meta/info.json` forceact wrote. Either
+/// convention is a joint goal the runner sends as servo_jp; this is for its record.
+fn convention(dir: &Path) -> ActionConvention {
+    let read = |p: PathBuf| -> Option<serde_json::Value> {
+        serde_json::from_slice(&std::fs::read(p).ok()?).ok()
+    };
+    let found = read(dir.join(TRAIN_CONFIG))
+        .and_then(|t| t["dataset"]["root"].as_str().map(PathBuf::from))
+        .and_then(|root| read(root.join("meta/info.json")))
+        .and_then(|i| ActionConvention::parse(i["forceact"]["action"].as_str()?));
+    found.unwrap_or_else(|| {
+        tracing::warn!(
+            "{}: no train_config.json naming a forceact dataset; its action convention is \
+             taken as next-measured (either is a joint goal sent as servo_jp)",
+            dir.display()
+        );
+        ActionConvention::default()
+    })
 }
 
 /// Our variable names for one LeRobot state-dict entry (its `model.` prefix removed),
@@ -688,5 +713,21 @@ mod tests {
             ["latent_proj.weight"]
         );
         assert!(translate("head.weight").is_none());
+    }
+
+    #[test]
+    fn the_convention_comes_from_the_dataset_train_config_names() {
+        let d = tempfile::tempdir().unwrap();
+        assert_eq!(convention(d.path()), ActionConvention::NextMeasured);
+        let ds = d.path().join("ds");
+        std::fs::create_dir_all(ds.join("meta")).unwrap();
+        std::fs::write(
+            ds.join("meta/info.json"),
+            r#"{"forceact": {"action": "setpoint"}}"#,
+        )
+        .unwrap();
+        let cfg = serde_json::json!({"dataset": {"repo_id": "forceact/x", "root": ds}});
+        std::fs::write(d.path().join(TRAIN_CONFIG), cfg.to_string()).unwrap();
+        assert_eq!(convention(d.path()), ActionConvention::Setpoint);
     }
 }
