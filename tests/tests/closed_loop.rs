@@ -210,8 +210,10 @@ fn a_lerobot_trained_act_serves_a_judged_rollout() {
     }
     let work = tempfile::tempdir().unwrap();
     let demo = format!("lrdemo{}", std::process::id());
+    // The whole preparation holds the rig lock: LeRobot's training (two torch threads)
+    // beside another test's debug-build rig starves it as the model load below did.
+    let rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
     {
-        let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
         let daq = Command::new(DAQ)
             .args([
                 "record",
@@ -281,6 +283,7 @@ fn a_lerobot_trained_act_serves_a_judged_rollout() {
         l.config.chunk_size as usize,
         (l.config.image_width as u32, l.config.image_height as u32),
     );
+    drop(rig);
     rollouts_judged("rolllr", "streamer", 1, move |_, _| served);
 }
 
