@@ -14,6 +14,8 @@ Checked with LeRobot's own classes (no re-implementation of its reader):
 * camera frames decoded by LeRobot (torchcodec) equal the raw frames of the same rows
   in the ACT HDF5 files within the codec's tolerance, in the first and the last episode
   of the video file (so `from_timestamp` is right).
+* every MP4 has a key frame at least every GOP (`forceact.video.g`) frames, as PyAV
+  demuxes it: LeRobot seeks to the key frame before a row's timestamp.
 * `meta.stats` holds mean/std/min/max/count and the quantiles for every feature.
 Prints `check_lerobot_v3: ok` and the measured frame error; exits non-zero otherwise.
 """
@@ -22,6 +24,7 @@ import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import av  # noqa: E402
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -118,6 +121,19 @@ def main():
     if worst > 0.25 * max(theirs) + 0.002:
         fail(f"decoded frames differ from the source by up to {max(ours):.4f}; LeRobot's own "
              f"encoding of the same frames by up to {max(theirs):.4f}")
+
+    # Seekable as LeRobot's own files are: a key frame (a sync sample) every GOP (`g`)
+    # frames of each episode, read by PyAV from the MP4 (LeRobot's random-access reads
+    # seek to the key frame before a row's timestamp).
+    for c in cams:
+        g = int(meta.info["forceact"]["video"]["g"])
+        for path in sorted(set(meta.get_video_file_path(e, c) for e in range(ds.num_episodes))):
+            with av.open(os.path.join(root, path)) as f:
+                keys = [bool(p.is_keyframe) for p in f.demux(f.streams.video[0]) if p.size]
+            gaps = np.diff(np.flatnonzero(keys))
+            if len(keys) > g and (len(gaps) == 0 or gaps.max() > g):
+                fail(f"{path}: key frames up to {gaps.max() if len(gaps) else len(keys)} frames apart "
+                     f"({sum(keys)} of {len(keys)}), the GOP is {g}")
 
     for k in cams + ["observation.state", "action", "observation.force"]:
         st = meta.stats[k]

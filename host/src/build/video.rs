@@ -152,8 +152,12 @@ impl ClipEncoder {
         enc.set_format(Pixel::YUV420P);
         enc.set_time_base(ff::Rational(1, self.fps as i32));
         enc.set_frame_rate(Some(ff::Rational(self.fps as i32, 1)));
-        // MP4 keeps the sequence header in the sample description (av1C / avcC).
-        enc.set_flags(ff::codec::Flags::GLOBAL_HEADER);
+        // MP4 keeps the sequence header in the sample description (av1C / avcC). A
+        // closed GOP makes every GOP start on a key frame (a sync sample, where a reader
+        // can seek): FFmpeg 5.1's SVT-AV1 wrapper otherwise asks for open-GOP forward
+        // key frames, and the file had one key frame per episode (LeRobot's own
+        // encoder, on PyAV's newer FFmpeg, writes one every `g` frames).
+        enc.set_flags(ff::codec::Flags::GLOBAL_HEADER | ff::codec::Flags::CLOSED_GOP);
         let mut d = ff::Dictionary::new();
         d.set("crf", &o.crf.to_string());
         d.set("g", &o.gop.to_string());
@@ -452,7 +456,7 @@ mod tests {
     }
 
     /// Two clips in one file: the second starts at the first's length, and both begin
-    /// with a key frame (each clip decodes on its own).
+    /// with a key frame (each clip decodes on its own) and have one every GOP.
     #[test]
     fn clips_append_in_order_each_from_a_key_frame() {
         let dir = std::env::temp_dir().join(format!("forceact-video-{}", std::process::id()));
@@ -465,7 +469,10 @@ mod tests {
             }
             let c = e.finish().unwrap();
             assert_eq!(c.frames, n);
-            assert!(c.packets[0].is_key(), "a clip starts with a key frame");
+            // A key frame every `gop` (2) frames, as LeRobot's encoder writes them.
+            let keys: Vec<bool> = c.packets.iter().map(|p| p.is_key()).collect();
+            let want: Vec<bool> = (0..n).map(|k| k % 2 == 0).collect();
+            assert_eq!(keys, want, "key frames of a {n}-frame clip at GOP 2");
             clips.push(c);
         }
         let mut f = Mp4File::create(&path, &clips[0], 30).unwrap();
