@@ -8,7 +8,7 @@ use clap::{Args, Parser, Subcommand};
 use host::build::{BuildOpts, Format, Vcodec, VideoOpts};
 use host::check::Expect;
 use schemas::latency::Source;
-use schemas::preprocess::{ActionConvention, FtWindow, PreprocessConfig};
+use schemas::preprocess::{ActionConvention, Arms, FtWindow, PreprocessConfig};
 use schemas::recording::Label;
 
 /// The data engineer's tool for forceact recordings (MCAP, ros2 profile).
@@ -93,11 +93,14 @@ enum Cmd {
     ///   observation.images.left/right (video)  -> /observations/images/left/right (RGB)
     ///   timestamp                              -> /observations/t_ns (ns from the
     ///                                             episode's first frame)
+    /// (state, velocity and action: 7 instead of 14 for one arm, `host build --arms`)
     ///
     /// Every episode is kept, failures too, as `host build` keeps them (--success-only
     /// drops them). The attributes (action convention, F/T window, ...) come from
     /// info.json's forceact block; a dataset without it gets `unknown` ones and a
-    /// warning: give --action so that `policy train` accepts it.
+    /// warning: give --action so that `policy train` accepts it. The arms (the `arms`
+    /// attribute) are forceact.arms; without it, 14 values are both arms and 7 need
+    /// --arms psm1 or --arms psm2.
     ///
     /// Exit status 0 when every episode converted, 2 otherwise; a missing or misshaped
     /// key is named, with what the dataset has instead.
@@ -194,6 +197,11 @@ struct ConvertArgs {
     /// `setpoint` (the commanded joints). Refused if it contradicts the dataset.
     #[arg(long, value_parser = ["next-measured", "setpoint"])]
     action: Option<String>,
+    /// Which arms the dataset's state and action hold, when info.json does not say (no
+    /// forceact.arms): a 7-wide dataset needs psm1 or psm2 (a 14-wide one is taken as
+    /// both). Refused if it contradicts the dataset.
+    #[arg(long, value_parser = ["both", "psm1", "psm2"])]
+    arms: Option<String>,
     /// Only episodes labelled success (forceact/label), as `host build --success-only`.
     #[arg(long)]
     success_only: bool,
@@ -229,6 +237,14 @@ struct BuildArgs {
     /// were commanded, as ALOHA and most dVRK projects use).
     #[arg(long, default_value = "next-measured", value_parser = ["next-measured", "setpoint"])]
     action: String,
+    /// Which arms' joints the state, velocity and action hold: `both` (14 values, PSM1
+    /// then PSM2; the paper's), `psm1` or `psm2` (7 values, that arm alone). Use one arm
+    /// when only one moves (the sim's expert drives PSM1, and many tasks use one PSM):
+    /// the policy then neither sees nor commands the idle arm. A rig with one PSM needs
+    /// psm1 or psm2, as does a recording in which one arm's joints are missing. Written
+    /// into the dataset as `arms` (ACT attribute, LeRobot info.json forceact.arms).
+    #[arg(long, default_value = "both", value_parser = ["both", "psm1", "psm2"])]
+    arms: String,
     /// A device's latency, SOURCE=MS (SOURCE: ft, psm1, psm2 or camera; repeat for
     /// more), used instead of the one the recording says daq took off its stamps (the
     /// rig file's `latency_ms`): the device's samples move by the difference before
@@ -506,6 +522,11 @@ fn parse_latency(s: &str) -> std::result::Result<(Source, u64), String> {
     schemas::latency::parse_override(s).map_err(|e| e.to_string())
 }
 
+/// `--arms` (clap has checked the value already).
+fn parse_arms(s: &str) -> Result<Arms> {
+    Arms::parse(s).with_context(|| format!("--arms {s:?}: use both, psm1 or psm2"))
+}
+
 /// The build's options from its arguments.
 fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
     let ft_window = FtWindow::parse(&a.ft_window)
@@ -532,6 +553,7 @@ fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
         preprocess: PreprocessConfig {
             ft_window,
             stereo_tolerance_ns: (a.stereo_tolerance_ms * 1e6) as u64,
+            arms: parse_arms(&a.arms)?,
         },
         action: ActionConvention::parse(&a.action).context("--action")?,
         latency: a.latency,
@@ -618,6 +640,7 @@ fn convert(a: ConvertArgs) -> Result<ExitCode> {
             .as_deref()
             .map(|s| ActionConvention::parse(s).context("--action"))
             .transpose()?,
+        arms: a.arms.as_deref().map(parse_arms).transpose()?,
         act_sim: a.act_sim,
         success_only: a.success_only,
         progress: !a.quiet,

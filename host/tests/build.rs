@@ -9,7 +9,9 @@ use std::sync::{RwLock, RwLockReadGuard};
 
 use host::build::{build, BuildOpts, Format};
 use host::synth::{self, SynthSpec};
-use schemas::preprocess::{observations_batch, observations_streamed, FtWindow, PreprocessConfig};
+use schemas::preprocess::{
+    observations_batch, observations_streamed, Arms, FtWindow, PreprocessConfig,
+};
 use schemas::recording::Label;
 use schemas::Topic;
 
@@ -41,6 +43,7 @@ fn opts(inputs: Vec<PathBuf>, out: &Path, w: FtWindow) -> BuildOpts {
         preprocess: PreprocessConfig {
             ft_window: w,
             stereo_tolerance_ns: 10_000_000,
+            ..PreprocessConfig::default()
         },
         // The synthetic frames are 32x24, under SVT-AV1's 64x64 minimum: H.264 here, AV1
         // in the LeRobot load test (64x64 frames).
@@ -501,7 +504,8 @@ fn python_opens_act_and_lerobot_v21() {
 
 /// LeRobot v3.0 with AV1 video, opened by the real `lerobot` package (PyPI, in the
 /// `.venv-lerobot` that scripts/setup makes): item 0, a 100-action chunk, decoded frames
-/// against the ACT file's raw frames, statistics, and failures kept in their own split.
+/// against the ACT file's raw frames, statistics, and failures kept in their own split;
+/// and a `--arms psm1` build of the same recordings, 7 wide.
 #[test]
 fn lerobot_itself_loads_v3_with_video() {
     let _spawning = SPAWN.write().unwrap_or_else(|e| e.into_inner());
@@ -578,6 +582,23 @@ fn lerobot_itself_loads_v3_with_video() {
     for l in text.lines().filter(|l| l.starts_with("lerobot ACT")) {
         println!("{l}");
     }
+    // A one-arm build of the same session (`--arms psm1`): 7-wide state and action.
+    let one = dir.path().join("ds-psm1");
+    o.out = one.clone();
+    o.preprocess.arms = Arms::Psm1;
+    assert_eq!(build(&o).unwrap().converted, 5);
+    let text = run_python(
+        std::process::Command::new(&py)
+            .arg(root.join("tests/python/check_lerobot_v3.py"))
+            .arg(one.join("lerobot"))
+            .arg(one.join("act"))
+            .arg("5")
+            .env("SVT_LOG", "2"),
+    );
+    assert!(
+        text.contains("arms psm1") && text.contains("check_lerobot_v3: ok"),
+        "{text}"
+    );
 }
 
 /// `host merge` of `--shard i/n` builds writes the very bytes of one build of the whole
@@ -880,4 +901,356 @@ fn loose_files_are_filtered_by_the_label_in_their_summary() {
         "{:#?}",
         s.outcomes
     );
+}
+
+fn str_attr(f: &hdf5::File, name: &str) -> String {
+    let v: hdf5::types::VarLenUnicode = f
+        .attr(name)
+        .unwrap_or_else(|e| panic!("attribute {name}: {e}"))
+        .read_scalar()
+        .unwrap();
+    v.as_str().to_owned()
+}
+
+fn json(p: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+        .unwrap()
+}
+
+/// Each row's `cols` of `v`'s rows of `d` values.
+fn columns(v: &[f32], d: usize, cols: std::ops::Range<usize>) -> Vec<f32> {
+    v.chunks_exact(d)
+        .flat_map(|r| r[cols.clone()].iter().copied())
+        .collect()
+}
+
+/// A JSON array's `cols` (per-dimension statistics).
+fn json_cols(v: &serde_json::Value, cols: std::ops::Range<usize>) -> serde_json::Value {
+    serde_json::Value::Array(v.as_array().expect("an array")[cols].to_vec())
+}
+
+/// A vector column of a parquet file: (values per row, every value in row order).
+fn parquet_vectors(path: &Path, name: &str) -> (usize, Vec<f32>) {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::Float32Type;
+    let f = std::fs::File::open(path).unwrap();
+    let r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+        .unwrap()
+        .build()
+        .unwrap();
+    let (mut width, mut out) = (0, Vec::new());
+    for b in r {
+        let b = b.unwrap();
+        let l = b
+            .column_by_name(name)
+            .unwrap_or_else(|| panic!("{}: no {name}", path.display()))
+            .as_fixed_size_list();
+        width = l.value_length() as usize;
+        out.extend(l.values().as_primitive::<Float32Type>().values().iter());
+    }
+    (width, out)
+}
+
+/// An ACT file's rows and attribute: qpos, qvel, action (width, values), force, t_ns,
+/// both cameras' pixels, `arms`.
+struct ActFile {
+    width: usize,
+    qpos: Vec<f32>,
+    qvel: Vec<f32>,
+    action: Vec<f32>,
+    rest: (Vec<f32>, Vec<u64>, Vec<u8>, Vec<u8>),
+    arms: String,
+}
+
+fn act_file(p: &Path) -> ActFile {
+    let f = hdf5::File::open(p).unwrap();
+    let q = f.dataset("observations/qpos").unwrap();
+    let width = q.shape()[1];
+    for name in ["observations/qvel", "action"] {
+        assert_eq!(f.dataset(name).unwrap().shape()[1], width, "{name}");
+    }
+    ActFile {
+        width,
+        qpos: q.read_raw().unwrap(),
+        qvel: f.dataset("observations/qvel").unwrap().read_raw().unwrap(),
+        action: f.dataset("action").unwrap().read_raw().unwrap(),
+        rest: (
+            f.dataset("observations/force").unwrap().read_raw().unwrap(),
+            f.dataset("observations/t_ns").unwrap().read_raw().unwrap(),
+            f.dataset("observations/images/left")
+                .unwrap()
+                .read_raw()
+                .unwrap(),
+            f.dataset("observations/images/right")
+                .unwrap()
+                .read_raw()
+                .unwrap(),
+        ),
+        arms: str_attr(&f, "arms"),
+    }
+}
+
+/// `--arms psm1` and `--arms psm2` on the recordings of a `--arms both` build: every
+/// output (ACT files, dataset_stats.json, LeRobot v3.0 data and statistics, v2.1 data)
+/// holds exactly that arm's columns of the both build's state, velocity and action, 7
+/// wide, with the same rows, F/T and images; the metadata says which arm. Shards of a
+/// one-arm build merge into the single build's bytes; shards of different arms do not
+/// merge.
+#[test]
+fn one_arm_builds_hold_that_arms_columns_of_the_both_build() {
+    let _g = no_spawn();
+    let dir = tempfile::tempdir().unwrap();
+    let specs: Vec<SynthSpec> = (0..2).map(|i| spec(i, Label::Success)).collect();
+    let sess = synth::write_session(dir.path(), "s1", &specs).unwrap();
+    let mk = |name: &str, arms: Arms, format: Format, shard: Option<(usize, usize)>| {
+        let out = dir.path().join(name);
+        let mut o = opts(vec![sess.clone()], &out, FtWindow::Seconds(0.05));
+        o.preprocess.arms = arms;
+        o.format = format;
+        o.shard = shard;
+        let s = build(&o).unwrap();
+        assert_eq!(s.failed, 0, "{:#?}", s.outcomes);
+        out
+    };
+    let both = mk("both", Arms::Both, Format::Both, None);
+    let info_both = json(&both.join("lerobot/meta/info.json"));
+    assert_eq!(info_both["forceact"]["arms"], "both");
+    let stats_both = json(&both.join("lerobot/meta/stats.json"));
+    let act_stats_both = json(&both.join("act/dataset_stats.json"));
+    let data = "lerobot/data/chunk-000/file-000.parquet";
+    for arms in [Arms::Psm1, Arms::Psm2] {
+        let name = arms.as_str();
+        let cols = arms.columns();
+        let one = mk(name, arms, Format::Both, None);
+        // ACT: each file's rows are the both file's columns.
+        for ep in 0..2 {
+            let f = format!("act/episode_{ep}.hdf5");
+            let (a, b) = (act_file(&both.join(&f)), act_file(&one.join(&f)));
+            assert_eq!((a.width, a.arms.as_str()), (14, "both"), "{f}");
+            assert_eq!((b.width, b.arms.as_str()), (7, name), "{name} {f}");
+            // The arms differ, so the wrong columns would not pass.
+            assert_ne!(columns(&a.qpos, 14, 0..7), columns(&a.qpos, 14, 7..14));
+            for (what, x, y) in [
+                ("qpos", &a.qpos, &b.qpos),
+                ("qvel", &a.qvel, &b.qvel),
+                ("action", &a.action, &b.action),
+            ] {
+                assert!(!y.is_empty());
+                assert!(
+                    columns(x, 14, cols.clone()) == *y,
+                    "{name} {f}: {what} is not columns {cols:?} of the both build's"
+                );
+            }
+            assert!(a.rest == b.rest, "{name} {f}: force, t_ns or images differ");
+        }
+        // dataset_stats.json: per-dimension, so the both build's entries of the arm.
+        let st = json(&one.join("act/dataset_stats.json"));
+        for k in [
+            "qpos_mean",
+            "qpos_std",
+            "action_mean",
+            "action_std",
+            "example_qpos",
+        ] {
+            assert_eq!(st[k].as_array().unwrap().len(), 7, "{name} {k}");
+            assert_eq!(st[k], json_cols(&act_stats_both[k], cols.clone()), "{k}");
+        }
+        for k in ["force_mean", "force_std", "frames", "episodes"] {
+            assert_eq!(st[k], act_stats_both[k], "{name} {k}");
+        }
+        // LeRobot v3.0 data: the same columns, 7 wide.
+        for feat in ["observation.state", "observation.velocity", "action"] {
+            let (wa, va) = parquet_vectors(&both.join(data), feat);
+            let (wb, vb) = parquet_vectors(&one.join(data), feat);
+            assert_eq!((wa, wb), (14, 7), "{name} {feat}");
+            assert!(
+                columns(&va, 14, cols.clone()) == vb,
+                "{name}: {feat} is not columns {cols:?} of the both build's"
+            );
+        }
+        assert_eq!(
+            parquet_vectors(&both.join(data), "observation.force"),
+            parquet_vectors(&one.join(data), "observation.force")
+        );
+        // info.json: shapes, names, forceact.arms; nothing else of forceact differs.
+        let info = json(&one.join("lerobot/meta/info.json"));
+        assert_eq!(info["forceact"]["arms"], name);
+        let mut fa = info["forceact"].clone();
+        fa["arms"] = "both".into();
+        assert_eq!(fa, info_both["forceact"]);
+        let stats = json(&one.join("lerobot/meta/stats.json"));
+        for feat in ["observation.state", "observation.velocity", "action"] {
+            let (fb, fo) = (&info_both["features"][feat], &info["features"][feat]);
+            assert_eq!(fo["shape"], serde_json::json!([7]), "{name} {feat}");
+            assert_eq!(fo["names"], json_cols(&fb["names"], cols.clone()), "{feat}");
+            assert!(fo["names"][0].as_str().unwrap().starts_with(name));
+            for s in ["mean", "std", "min", "max", "q01", "q50", "q99"] {
+                assert_eq!(
+                    stats[feat][s],
+                    json_cols(&stats_both[feat][s], cols.clone()),
+                    "{name} stats {feat} {s}"
+                );
+            }
+        }
+        let card = std::fs::read_to_string(one.join("lerobot/README.md")).unwrap();
+        assert!(
+            card.contains(&format!("(`forceact.arms`: `{name}`), 7 values")),
+            "{card}"
+        );
+    }
+    let card = std::fs::read_to_string(both.join("lerobot/README.md")).unwrap();
+    assert!(
+        card.contains("(`forceact.arms`: `both`), 14 values"),
+        "{card}"
+    );
+
+    // LeRobot v2.1 (`--format lerobot-v2.1 --arms psm2`): the same columns.
+    let v21 = mk("v21", Arms::Psm2, Format::LerobotV21, None);
+    let info = json(&v21.join("lerobot/meta/info.json"));
+    assert_eq!(info["forceact"]["arms"], "psm2");
+    assert_eq!(info["features"]["action"]["shape"], serde_json::json!([7]));
+    for ep in 0..2 {
+        let a = act_file(&both.join(format!("act/episode_{ep}.hdf5")));
+        let p = v21.join(format!("lerobot/data/chunk-000/episode_{ep:06}.parquet"));
+        for (feat, x) in [("observation.state", &a.qpos), ("action", &a.action)] {
+            let (w, v) = parquet_vectors(&p, feat);
+            assert_eq!(w, 7);
+            assert!(columns(x, 14, 7..14) == v, "v2.1 episode {ep}: {feat}");
+        }
+    }
+    let ep_stats = std::fs::read_to_string(v21.join("lerobot/meta/episodes_stats.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(ep_stats.lines().next().unwrap()).unwrap();
+    assert_eq!(
+        first["stats"]["observation.state"]["mean"]
+            .as_array()
+            .unwrap()
+            .len(),
+        7
+    );
+
+    // host merge: one-arm shards give the one-arm build's bytes; mixed arms are refused.
+    let lr = |name: &str, arms, k| mk(name, arms, Format::Lerobot, Some((k, 2)));
+    let (p0, p1) = (lr("p0", Arms::Psm1, 0), lr("p1", Arms::Psm1, 1));
+    let merged = dir.path().join("merged");
+    host::build::merge(&[p1.clone(), p0.clone()], &merged).unwrap();
+    let (a, b) = (
+        tree(&dir.path().join("psm1/lerobot")),
+        tree(&merged.join("lerobot")),
+    );
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            x == y,
+            "{}: merged differs from the single build",
+            x.0.display()
+        );
+    }
+    let b1 = lr("b1", Arms::Both, 1);
+    let e = host::build::merge(&[p0, b1], &dir.path().join("mixed")).unwrap_err();
+    let e = format!("{e:#}");
+    assert!(
+        e.contains("--arms both") && e.contains("--arms psm1") && e.contains("b1"),
+        "{e}"
+    );
+}
+
+/// A recording without PSM2's joints (a rig with one PSM): `--arms both` (the default)
+/// and `--arms psm2` refuse it naming the missing arm's topic and `--arms psm1`, which
+/// builds it, each row the formula's PSM1 joints. Through the binary too. A PSM2 stream
+/// that stopped refuses a both build only.
+#[test]
+fn a_missing_arm_is_named_with_the_arms_that_build() {
+    let _spawning = SPAWN.write().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("one_psm.mcap");
+    let s = SynthSpec {
+        omit: vec![Topic::Psm2MeasuredJs],
+        ..spec(0, Label::Success)
+    };
+    synth::write_episode(&file, &s).unwrap();
+    let w = FtWindow::Seconds(0.05);
+    for arms in [Arms::Both, Arms::Psm2] {
+        let mut o = opts(vec![file.clone()], &dir.path().join(arms.as_str()), w);
+        o.preprocess.arms = arms;
+        let sum = build(&o).unwrap();
+        assert_eq!((sum.converted, sum.failed), (0, 1));
+        let e = sum.outcomes[0].error.clone().unwrap();
+        for want in [
+            "one_psm.mcap",
+            "no PSM2 joints (/psm2/measured_js)",
+            &format!("--arms {} needs", arms.as_str()),
+            "build it with --arms psm1",
+        ] {
+            assert!(e.contains(want), "{want:?} not in {e}");
+        }
+    }
+    let out = dir.path().join("psm1");
+    let mut o = opts(vec![file.clone()], &out, w);
+    o.preprocess.arms = Arms::Psm1;
+    let sum = build(&o).unwrap();
+    assert_eq!(sum.converted, 1, "{:?}", sum.outcomes);
+    // The times are the full recording's: the formula's rows, PSM1's columns.
+    let rows = expected(&s, w, 10_000_000);
+    let a = act_file(&out.join("act/episode_0.hdf5"));
+    assert_eq!(
+        (a.width, a.arms.as_str(), a.rest.1.len()),
+        (7, "psm1", rows.len())
+    );
+    for (k, r) in rows.iter().enumerate() {
+        assert_eq!(a.rest.1[k], r.t, "row {k} time");
+        for i in 0..7 {
+            close(a.qpos[k * 7 + i], r.qpos[i], "qpos", k);
+            close(a.qvel[k * 7 + i], r.qvel[i], "qvel", k);
+            close(a.action[k * 7 + i], r.action[i], "action", k);
+        }
+    }
+
+    // PSM2 stopped mid-episode: its stale joints refuse a both build, not a PSM1 one.
+    let stopped = dir.path().join("psm2_stopped.mcap");
+    synth::write_episode(
+        &stopped,
+        &SynthSpec {
+            stop_at_s: vec![(Topic::Psm2MeasuredJs, 1.0)],
+            ..spec(1, Label::Success)
+        },
+    )
+    .unwrap();
+    for (arms, converted) in [(Arms::Both, 0), (Arms::Psm1, 1)] {
+        let out = dir.path().join(format!("stopped-{}", arms.as_str()));
+        let mut o = opts(vec![stopped.clone()], &out, w);
+        o.preprocess.arms = arms;
+        let sum = build(&o).unwrap();
+        assert_eq!(sum.converted, converted, "{arms:?}: {:?}", sum.outcomes);
+        if converted == 0 {
+            let e = sum.outcomes[0].error.clone().unwrap();
+            assert!(e.contains("/psm2/measured_js: covers"), "{e}");
+        }
+    }
+
+    // The binary: refused (exit 1) by default, built with --arms psm1.
+    let host = |args: &[&str], out: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_host"))
+            .arg("build")
+            .arg(&file)
+            .arg("--out")
+            .arg(out)
+            .args(["--format", "act", "--quiet"])
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let o = host(&[], &dir.path().join("cli-both"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("build it with --arms psm1"), "{err}");
+    let cli = dir.path().join("cli-psm1");
+    let o = host(&["--arms", "psm1"], &cli);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = hdf5::File::open(cli.join("act/episode_0.hdf5")).unwrap();
+    assert_eq!(str_attr(&f, "arms"), "psm1");
+    drop(f);
+    let o = host(&["--arms", "psm3"], &dir.path().join("cli-bad"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("[possible values: both, psm1, psm2]"), "{err}");
 }

@@ -15,7 +15,7 @@ use std::sync::{RwLock, RwLockReadGuard};
 use host::build::video_decode::ClipFrames;
 use host::build::{build, lerobot_to_act, BuildOpts, ConvertOpts, Format};
 use host::synth::{self, SynthSpec};
-use schemas::preprocess::ActionConvention;
+use schemas::preprocess::{ActionConvention, Arms};
 use schemas::recording::Label;
 
 /// As in `build.rs`: HDF5 files are opened without close-on-exec and flock'ed, so a child
@@ -50,6 +50,11 @@ fn built(dir: &Path) -> PathBuf {
 }
 
 fn built_for(dir: &Path, durations: [f64; 3]) -> PathBuf {
+    built_with(dir, durations, Arms::Both)
+}
+
+/// [`built_for`] with `--arms arms`.
+fn built_with(dir: &Path, durations: [f64; 3], arms: Arms) -> PathBuf {
     let specs: Vec<SynthSpec> = (0..3)
         .map(|i| SynthSpec {
             episode: i,
@@ -69,11 +74,12 @@ fn built_for(dir: &Path, durations: [f64; 3]) -> PathBuf {
         .collect();
     let sess = synth::write_session(dir, "s1", &specs).unwrap();
     let out = dir.join("ds");
-    let o = BuildOpts {
+    let mut o = BuildOpts {
         format: Format::Both,
         progress: false,
         ..BuildOpts::new(vec![sess], out.clone())
     };
+    o.preprocess.arms = arms;
     let s = build(&o).unwrap();
     assert_eq!(s.converted, 3, "{:#?}", s.outcomes);
     out
@@ -213,6 +219,7 @@ fn converted_v3_equals_the_direct_act_build() {
         for a in [
             "action_convention",
             "action",
+            "arms",
             "observation_convention",
             "ft_window",
             "source",
@@ -220,6 +227,7 @@ fn converted_v3_equals_the_direct_act_build() {
         ] {
             assert_eq!(str_attr(&d, a), str_attr(&c, a), "{source}: attribute {a}");
         }
+        assert_eq!(str_attr(&c, "arms"), "both");
         assert!(str_attr(&c, "t_ns_convention").contains("first frame"));
         // t_ns: the left frames' log_time in the build; ns from the first frame at
         // 1/fps here (LeRobot keeps only frame_index / fps). The synthetic camera runs
@@ -388,6 +396,8 @@ fn a_foreign_dataset_converts_with_unknowns_marked() {
         }
         let (shape, qvel) = f32s(&c, "observations/qvel");
         assert_eq!(shape[1], 14);
+        // 14 wide and no forceact.arms: both arms.
+        assert_eq!(str_attr(&c, "arms"), "both");
         assert!(qvel.iter().all(|v| *v == 0.0));
         assert_eq!(
             f32s(&c, "observations/force"),
@@ -412,6 +422,76 @@ fn a_foreign_dataset_converts_with_unknowns_marked() {
     };
     let e = lerobot_to_act(&o).unwrap_err();
     assert!(format!("{e:#}").contains("next-measured"), "{e:#}");
+}
+
+/// A one-arm build (`--arms psm2`) converts back to its own ACT files: the same layout
+/// (7-wide qpos, qvel, action), rows bit for bit, `arms` = psm2, 7-wide statistics.
+/// Without forceact.arms the 7-wide dataset is refused, naming the widths and `--arms`,
+/// until `--arms` says which arm; `--arms` cannot contradict forceact.arms.
+#[test]
+fn a_one_arm_dataset_converts_to_one_arm_act_files() {
+    let _g = no_spawn();
+    let dir = tempfile::tempdir().unwrap();
+    let ds = built_with(dir.path(), [1.2, 1.0, 1.4], Arms::Psm2);
+    let out = dir.path().join("conv");
+    let s = lerobot_to_act(&quiet(ds.join("lerobot"), out.clone())).unwrap();
+    assert!(s.warnings.is_empty(), "{:?}", s.warnings);
+    let direct = by_source(&ds.join("act"));
+    let conv = by_source(&out.join("act"));
+    assert_eq!(direct.len(), 3);
+    assert_eq!(
+        direct.keys().collect::<Vec<_>>(),
+        conv.keys().collect::<Vec<_>>()
+    );
+    for (source, dp) in &direct {
+        let d = hdf5::File::open(dp).unwrap();
+        let c = hdf5::File::open(&conv[source]).unwrap();
+        assert_eq!(layout(&d), layout(&c), "{source}");
+        for name in ["observations/qpos", "observations/qvel", "action"] {
+            let (shape, v) = f32s(&c, name);
+            assert_eq!(shape[1], 7, "{source}: {name}");
+            assert_eq!((shape, v), f32s(&d, name), "{source}: {name}");
+        }
+        assert_eq!(str_attr(&d, "arms"), "psm2");
+        assert_eq!(str_attr(&c, "arms"), "psm2");
+    }
+    let st: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("act/dataset_stats.json")).unwrap())
+            .unwrap();
+    for k in ["qpos_mean", "qpos_std", "action_mean", "action_std"] {
+        assert_eq!(st[k].as_array().unwrap().len(), 7, "{k}");
+    }
+
+    // A foreign one-arm dataset (no forceact.arms): which arm is unknown.
+    let foreign = dir.path().join("foreign");
+    copy_dir(&ds.join("lerobot"), &foreign);
+    edit_info(&foreign, |info| {
+        info["forceact"].as_object_mut().unwrap().remove("arms");
+    });
+    let e = lerobot_to_act(&quiet(foreign.clone(), dir.path().join("unknown"))).unwrap_err();
+    let e = format!("{e:#}");
+    for want in [
+        "observation.state has shape [7] and action [7]",
+        "does not say which arm",
+        "--arms psm1 or --arms psm2",
+    ] {
+        assert!(e.contains(want), "{want:?} not in {e}");
+    }
+    assert!(!dir.path().join("unknown/act").exists());
+    let o = ConvertOpts {
+        arms: Some(Arms::Psm2),
+        ..quiet(foreign, dir.path().join("declared"))
+    };
+    lerobot_to_act(&o).unwrap();
+    let f = hdf5::File::open(dir.path().join("declared/act/episode_0.hdf5")).unwrap();
+    assert_eq!(str_attr(&f, "arms"), "psm2");
+    // --arms against the dataset's own forceact.arms.
+    let o = ConvertOpts {
+        arms: Some(Arms::Psm1),
+        ..quiet(ds.join("lerobot"), dir.path().join("contradicts"))
+    };
+    let e = format!("{:#}", lerobot_to_act(&o).unwrap_err());
+    assert!(e.contains("--arms psm1") && e.contains("hold psm2"), "{e}");
 }
 
 /// Through the binary: a dataset without `observation.state`, and one with a misshaped

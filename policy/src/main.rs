@@ -513,6 +513,7 @@ fn main() -> Result<()> {
                 ft_window: schemas::preprocess::FtWindow::parse(&ft_window)
                     .with_context(|| format!("--ft-window {ft_window}: use 50ms, 0.05s or 40"))?,
                 stereo_tolerance_ns: (stereo_tolerance_ms * 1e6) as u64,
+                ..Default::default()
             };
             let rep = policy::parity::check(&recording, &episode, pre, parse_hw(&image)?)?;
             println!("{}", serde_json::to_string_pretty(&rep)?);

@@ -22,7 +22,7 @@
 //!   each arm's joints are its last `JointState` with `t <= t_L`. No interpolation: a live
 //!   runner has no later sample to interpolate with, and the dataset must hold what the
 //!   runner will see. A left frame before the first F/T sample or the first joint sample
-//!   of either arm is dropped (counted as `warmup`).
+//!   of an arm the observation holds ([`Arms`]) is dropped (counted as `warmup`).
 //! * **Stereo pairing**: the right frame nearest in time to `t_L` (ties: the earlier one),
 //!   if `|t_R - t_L| <= tolerance`; otherwise the left frame is dropped (counted as
 //!   `unpaired`). Right frames paired with no left frame are counted as `unused_right`.
@@ -52,7 +52,7 @@ pub const QPOS_DIM: usize = 2 * PSM_JOINTS;
 pub const WRENCH_DIM: usize = 6;
 
 /// The action convention written into dataset metadata.
-pub const ACTION_CONVENTION: &str = "action[k] = follower measured joints (PSM1 1-6 + jaw, PSM2 1-6 + jaw) \
+pub const ACTION_CONVENTION: &str = "action[k] = follower measured joints (of each arm the dataset holds, PSM1 first: 1-6 + jaw) \
 sampled (last sample at or before) at the left-camera frame after frame k; the last frame is dropped";
 /// The observation convention written into dataset metadata.
 pub const OBSERVATION_CONVENTION: &str = "at each left-camera frame time t: joints = last JointState of each arm \
@@ -98,12 +98,75 @@ impl FtWindow {
     }
 }
 
+/// Which arms a dataset's state and action hold (`host build --arms`), and so which a
+/// policy trained on it sees and commands. The aligner waits only for these arms'
+/// joints: a rig with one PSM aligns with `Psm1` or `Psm2`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Arms {
+    /// PSM1 then PSM2: 14 values (the paper's).
+    #[default]
+    Both,
+    /// PSM1 only: 7 values.
+    Psm1,
+    /// PSM2 only: 7 values.
+    Psm2,
+}
+
+impl Arms {
+    /// The name in dataset metadata and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Arms::Both => "both",
+            Arms::Psm1 => "psm1",
+            Arms::Psm2 => "psm2",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "both" => Some(Arms::Both),
+            "psm1" => Some(Arms::Psm1),
+            "psm2" => Some(Arms::Psm2),
+            _ => None,
+        }
+    }
+
+    /// Whether arm slot `arm` (0 = PSM1, 1 = PSM2) is one of these.
+    pub fn has(self, arm: usize) -> bool {
+        match self {
+            Arms::Both => arm < 2,
+            Arms::Psm1 => arm == 0,
+            Arms::Psm2 => arm == 1,
+        }
+    }
+
+    /// Values of a state or action row: 7 per arm.
+    pub fn dim(self) -> usize {
+        self.columns().len()
+    }
+
+    /// Where this selection's values sit in a both-arms row of [`QPOS_DIM`] (one
+    /// contiguous range, since PSM1 comes first).
+    pub fn columns(self) -> std::ops::Range<usize> {
+        match self {
+            Arms::Both => 0..QPOS_DIM,
+            Arms::Psm1 => 0..PSM_JOINTS,
+            Arms::Psm2 => PSM_JOINTS..QPOS_DIM,
+        }
+    }
+}
+
 /// Settings of the preprocessing.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PreprocessConfig {
     pub ft_window: FtWindow,
     /// Largest |t_right - t_left| of a stereo pair, nanoseconds.
     pub stereo_tolerance_ns: u64,
+    /// The arms whose joints an observation needs. An arm left out is not waited for and
+    /// its slots in `qpos`/`qvel` (and the action) are 0; writers keep only
+    /// [`Arms::columns`].
+    pub arms: Arms,
 }
 
 impl Default for PreprocessConfig {
@@ -111,6 +174,7 @@ impl Default for PreprocessConfig {
         PreprocessConfig {
             ft_window: FtWindow::Seconds(0.05),
             stereo_tolerance_ns: 10_000_000,
+            arms: Arms::Both,
         }
     }
 }
@@ -174,7 +238,8 @@ pub struct Observation<I> {
 pub struct AlignStats {
     pub left_frames: u64,
     pub right_frames: u64,
-    /// Left frames before the first F/T sample or either arm's first joint sample.
+    /// Left frames before the first F/T sample or the first joint sample of an arm the
+    /// observation needs ([`PreprocessConfig::arms`]).
     pub warmup: u64,
     /// Left frames with no right frame within the tolerance.
     pub unpaired: u64,
@@ -289,7 +354,7 @@ pub enum ActionConvention {
 /// The setpoint convention written into dataset metadata.
 pub const SETPOINT_CONVENTION: &str =
     "action[k] = the arms' setpoints (setpoint_js: the last servo_jp each \
-arm accepted; PSM1 1-6 + jaw, PSM2 1-6 + jaw), last sample at or before left-camera frame k";
+arm accepted; of each arm the dataset holds, PSM1 first: 1-6 + jaw), last sample at or before left-camera frame k";
 
 impl ActionConvention {
     /// The name in dataset metadata and on the command line.
@@ -356,6 +421,9 @@ pub fn align_episode_with<I: Clone>(
         let mut q = [0.0; QPOS_DIM];
         let mut v = [0.0; QPOS_DIM];
         for (arm, js) in arms.into_iter().enumerate() {
+            if !cfg.arms.has(arm) {
+                continue;
+            }
             let i = js.partition_point(|j| j.t_ns <= t);
             joints_into(&mut q, &mut v, arm, js.get(i.checked_sub(1)?)?);
         }
@@ -416,6 +484,9 @@ pub fn observations_batch<I: Clone>(
         let mut qpos = [0.0; QPOS_DIM];
         let mut qvel = [0.0; QPOS_DIM];
         for (arm, js) in [&input.psm1, &input.psm2].into_iter().enumerate() {
+            if !cfg.arms.has(arm) {
+                continue;
+            }
             let i = js.partition_point(|j| j.t_ns <= t);
             if i == 0 {
                 stats.warmup += 1;
@@ -529,7 +600,9 @@ impl<I: Clone> StreamAligner<I> {
         let mut q = [0.0; QPOS_DIM];
         let mut v = [0.0; QPOS_DIM];
         for (arm, j) in self.joints.iter().enumerate() {
-            joints_into(&mut q, &mut v, arm, j.as_ref()?);
+            if self.cfg.arms.has(arm) {
+                joints_into(&mut q, &mut v, arm, j.as_ref()?);
+            }
         }
         Some((q, v, window_mean(self.window.iter())))
     }
@@ -775,6 +848,64 @@ mod tests {
                 assert!(bs.warmup >= 1);
             }
         }
+    }
+
+    /// One arm's observations are the both-arms ones with the other arm zeroed, and they
+    /// do not wait for the other arm: with PSM2 silent (a one-PSM rig), `Psm1` aligns
+    /// the same frames and `Both` none.
+    #[test]
+    fn one_arm_waits_only_for_its_arm() {
+        let both = PreprocessConfig::default();
+        let inp = input(true);
+        let full = align_episode(inp.clone(), &both);
+        for arms in [Arms::Psm1, Arms::Psm2] {
+            let cfg = PreprocessConfig { arms, ..both };
+            let one = align_episode(inp.clone(), &cfg);
+            // PSM2's first sample is 2 ms after PSM1's: different arms, different warmup.
+            assert!(!one.observations.is_empty());
+            let by_frame = |i: usize| full.observations.iter().position(|o| o.left_index == i);
+            for (o, a) in one.observations.iter().zip(&one.actions) {
+                let Some(k) = by_frame(o.left_index) else {
+                    continue;
+                };
+                // Kept columns as the both-arms row, the others zero.
+                let want = |full: &[f64; QPOS_DIM]| -> [f64; QPOS_DIM] {
+                    std::array::from_fn(|c| {
+                        if arms.columns().contains(&c) {
+                            full[c]
+                        } else {
+                            0.0
+                        }
+                    })
+                };
+                assert_eq!(o.qpos, want(&full.observations[k].qpos));
+                assert_eq!(*a, want(&full.actions[k]));
+            }
+            let (s, _) = observations_streamed(&inp, &cfg);
+            assert_eq!(observations_batch(&inp, &cfg).0, s, "{arms:?}");
+        }
+        let mut one_psm = inp.clone();
+        one_psm.psm2.clear();
+        let psm1 = PreprocessConfig {
+            arms: Arms::Psm1,
+            ..both
+        };
+        let (o1, _) = observations_batch(&one_psm, &psm1);
+        assert_eq!(o1, observations_batch(&inp, &psm1).0);
+        let (ob, sb) = observations_batch(&one_psm, &both);
+        assert!(ob.is_empty());
+        assert_eq!(sb.warmup, sb.left_frames);
+        assert_eq!(observations_streamed(&one_psm, &psm1).0, o1);
+    }
+
+    #[test]
+    fn arms_names_and_columns() {
+        for a in [Arms::Both, Arms::Psm1, Arms::Psm2] {
+            assert_eq!(Arms::parse(a.as_str()), Some(a));
+            assert_eq!(a.dim(), a.columns().len());
+        }
+        assert_eq!(Arms::Psm2.columns(), 7..14);
+        assert_eq!(Arms::parse("PSM1"), None);
     }
 
     #[test]

@@ -7,10 +7,12 @@ usage: check_lerobot_v3.py LEROBOT_DIR ACT_DIR EXPECTED_EPISODES
 Checked with LeRobot's own classes (no re-implementation of its reader):
 * `LeRobotDataset(repo_id, root=LEROBOT_DIR)` opens it offline: codebase v3.0, the
   expected episode and frame counts, features, fps, splits.
-* item 0 has every feature with its shape; `observation.environment_state` equals
-  `observation.force` (the F/T where LeRobot's ACT looks).
+* item 0 has every feature with its shape (state and action: 14 values, or 7 for the
+  one arm of `forceact.arms`, with as many names), its state is the ACT file's qpos row
+  0; `observation.environment_state` equals `observation.force` (the F/T where
+  LeRobot's ACT looks).
 * a 100-action chunk request (`delta_timestamps`, as ACT's `action_delta_indices`) gives
-  (100, 14) actions equal to the next rows and padding flagged past the episode's end.
+  (100, d) actions equal to the next rows and padding flagged past the episode's end.
 * camera frames decoded by LeRobot (torchcodec) equal the raw frames of the same rows
   in the ACT HDF5 files within the codec's tolerance, in the first and the last episode
   of the video file (so `from_timestamp` is right).
@@ -70,8 +72,14 @@ def main():
     if sum(eps["length"]) != ds.num_frames:
         fail(f"episode lengths sum to {sum(eps['length'])}, dataset has {ds.num_frames}")
 
+    arms = meta.info["forceact"].get("arms", "both")
+    dim = {"both": 14, "psm1": 7, "psm2": 7}[arms]
+    for k in ["observation.state", "observation.velocity", "action"]:
+        names = meta.features[k]["names"]
+        if len(names) != dim or (arms != "both" and not all(n.startswith(arms) for n in names)):
+            fail(f"{k} names {names} for arms {arms}")
     item = ds[0]
-    for k, shape in [("observation.state", (14,)), ("action", (14,)),
+    for k, shape in [("observation.state", (dim,)), ("action", (dim,)),
                      ("observation.force", (6,)), ("observation.environment_state", (6,))]:
         if tuple(item[k].shape) != shape:
             fail(f"item 0 {k} shape {tuple(item[k].shape)}")
@@ -83,6 +91,12 @@ def main():
             fail(f"item 0 {c} shape {tuple(item[c].shape)}, expected (3, {h}, {w})")
     if item["task"] != meta.tasks.index[0]:
         fail(f"task {item['task']!r}")
+    src0 = os.path.join(act_dir, f"episode_{eps['forceact/input_index'][0]}.hdf5")
+    with h5py.File(src0, "r") as f:
+        if f.attrs["arms"] != arms:
+            fail(f"{src0}: arms {f.attrs['arms']!r}, the dataset's {arms!r}")
+        if not np.array_equal(item["observation.state"].numpy(), f["/observations/qpos"][0]):
+            fail(f"item 0 state {item['observation.state']} is not {src0}'s qpos row 0")
 
     # A 100-action chunk, as LeRobot's ACT asks for it.
     chunk = LeRobotDataset("forceact/check", root=root,
@@ -90,7 +104,7 @@ def main():
     n0 = eps["length"][0]
     last = n0 - 10
     it = chunk[last]
-    if tuple(it["action"].shape) != (100, 14):
+    if tuple(it["action"].shape) != (100, dim):
         fail(f"action chunk shape {tuple(it['action'].shape)}")
     pad = it["action_is_pad"].numpy()
     if pad[:10].any() or not pad[10:].all():
@@ -142,7 +156,7 @@ def main():
                 fail(f"stats[{k}] has no {s}")
     splits = meta.info["splits"]
     print(f"lerobot {lerobot.__version__}: {ds.num_episodes} episodes, {ds.num_frames} frames, "
-          f"splits {splits}; decoded frame error mean {np.mean(ours):.4f} (LeRobot's own "
+          f"arms {arms}, splits {splits}; decoded frame error mean {np.mean(ours):.4f} (LeRobot's own "
           f"encoding of the same frames {np.mean(theirs):.4f}), of 1")
     print("check_lerobot_v3: ok")
 

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::Result;
 use schemas::latency::Latencies;
-use schemas::preprocess::{OBSERVATION_CONVENTION, QPOS_DIM, WRENCH_DIM};
+use schemas::preprocess::{Arms, OBSERVATION_CONVENTION, WRENCH_DIM};
 use schemas::read::Found;
 use serde_json::json;
 
@@ -29,7 +29,8 @@ pub(super) struct ActRows<'a> {
     pub(super) frames: usize,
     pub(super) width: u32,
     pub(super) height: u32,
-    /// `frames × 14`, `frames × 14`, `frames × 6`, `frames × 14`, row-major.
+    /// `frames × d`, `frames × d`, `frames × 6`, `frames × d`, row-major, `d` the
+    /// values of [`ActAttrs::arms`] (14 or 7).
     pub(super) qpos: &'a [f32],
     pub(super) qvel: &'a [f32],
     pub(super) force: &'a [f32],
@@ -62,6 +63,8 @@ pub(super) struct ActAttrs {
     /// The convention's short name (`next-measured`, `setpoint`), what `policy train`
     /// reads.
     pub(super) action: String,
+    /// The arms whose joints qpos, qvel and action hold (the `arms` attribute).
+    pub(super) arms: Arms,
     pub(super) observation_convention: String,
     pub(super) ft_window: String,
     /// Where the episode came from (a build: the recording's file name).
@@ -79,6 +82,7 @@ impl ActAttrs {
             sim: opts.act_sim,
             action_convention: opts.action.describe().into(),
             action: opts.action.as_str().into(),
+            arms: opts.preprocess.arms,
             observation_convention: OBSERVATION_CONVENTION.into(),
             ft_window: opts.preprocess.ft_window.describe(),
             source: source
@@ -126,10 +130,10 @@ pub(super) fn write_episode(
         let f = hdf5::File::create(&tmp)?;
         write_attrs(&f, attrs)?;
         let obs = f.create_group("observations")?;
-        write_observations(&obs, rows)?;
+        write_observations(&obs, rows, attrs.arms.dim())?;
         let images_ds = image_datasets(&obs, rows)?;
         f.new_dataset_builder()
-            .with_data(&to_rows(rows.action, rows.frames, QPOS_DIM)?)
+            .with_data(&to_rows(rows.action, rows.frames, attrs.arms.dim())?)
             .create("action")?;
         // The images, a block at a time as they are decoded.
         let (h, w) = (rows.height as usize, rows.width as usize);
@@ -170,11 +174,12 @@ pub(super) fn write_episode(
     Ok(())
 }
 
-/// The file's attributes: sim flag, conventions, F/T window, source, latencies.
+/// The file's attributes: sim flag, conventions, arms, F/T window, source, latencies.
 fn write_attrs(f: &hdf5::File, a: &ActAttrs) -> Result<()> {
     f.new_attr::<bool>().create("sim")?.write_scalar(&a.sim)?;
     str_attr(f, "action_convention", &a.action_convention)?;
     str_attr(f, "action", &a.action)?;
+    str_attr(f, "arms", a.arms.as_str())?;
     str_attr(f, "observation_convention", &a.observation_convention)?;
     str_attr(f, "ft_window", &a.ft_window)?;
     str_attr(f, "source", &a.source)?;
@@ -190,14 +195,14 @@ fn to_rows(v: &[f32], n: usize, d: usize) -> Result<ndarray::Array2<f32>> {
     Ok(ndarray::ArrayView2::from_shape((n, d), v)?.to_owned())
 }
 
-/// `/observations/{qpos,qvel,force,t_ns}`.
-fn write_observations(obs: &hdf5::Group, ep: &ActRows) -> Result<()> {
+/// `/observations/{qpos,qvel,force,t_ns}`, qpos and qvel `d` wide.
+fn write_observations(obs: &hdf5::Group, ep: &ActRows, d: usize) -> Result<()> {
     let n = ep.frames;
     obs.new_dataset_builder()
-        .with_data(&to_rows(ep.qpos, n, QPOS_DIM)?)
+        .with_data(&to_rows(ep.qpos, n, d)?)
         .create("qpos")?;
     obs.new_dataset_builder()
-        .with_data(&to_rows(ep.qvel, n, QPOS_DIM)?)
+        .with_data(&to_rows(ep.qvel, n, d)?)
         .create("qvel")?;
     obs.new_dataset_builder()
         .with_data(&to_rows(ep.force, n, WRENCH_DIM)?)
@@ -226,8 +231,12 @@ fn image_datasets(obs: &hdf5::Group, ep: &ActRows) -> Result<(hdf5::Dataset, hdf
 }
 
 /// `dataset_stats.json` of the episodes `eps` (in episode order).
-pub(super) fn write_act_stats(dir: &Path, eps: &[(usize, &Found, &Episode)]) -> Result<()> {
-    let mut s = ActStats::default();
+pub(super) fn write_act_stats(
+    dir: &Path,
+    eps: &[(usize, &Found, &Episode)],
+    arms: Arms,
+) -> Result<()> {
+    let mut s = ActStats::new(arms);
     for (_, _, e) in eps {
         s.add(&ActRows::from(*e));
     }
@@ -237,6 +246,8 @@ pub(super) fn write_act_stats(dir: &Path, eps: &[(usize, &Found, &Episode)]) -> 
 /// The statistics of `dataset_stats.json`, episode by episode (in episode order: the
 /// numbers depend on it in their last bits).
 pub(super) struct ActStats {
+    /// Values of a qpos or action row.
+    dim: usize,
     episodes: usize,
     qpos: Feat,
     action: Feat,
@@ -244,26 +255,27 @@ pub(super) struct ActStats {
     example_qpos: Option<Vec<f32>>,
 }
 
-impl Default for ActStats {
-    fn default() -> Self {
+impl ActStats {
+    /// No episode yet, of rows holding `arms`.
+    pub(super) fn new(arms: Arms) -> Self {
+        let dim = arms.dim();
         ActStats {
+            dim,
             episodes: 0,
-            qpos: Feat::new(QPOS_DIM),
-            action: Feat::new(QPOS_DIM),
+            qpos: Feat::new(dim),
+            action: Feat::new(dim),
             force: Feat::new(WRENCH_DIM),
             example_qpos: None,
         }
     }
-}
 
-impl ActStats {
     pub(super) fn add(&mut self, e: &ActRows) {
         self.episodes += 1;
-        self.qpos.merge(&Feat::of_rows(e.qpos, QPOS_DIM));
-        self.action.merge(&Feat::of_rows(e.action, QPOS_DIM));
+        self.qpos.merge(&Feat::of_rows(e.qpos, self.dim));
+        self.action.merge(&Feat::of_rows(e.action, self.dim));
         self.force.merge(&Feat::of_rows(e.force, WRENCH_DIM));
         if self.example_qpos.is_none() {
-            self.example_qpos = e.qpos.get(..QPOS_DIM).map(<[f32]>::to_vec);
+            self.example_qpos = e.qpos.get(..self.dim).map(<[f32]>::to_vec);
         }
     }
 

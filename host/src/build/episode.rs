@@ -9,7 +9,7 @@ use std::sync::Arc;
 use anyhow::{bail, Result};
 use schemas::latency::{self, Latencies};
 use schemas::preprocess::{
-    align_episode_with, ActionConvention, AlignStats, AlignedEpisode, QPOS_DIM, WRENCH_DIM,
+    align_episode_with, ActionConvention, AlignStats, AlignedEpisode, Arms, WRENCH_DIM,
 };
 use schemas::read::{self, FrameData};
 use schemas::recording::{self as rec, Label};
@@ -17,7 +17,8 @@ use schemas::recording::{self as rec, Label};
 use super::decode;
 use super::opts::BuildOpts;
 
-/// A converted episode's rows in memory (images are streamed, never held whole).
+/// A converted episode's rows in memory (images are streamed, never held whole); qpos,
+/// qvel and action hold the build's arms only ([`Arms::columns`]).
 pub(super) struct Episode {
     pub(super) frames: usize,
     pub(super) width: u32,
@@ -79,6 +80,7 @@ pub(super) struct Prepared {
 pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
     // Frames stay in the file until their block is decoded (decode::for_each_block).
     let (scan, streams) = read::load_with(path, false, read::Images::InFile)?;
+    let arms = opts.preprocess.arms;
     // A stream that stopped (or began late) would become frames with stale joints or
     // images: such an episode is refused, as `host validate` reports it.
     let mut gaps = crate::check::coverage_errors(
@@ -89,6 +91,14 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
     // So would a stream that the device thinned out (F/T sequence gaps, arm timestamp
     // gaps): the frames would hold samples older than the 50 ms window says.
     gaps.extend(crate::check::device_loss(&scan, opts.max_device_loss).0);
+    // An arm left out of the dataset cannot make its frames stale.
+    let unused: Vec<&str> = ["/psm1/", "/psm2/"]
+        .into_iter()
+        .enumerate()
+        .filter(|(k, _)| !arms.has(*k))
+        .map(|(_, p)| p)
+        .collect();
+    gaps.retain(|g| !unused.iter().any(|p| g.starts_with(p)));
     if let Some(first) = gaps.first() {
         bail!(
             "{}: {first}{}; not converted (`host validate` lists every stream)",
@@ -102,8 +112,6 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
     }
     for (what, n) in [
         ("F/T (/ati/wrench)", streams.input.wrench.len()),
-        ("PSM1 joints", streams.input.psm1.len()),
-        ("PSM2 joints", streams.input.psm2.len()),
         ("left camera", streams.input.left.len()),
         ("right camera", streams.input.right.len()),
     ] {
@@ -111,6 +119,8 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
             bail!("{}: no {what} messages", path.display());
         }
     }
+    let joints = [streams.input.psm1.len(), streams.input.psm2.len()];
+    missing_arm(path, arms, joints, "joints", "measured_js", "")?;
     // The offsets daq already took off the stamps, and the ones to align with.
     let recorded = match scan.metadata.get(latency::META_LATENCY) {
         Some(m) => {
@@ -140,20 +150,18 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
         latency: wanted,
     };
     if opts.action == ActionConvention::Setpoint {
-        for (what, n) in [
-            (
-                "PSM1 setpoints (/psm1/setpoint_js)",
-                streams.input.psm1_setpoint.len(),
-            ),
-            (
-                "PSM2 setpoints (/psm2/setpoint_js)",
-                streams.input.psm2_setpoint.len(),
-            ),
-        ] {
-            if n == 0 {
-                bail!("{}: no {what} for --action setpoint", path.display());
-            }
-        }
+        let n = [
+            streams.input.psm1_setpoint.len(),
+            streams.input.psm2_setpoint.len(),
+        ];
+        missing_arm(
+            path,
+            arms,
+            n,
+            "setpoints",
+            "setpoint_js",
+            " for --action setpoint",
+        )?;
     }
     let aligned = align_episode_with(streams.input, &opts.preprocess, opts.action);
     if aligned.observations.is_empty() {
@@ -181,27 +189,67 @@ pub(super) fn prepare(path: &Path, opts: &BuildOpts) -> Result<Prepared> {
     })
 }
 
+/// An error naming the first arm of `arms` with no `what` messages (`counts`: PSM1's and
+/// PSM2's on `/psmN/<topic>`), and the `--arms` that the recording's arms would build:
+/// a rig with one PSM records no topic of the other.
+fn missing_arm(
+    path: &Path,
+    arms: Arms,
+    counts: [usize; 2],
+    what: &str,
+    topic: &str,
+    why: &str,
+) -> Result<()> {
+    let Some(k) = (0..2).find(|k| arms.has(*k) && counts[*k] == 0) else {
+        return Ok(());
+    };
+    let present = match counts.map(|n| n > 0) {
+        [true, false] => Some(Arms::Psm1),
+        [false, true] => Some(Arms::Psm2),
+        _ => None,
+    };
+    let hint = match present {
+        Some(a) => format!(
+            "; the recording has PSM{}'s only: build it with --arms {}",
+            2 - k,
+            a.as_str()
+        ),
+        None => String::new(),
+    };
+    bail!(
+        "{}: no PSM{} {what} (/psm{}/{topic}) messages, which --arms {} needs{why}{hint}",
+        path.display(),
+        k + 1,
+        k + 1,
+        arms.as_str()
+    )
+}
+
 impl Prepared {
-    /// The episode's rows without images.
-    pub(super) fn low_dim(&self) -> Episode {
+    /// The episode's rows without images, of the arms `arms` (the aligner's rows hold
+    /// both, the one left out as zeros).
+    pub(super) fn low_dim(&self, arms: Arms) -> Episode {
         let n = self.aligned.observations.len();
+        let (cols, d) = (arms.columns(), arms.dim());
         let mut ep = Episode {
             frames: n,
             width: self.width,
             height: self.height,
-            qpos: Vec::with_capacity(n * QPOS_DIM),
-            qvel: Vec::with_capacity(n * QPOS_DIM),
+            qpos: Vec::with_capacity(n * d),
+            qvel: Vec::with_capacity(n * d),
             force: Vec::with_capacity(n * WRENCH_DIM),
-            action: Vec::with_capacity(n * QPOS_DIM),
+            action: Vec::with_capacity(n * d),
             t_ns: Vec::with_capacity(n),
             align: self.aligned.stats,
             meta: self.meta.clone(),
         };
         for (o, a) in self.aligned.observations.iter().zip(&self.aligned.actions) {
-            ep.qpos.extend(o.qpos.iter().map(|v| *v as f32));
-            ep.qvel.extend(o.qvel.iter().map(|v| *v as f32));
+            ep.qpos
+                .extend(o.qpos[cols.clone()].iter().map(|v| *v as f32));
+            ep.qvel
+                .extend(o.qvel[cols.clone()].iter().map(|v| *v as f32));
             ep.force.extend(o.wrench.iter().map(|v| *v as f32));
-            ep.action.extend(a.iter().map(|v| *v as f32));
+            ep.action.extend(a[cols.clone()].iter().map(|v| *v as f32));
             ep.t_ns.push(o.t_ns);
         }
         ep

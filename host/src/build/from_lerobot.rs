@@ -9,12 +9,15 @@
 //!
 //! | LeRobot | ACT |
 //! |---|---|
-//! | `observation.state` (14) | `/observations/qpos` |
-//! | `observation.velocity` (14), else zeros (warned) | `/observations/qvel` |
+//! | `observation.state` (14, or 7 for one arm) | `/observations/qpos` |
+//! | `observation.velocity` (as the state), else zeros (warned) | `/observations/qvel` |
 //! | `observation.environment_state` (6), else `observation.force` (6) | `/observations/force` |
-//! | `action` (14) | `/action` |
+//! | `action` (as the state) | `/action` |
 //! | `timestamp` | `/observations/t_ns` = round(timestamp × 1e9): ns from the episode's first frame |
 //! | `observation.images.{left,right}` (video) | `/observations/images/{left,right}` (RGB u8) |
+//!
+//! The arms the rows hold (the files' `arms` attribute) are `forceact.arms`; a dataset
+//! without it holds both if its state is 14 wide, and a 7-wide one needs `--arms`.
 //!
 //! Episodes are written one at a time (a window of them in parallel): the rows of the
 //! data file being read, and 2 × 32 frames per episode in flight, are all that is held.
@@ -24,7 +27,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use arrow_array::RecordBatch;
 use rayon::prelude::*;
-use schemas::preprocess::{ActionConvention, QPOS_DIM, WRENCH_DIM};
+use schemas::preprocess::{ActionConvention, Arms, WRENCH_DIM};
 use serde::Serialize;
 use serde_json::Value;
 
@@ -47,6 +50,9 @@ pub struct ConvertOpts {
     /// What the action is, for a dataset that does not say (`info.json` without
     /// forceact's block); refused when it contradicts the dataset.
     pub action: Option<ActionConvention>,
+    /// Which arms the state and action hold, for a dataset that does not say (no
+    /// `forceact.arms`); refused when it contradicts the dataset.
+    pub arms: Option<Arms>,
     /// ACT's `sim` attribute (`host build --act-sim`, default true).
     pub act_sim: bool,
     /// Only the episodes labelled success (`forceact/label`), as `host build
@@ -62,6 +68,7 @@ impl ConvertOpts {
             input,
             out,
             action: None,
+            arms: None,
             act_sim: true,
             success_only: false,
             progress: true,
@@ -104,6 +111,8 @@ pub struct SchemaMismatch {
 
 /// The features read, and the names they were found under.
 struct Schema {
+    /// The arms of state, velocity and action ([`Arms::dim`] values a row).
+    arms: Arms,
     fps: f64,
     /// (width, height) of both cameras.
     size: (u32, u32),
@@ -137,8 +146,46 @@ fn shape_of(f: &Value) -> Option<Vec<u64>> {
     f["shape"].as_array()?.iter().map(Value::as_u64).collect()
 }
 
-/// Checks `info.json`'s features against what an ACT file needs.
-fn schema(dir: &Path, info: &Value) -> Result<Schema> {
+/// The arms the dataset's state and action hold: `forceact.arms`, else `--arms`, else
+/// both when the state is not 7 wide (a width other than 14 is then a schema problem).
+fn arms_of(dir: &Path, info: &Value, given: Option<Arms>) -> Result<Arms> {
+    let declared = match &info["forceact"]["arms"] {
+        Value::Null => None,
+        v => Some(v.as_str().and_then(Arms::parse).with_context(|| {
+            format!(
+                "{}: info.json forceact.arms is {v}, not both, psm1 or psm2",
+                dir.display()
+            )
+        })?),
+    };
+    match (declared, given) {
+        (Some(a), Some(g)) if a != g => bail!(
+            "--arms {}: the dataset says its state and action hold {} (info.json forceact.arms)",
+            g.as_str(),
+            a.as_str()
+        ),
+        (Some(a), _) | (None, Some(a)) => Ok(a),
+        (None, None) => {
+            let width = |k: &str| shape_of(&info["features"][k]);
+            let (state, action) = (width(STATE), width(ACTION));
+            let one = Some(vec![Arms::Psm1.dim() as u64]);
+            if state == one || action == one {
+                bail!(
+                    "{}: {STATE} has shape {} and {ACTION} {}: one arm's joints, but info.json \
+                     does not say which arm (no forceact.arms); convert with --arms psm1 or \
+                     --arms psm2",
+                    dir.display(),
+                    info["features"][STATE]["shape"],
+                    info["features"][ACTION]["shape"]
+                );
+            }
+            Ok(Arms::Both)
+        }
+    }
+}
+
+/// Checks `info.json`'s features against what an ACT file of `arms` needs.
+fn schema(dir: &Path, info: &Value, arms: Arms) -> Result<Schema> {
     let feats = info["features"].as_object();
     let found: Vec<String> = feats
         .into_iter()
@@ -167,12 +214,13 @@ fn schema(dir: &Path, info: &Value) -> Result<Schema> {
         }
         true
     };
+    let d = arms.dim();
     for k in [STATE, ACTION] {
-        if !vector(k, QPOS_DIM as u64, &mut problems) {
-            problems.push(format!("{k} ({QPOS_DIM} joints) is missing"));
+        if !vector(k, d as u64, &mut problems) {
+            problems.push(format!("{k} ({d} joints) is missing"));
         }
     }
-    let velocity = vector(VELOCITY, QPOS_DIM as u64, &mut problems);
+    let velocity = vector(VELOCITY, d as u64, &mut problems);
     let force_key = if vector(ENV_STATE, WRENCH_DIM as u64, &mut problems) {
         ENV_STATE
     } else if vector(FORCE, WRENCH_DIM as u64, &mut problems) {
@@ -249,6 +297,7 @@ fn schema(dir: &Path, info: &Value) -> Result<Schema> {
         .into());
     }
     Ok(Schema {
+        arms,
         fps: fps.expect("checked"),
         size: sizes[0],
         velocity,
@@ -380,7 +429,8 @@ struct DataFile {
     episode: Vec<i64>,
     frame: Vec<i64>,
     timestamp: Vec<f64>,
-    /// state, velocity (empty when absent), force, action: rows of 14, 14, 6, 14.
+    /// state, velocity (empty when absent), force, action: rows of d, d, 6, d (d the
+    /// arms' values).
     vectors: [Vec<f32>; 4],
 }
 
@@ -392,11 +442,12 @@ fn read_data(path: &Path, at: (usize, usize), s: &Schema) -> Result<DataFile> {
         timestamp: Vec::new(),
         vectors: Default::default(),
     };
+    let dim = s.arms.dim();
     let keys = [
-        (Some(STATE), QPOS_DIM),
-        (s.velocity.then_some(VELOCITY), QPOS_DIM),
+        (Some(STATE), dim),
+        (s.velocity.then_some(VELOCITY), dim),
         (Some(s.force_key), WRENCH_DIM),
-        (Some(ACTION), QPOS_DIM),
+        (Some(ACTION), dim),
     ];
     for b in read_parquet(path)? {
         let r = (|| -> Result<()> {
@@ -476,16 +527,17 @@ fn rows_of(dir: &Path, s: &Schema, e: &EpisodeMeta, cache: &mut Option<DataFile>
             e.index
         );
     }
+    let dim = s.arms.dim();
     Ok(Rows {
         meta: e.clone(),
-        qpos: pick(&d.vectors[0], QPOS_DIM),
+        qpos: pick(&d.vectors[0], dim),
         qvel: if s.velocity {
-            pick(&d.vectors[1], QPOS_DIM)
+            pick(&d.vectors[1], dim)
         } else {
-            vec![0.0; e.length * QPOS_DIM]
+            vec![0.0; e.length * dim]
         },
         force: pick(&d.vectors[2], WRENCH_DIM),
-        action: pick(&d.vectors[3], QPOS_DIM),
+        action: pick(&d.vectors[3], dim),
         t_ns: timestamp.iter().map(|t| (t * 1e9).round() as u64).collect(),
         timestamp,
     })
@@ -493,7 +545,12 @@ fn rows_of(dir: &Path, s: &Schema, e: &EpisodeMeta, cache: &mut Option<DataFile>
 
 /// The attributes every file of the dataset gets (`source` and `latency_ns` are the
 /// episode's), and what they had to leave unknown.
-fn attrs(info: &Value, opts: &ConvertOpts, warnings: &mut Vec<String>) -> Result<ActAttrs> {
+fn attrs(
+    info: &Value,
+    opts: &ConvertOpts,
+    arms: Arms,
+    warnings: &mut Vec<String>,
+) -> Result<ActAttrs> {
     const UNKNOWN: &str = "unknown";
     let fa = &info["forceact"];
     let given = |k: &str| fa[k].as_str().map(str::to_owned);
@@ -541,6 +598,7 @@ fn attrs(info: &Value, opts: &ConvertOpts, warnings: &mut Vec<String>) -> Result
         sim: opts.act_sim,
         action_convention,
         action,
+        arms,
         observation_convention,
         ft_window,
         source: String::new(),
@@ -582,7 +640,8 @@ pub fn lerobot_to_act(opts: &ConvertOpts) -> Result<ConvertSummary> {
             info["codebase_version"]
         );
     }
-    let s = schema(&dir, &info)?;
+    let arms = arms_of(&dir, &info, opts.arms)?;
+    let s = schema(&dir, &info, arms)?;
     let mut warnings = Vec::new();
     let forceact = info["forceact"].is_object();
     if !forceact {
@@ -613,7 +672,7 @@ pub fn lerobot_to_act(opts: &ConvertOpts) -> Result<ConvertSummary> {
             left_out.join(", ")
         ));
     }
-    let base = attrs(&info, opts, &mut warnings)?;
+    let base = attrs(&info, opts, arms, &mut warnings)?;
     let mut eps = episodes(&dir)?;
     let total = eps.len();
     if opts.success_only {
@@ -692,7 +751,7 @@ fn write_all(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let mut stats = ActStats::default();
+    let mut stats = ActStats::new(s.arms);
     let mut cache = None;
     let mut latency_unknown = false;
     // A window of episodes at a time: rows read in order, then decoded and written in
@@ -854,7 +913,7 @@ mod tests {
                 "observation.images.right": {"dtype": "video", "shape": [64, 64, 3]},
             }
         });
-        let e = schema(Path::new("ds"), &info).err().unwrap();
+        let e = schema(Path::new("ds"), &info, Arms::Both).err().unwrap();
         let m = e
             .downcast_ref::<SchemaMismatch>()
             .expect("a SchemaMismatch");

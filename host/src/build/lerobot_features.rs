@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::Result;
 use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array};
 use arrow_schema::{DataType, Field};
-use schemas::preprocess::{QPOS_DIM, WRENCH_DIM};
+use schemas::preprocess::{Arms, WRENCH_DIM};
 use serde_json::json;
 
 use super::episode::EpisodeView;
@@ -15,19 +15,23 @@ use super::episode::EpisodeView;
 /// The two cameras' feature keys.
 pub(super) const CAMERAS: [&str; 2] = ["observation.images.left", "observation.images.right"];
 
-/// The numeric per-frame features (name, dimension), in column order.
+/// The numeric per-frame features (name, dimension), in column order: state, velocity
+/// and action hold the joints of `arms` (7 per arm).
 ///
 /// The F/T is written twice: as `observation.force` (what it is) and as
 /// `observation.environment_state`, the one extra key LeRobot's ACT tokenises
 /// (its own `Linear(6, dim_model)` token), so LeRobot trains a force policy from this
 /// dataset with no code change.
-pub(super) const VECTORS: [(&str, usize); 5] = [
-    ("observation.state", QPOS_DIM),
-    ("observation.velocity", QPOS_DIM),
-    ("observation.force", WRENCH_DIM),
-    ("observation.environment_state", WRENCH_DIM),
-    ("action", QPOS_DIM),
-];
+pub(super) fn vectors(arms: Arms) -> [(&'static str, usize); 5] {
+    let d = arms.dim();
+    [
+        ("observation.state", d),
+        ("observation.velocity", d),
+        ("observation.force", WRENCH_DIM),
+        ("observation.environment_state", WRENCH_DIM),
+        ("action", d),
+    ]
+}
 
 /// LeRobot's five index columns (name, dtype), after the features.
 pub(super) const INDEX_COLUMNS: [(&str, &str); 5] = [
@@ -38,15 +42,18 @@ pub(super) const INDEX_COLUMNS: [(&str, &str); 5] = [
     ("task_index", "int64"),
 ];
 
-/// `VECTORS`' rows of an episode, in the same order.
+/// [`vectors`]' rows of an episode, in the same order.
 pub(super) fn vector_rows<'a>(e: &EpisodeView<'a>) -> [&'a [f32]; 5] {
     [e.qpos, e.qvel, e.force, e.force, e.action]
 }
 
-fn joint_names() -> Vec<String> {
+/// `psm1_<joint>` then `psm2_<joint>`, of the arms in `arms`.
+fn joint_names(arms: Arms) -> Vec<String> {
     ["psm1", "psm2"]
         .iter()
-        .flat_map(|a| {
+        .enumerate()
+        .filter(|(k, _)| arms.has(*k))
+        .flat_map(|(_, a)| {
             schemas::PSM_JOINT_NAMES
                 .iter()
                 .map(move |j| format!("{a}_{j}"))
@@ -55,23 +62,23 @@ fn joint_names() -> Vec<String> {
 }
 
 /// The names of a vector feature's dimensions.
-fn names(feature: &str) -> Vec<String> {
+fn names(feature: &str, arms: Arms) -> Vec<String> {
     if feature.contains("force") || feature.contains("environment_state") {
         ["fx", "fy", "fz", "tx", "ty", "tz"]
             .map(String::from)
             .to_vec()
     } else {
-        joint_names()
+        joint_names(arms)
     }
 }
 
 /// `info.json`'s `features` without the cameras (the writers add theirs).
-pub(super) fn info_features() -> serde_json::Map<String, serde_json::Value> {
+pub(super) fn info_features(arms: Arms) -> serde_json::Map<String, serde_json::Value> {
     let mut m = serde_json::Map::new();
-    for (name, d) in VECTORS {
+    for (name, d) in vectors(arms) {
         m.insert(
             name.into(),
-            json!({"dtype": "float32", "shape": [d], "names": names(name)}),
+            json!({"dtype": "float32", "shape": [d], "names": names(name, arms)}),
         );
     }
     for (name, t) in INDEX_COLUMNS {
@@ -85,9 +92,9 @@ pub(super) fn info_features() -> serde_json::Map<String, serde_json::Value> {
 
 /// The Hugging Face `datasets` features of the numeric columns (what LeRobot's own
 /// parquet files carry in their `huggingface` metadata).
-pub(super) fn hf_features() -> serde_json::Map<String, serde_json::Value> {
+pub(super) fn hf_features(arms: Arms) -> serde_json::Map<String, serde_json::Value> {
     let mut m = serde_json::Map::new();
-    for (name, d) in VECTORS {
+    for (name, d) in vectors(arms) {
         m.insert(
             name.into(),
             json!({"feature": {"dtype": "float32", "_type": "Value"}, "length": d, "_type": "Sequence"}),
@@ -111,9 +118,12 @@ pub(super) fn list_field(name: &str, d: usize) -> Field {
     )
 }
 
-/// The fields of `VECTORS` and `INDEX_COLUMNS`, in order.
-pub(super) fn numeric_fields() -> Vec<Field> {
-    let mut f: Vec<Field> = VECTORS.iter().map(|(n, d)| list_field(n, *d)).collect();
+/// The fields of [`vectors`] and `INDEX_COLUMNS`, in order.
+pub(super) fn numeric_fields(arms: Arms) -> Vec<Field> {
+    let mut f: Vec<Field> = vectors(arms)
+        .iter()
+        .map(|(n, d)| list_field(n, *d))
+        .collect();
     for (name, t) in INDEX_COLUMNS {
         let ty = if t == "float32" {
             DataType::Float32
@@ -141,6 +151,7 @@ pub(super) fn provenance(opts: &super::opts::BuildOpts) -> serde_json::Value {
     use schemas::preprocess::OBSERVATION_CONVENTION;
     json!({
         "action": opts.action.as_str(),
+        "arms": opts.preprocess.arms.as_str(),
         "action_convention": opts.action.describe(),
         "observation_convention": OBSERVATION_CONVENTION,
         "ft_window": opts.preprocess.ft_window.describe(),

@@ -24,13 +24,14 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use rayon::prelude::*;
+use schemas::preprocess::Arms;
 use schemas::read::Found;
 use serde_json::json;
 
 use super::episode::{prepare, Episode, EpisodeView};
 use super::lerobot_features::{
-    fsl, hf_features, info_features, numeric_fields, one_size, provenance, vector_rows, CAMERAS,
-    INDEX_COLUMNS, VECTORS,
+    fsl, hf_features, info_features, numeric_fields, one_size, provenance, vector_rows, vectors,
+    CAMERAS, INDEX_COLUMNS,
 };
 use super::opts::BuildOpts;
 use super::stats::Feat;
@@ -42,7 +43,8 @@ fn stat_features() -> impl Iterator<Item = (&'static str, bool)> {
     CAMERAS
         .iter()
         .map(|c| (*c, true))
-        .chain(VECTORS.iter().map(|(n, _)| (*n, false)))
+        // Names only, which do not depend on the arms.
+        .chain(vectors(Arms::Both).map(|(n, _)| (n, false)))
         .chain(INDEX_COLUMNS.iter().map(|(n, _)| (*n, false)))
 }
 
@@ -150,15 +152,15 @@ fn image_fields() -> Fields {
     ])
 }
 
-fn schema() -> Schema {
+fn schema(arms: Arms) -> Schema {
     let img = |n: &str| Field::new(n, DataType::Struct(image_fields()), true);
-    let mut hf = hf_features();
+    let mut hf = hf_features(arms);
     for c in CAMERAS {
         hf.insert(c.into(), json!({"_type": "Image"}));
     }
     let hf = json!({"info": {"features": hf}}).to_string();
     let mut fields: Vec<Field> = CAMERAS.iter().map(|c| img(c)).collect();
-    fields.extend(numeric_fields());
+    fields.extend(numeric_fields(arms));
     Schema::new(fields).with_metadata(std::collections::HashMap::from([(
         "huggingface".to_string(),
         hf,
@@ -175,7 +177,7 @@ pub fn info_json(
 ) -> serde_json::Value {
     let img =
         json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]});
-    let mut features = info_features();
+    let mut features = info_features(opts.preprocess.arms);
     for c in CAMERAS {
         features.insert(c.into(), img.clone());
     }
@@ -224,6 +226,7 @@ pub struct EpisodeWriter {
     width: u32,
     height: u32,
     fps: u32,
+    arms: Arms,
     images: [Feat; 2],
     rows: usize,
 }
@@ -247,7 +250,7 @@ impl EpisodeWriter {
             .set_compression(Compression::SNAPPY)
             .set_created_by("forceact host".into())
             .build();
-        let schema = Arc::new(schema());
+        let schema = Arc::new(schema(opts.preprocess.arms));
         let writer = ArrowWriter::try_new(file, schema.clone(), Some(props))?;
         Ok(Self {
             path,
@@ -259,6 +262,7 @@ impl EpisodeWriter {
             width,
             height,
             fps: opts.fps,
+            arms: opts.preprocess.arms,
             images: [Feat::new(3), Feat::new(3)],
             rows: 0,
         })
@@ -274,7 +278,7 @@ impl EpisodeWriter {
             cols.push(self.image_column(k, data)?);
         }
         let rows = row..row + m;
-        for (v, (_, d)) in vector_rows(e).into_iter().zip(VECTORS) {
+        for (v, (_, d)) in vector_rows(e).into_iter().zip(vectors(self.arms)) {
             cols.push(fsl(&v[rows.start * d..rows.end * d], d)?);
         }
         let fps = self.fps as f32;
@@ -336,7 +340,7 @@ impl EpisodeWriter {
         let [l, r] = self.images;
         st.insert("observation.images.left".to_string(), l);
         st.insert("observation.images.right".to_string(), r);
-        for (v, (name, d)) in vector_rows(e).into_iter().zip(VECTORS) {
+        for (v, (name, d)) in vector_rows(e).into_iter().zip(vectors(self.arms)) {
             st.insert(name.to_string(), Feat::of_rows(v, d));
         }
         let ts: Vec<f32> = (0..n).map(|k| k as f32 / self.fps as f32).collect();

@@ -29,14 +29,15 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use rayon::prelude::*;
+use schemas::preprocess::Arms;
 use schemas::read::Found;
 use schemas::recording::Label;
 use serde_json::json;
 
 use super::episode::{prepare, Episode, EpisodeView};
 use super::lerobot_features::{
-    fsl, hf_features, info_features, numeric_fields, one_size, provenance, vector_rows, CAMERAS,
-    INDEX_COLUMNS, VECTORS,
+    fsl, hf_features, info_features, numeric_fields, one_size, provenance, vector_rows, vectors,
+    CAMERAS, INDEX_COLUMNS,
 };
 use super::opts::BuildOpts;
 use super::stats::{Feat, PixelHist, Quant, QUANTILES};
@@ -73,6 +74,8 @@ pub(super) struct Settings {
     pub(super) fps: u32,
     pub(super) task: String,
     pub(super) size: (u32, u32),
+    /// The arms of state, velocity and action (also `forceact.arms`).
+    pub(super) arms: Arms,
     /// `info.json`'s `forceact` block: preprocessing, video settings, validation share,
     /// licence.
     pub(super) forceact: serde_json::Value,
@@ -94,6 +97,7 @@ impl Settings {
             fps: opts.fps,
             task: opts.task.clone(),
             size,
+            arms: opts.preprocess.arms,
             forceact: prov,
         }
     }
@@ -109,10 +113,19 @@ impl Settings {
             info["forceact"].is_object(),
             "info.json has no forceact block (not written by host build)"
         );
+        // Written before `--arms` existed: both arms.
+        let arms = match &info["forceact"]["arms"] {
+            serde_json::Value::Null => Arms::Both,
+            v => v
+                .as_str()
+                .and_then(Arms::parse)
+                .with_context(|| format!("forceact.arms {v} is not both, psm1 or psm2"))?,
+        };
         Ok(Settings {
             fps: fps as u32,
             task,
             size: (w as u32, h as u32),
+            arms,
             forceact: info["forceact"].clone(),
         })
     }
@@ -257,9 +270,9 @@ pub(super) struct Writer<'a> {
     rows: Vec<EpisodeRow>,
 }
 
-fn data_schema() -> Schema {
-    let hf = json!({"info": {"features": hf_features()}}).to_string();
-    Schema::new(numeric_fields()).with_metadata(std::collections::HashMap::from([(
+fn data_schema(arms: Arms) -> Schema {
+    let hf = json!({"info": {"features": hf_features(arms)}}).to_string();
+    Schema::new(numeric_fields(arms)).with_metadata(std::collections::HashMap::from([(
         "huggingface".to_string(),
         hf,
     )]))
@@ -276,8 +289,8 @@ impl<'a> Writer<'a> {
     pub(super) fn new(dir: &'a Path, settings: Settings) -> Self {
         Writer {
             dir,
+            schema: Arc::new(data_schema(settings.arms)),
             settings,
-            schema: Arc::new(data_schema()),
             data: None,
             data_at: (0, 0),
             videos: [None, None],
@@ -293,7 +306,11 @@ impl<'a> Writer<'a> {
         if let Some(d) = &self.data {
             let bytes = d.writer.bytes_written() + d.writer.in_progress_size();
             // ~4 bytes per value of the row, before compression.
-            let row_bytes: usize = VECTORS.iter().map(|v| v.1 * 4).sum::<usize>() + 36;
+            let row_bytes: usize = vectors(self.settings.arms)
+                .iter()
+                .map(|v| v.1 * 4)
+                .sum::<usize>()
+                + 36;
             if bytes + rows * row_bytes >= DATA_FILE_MB << 20 {
                 self.close_data()?;
                 self.data_at = next_file(self.data_at);
@@ -360,7 +377,8 @@ impl<'a> Writer<'a> {
         let start = self.frames;
         let fps = self.settings.fps as f32;
         let mut cols: Vec<ArrayRef> = Vec::new();
-        for (v, (_, d)) in vector_rows(view).into_iter().zip(VECTORS) {
+        let vecs = vectors(self.settings.arms);
+        for (v, (_, d)) in vector_rows(view).into_iter().zip(vecs) {
             cols.push(fsl(v, d)?);
         }
         cols.push(Arc::new(Float32Array::from_iter_values(
@@ -386,7 +404,7 @@ impl<'a> Writer<'a> {
         for (cam, (px, q)) in CAMERAS.iter().zip(ep.cameras) {
             stats.insert(cam.to_string(), (px, q, true));
         }
-        for (v, (name, d)) in vector_rows(view).into_iter().zip(VECTORS) {
+        for (v, (name, d)) in vector_rows(view).into_iter().zip(vecs) {
             stats.insert(
                 name.to_string(),
                 (Feat::of_rows(v, d), Quant::of_rows(v, d), false),
@@ -754,7 +772,7 @@ fn info_json(
     for c in CAMERAS {
         features.insert(c.into(), video.clone());
     }
-    features.extend(info_features());
+    features.extend(info_features(st.arms));
     let mut splits = serde_json::Map::new();
     for s in [Split::Train, Split::Validation, Split::Failure] {
         let at: Vec<usize> = rows
@@ -782,6 +800,20 @@ fn info_json(
         "features": features,
         "forceact": st.forceact,
     })
+}
+
+/// The card's line on which arms the state and action hold.
+fn arms_text(arms: Arms) -> String {
+    let which = match arms {
+        Arms::Both => "both arms, PSM1 then PSM2",
+        Arms::Psm1 => "PSM1 only",
+        Arms::Psm2 => "PSM2 only",
+    };
+    format!(
+        "{which} (`forceact.arms`: `{}`), {} values: each arm's joints 1-6 and jaw",
+        arms.as_str(),
+        arms.dim()
+    )
 }
 
 /// The dataset card (`README.md`, Hugging Face's YAML header and LeRobot's sections).
@@ -822,6 +854,7 @@ This dataset was made with [LeRobot](https://github.com/huggingface/lerobot)'s v
 - Every stream resampled to {fps} Hz at the left camera's frames (`timestamp = frame_index / fps`).\n\
 - F/T: {ft} moving average ending at the frame; stereo pairs within {stereo} ms.\n\
 - Action: {action}.\n\
+- State, velocity and action: {arms}.\n\
 - Cameras: {codec} video, crf {crf}, GOP {gop}, {pix}.\n\n\
 ## Dataset structure\n\n[meta/info.json](meta/info.json):\n```json\n{info}\n```\n",
         licence = st.text("license"),
@@ -836,6 +869,7 @@ This dataset was made with [LeRobot](https://github.com/huggingface/lerobot)'s v
         ft = st.text("ft_window"),
         stereo = st.forceact["stereo_tolerance_ns"].as_f64().unwrap_or(0.0) / 1e6,
         action = st.text("action_convention"),
+        arms = arms_text(st.arms),
         codec = st.forceact["video"]["codec"].as_str().unwrap_or(""),
         crf = st.forceact["video"]["crf"],
         gop = st.forceact["video"]["g"],

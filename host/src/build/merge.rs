@@ -14,11 +14,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Int64Type};
+use schemas::preprocess::Arms;
 use schemas::recording::Label;
 use serde::Serialize;
 
 use super::episode::{EpisodeMeta, EpisodeView};
-use super::lerobot_features::{CAMERAS, VECTORS};
+use super::lerobot_features::{vectors, CAMERAS};
 use super::lerobot_v3::{splits, Incoming, Settings, Writer};
 use super::parquet_read::{col, float, floats, int, read_parquet, text};
 use super::stats::{Feat, Quant, QUANTILES};
@@ -147,16 +148,23 @@ struct DataRows {
     index: Vec<i64>,
 }
 
-fn data_rows(path: &Path) -> Result<DataRows> {
+fn data_rows(path: &Path, arms: Arms) -> Result<DataRows> {
+    let vecs = vectors(arms);
     let mut rows = DataRows {
-        vectors: vec![Vec::new(); VECTORS.len()],
+        vectors: vec![Vec::new(); vecs.len()],
         index: Vec::new(),
     };
     for b in read_parquet(path)? {
-        for (k, (name, _)) in VECTORS.iter().enumerate() {
+        for (k, (name, d)) in vecs.iter().enumerate() {
             let l = col(&b, name)?
                 .as_fixed_size_list_opt()
                 .with_context(|| format!("{}: {name} is not a vector", path.display()))?;
+            anyhow::ensure!(
+                l.value_length() as usize == *d,
+                "{}: {name} has {} values, forceact.arms says {d}",
+                path.display(),
+                l.value_length()
+            );
             let v = l
                 .values()
                 .as_primitive_opt::<Float32Type>()
@@ -177,7 +185,8 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<MergeSummary> {
         bail!("no shards to merge");
     }
     let dirs: Vec<PathBuf> = shards.iter().map(|d| dataset_dir(d)).collect();
-    let mut settings: Option<Settings> = None;
+    // The settings of the first shard holding episodes, and that shard.
+    let mut settings: Option<(Settings, usize)> = None;
     let mut episodes = Vec::new();
     for (k, d) in dirs.iter().enumerate() {
         let info: serde_json::Value = serde_json::from_slice(
@@ -201,17 +210,25 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<MergeSummary> {
             .with_context(|| format!("{}: no task in meta/tasks.parquet", d.display()))?;
         let s = Settings::from_info(&info, task).with_context(|| format!("{}", d.display()))?;
         match &settings {
-            None => settings = Some(s),
-            Some(first) if *first != s => bail!(
+            None => settings = Some((s, k)),
+            // Named apart: the rows would not even have one width.
+            Some((first, at)) if first.arms != s.arms => bail!(
+                "{}: built with --arms {}, {} with --arms {} (shards of one dataset hold the same arms)",
+                d.display(),
+                s.arms.as_str(),
+                dirs[*at].display(),
+                first.arms.as_str()
+            ),
+            Some((first, at)) if *first != s => bail!(
                 "{}: built with other settings than {} (fps, size, task, preprocessing, video, validation share and licence must agree)",
                 d.display(),
-                dirs[0].display()
+                dirs[*at].display()
             ),
             Some(_) => {}
         }
         episodes.extend(shard_episodes(d, k).with_context(|| format!("{}", d.display()))?);
     }
-    let settings = settings.context("no shard holds an episode")?;
+    let (settings, _) = settings.context("no shard holds an episode")?;
     episodes.sort_by_key(|e| e.input_index);
     for w in episodes.windows(2) {
         if w[0].input_index == w[1].input_index {
@@ -228,7 +245,8 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<MergeSummary> {
     let mut order: Vec<usize> = (0..episodes.len()).collect();
     order.sort_by_key(|k| (split[*k], *k));
 
-    let fps = settings.fps;
+    let (fps, arms) = (settings.fps, settings.arms);
+    let vecs = vectors(arms);
     let lr = out.join("lerobot");
     if lr.exists() {
         bail!("{}: exists; merge writes a new dataset", lr.display());
@@ -243,9 +261,13 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<MergeSummary> {
         let d = &dirs[e.shard];
         let rows = match data.entry((e.shard, e.data)) {
             std::collections::btree_map::Entry::Occupied(o) => o.into_mut(),
-            std::collections::btree_map::Entry::Vacant(v) => v.insert(data_rows(&d.join(
-                format!("data/chunk-{:03}/file-{:03}.parquet", e.data.0, e.data.1),
-            ))?),
+            std::collections::btree_map::Entry::Vacant(v) => v.insert(data_rows(
+                &d.join(format!(
+                    "data/chunk-{:03}/file-{:03}.parquet",
+                    e.data.0, e.data.1
+                )),
+                arms,
+            )?),
         };
         let rows = &*rows;
         let first = rows
@@ -257,7 +279,7 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<MergeSummary> {
             })?;
         let n = e.length;
         let slice = |j: usize| -> &[f32] {
-            let dim = VECTORS[j].1;
+            let dim = vecs[j].1;
             &rows.vectors[j][first * dim..(first + n) * dim]
         };
         let view = EpisodeView {

@@ -99,7 +99,7 @@ pub fn build(opts: &BuildOpts) -> Result<BuildSummary> {
     let (outcomes, ok) = outcomes(&converted);
 
     if want_act {
-        act_hdf5::write_act_stats(&act_dir, &ok)?;
+        act_hdf5::write_act_stats(&act_dir, &ok, opts.preprocess.arms)?;
     }
     match opts.format {
         Format::LerobotV21 => lerobot_v21::write(&lr_dir, &ok, opts)?,
@@ -296,7 +296,7 @@ fn summary_label(path: &Path) -> Option<Label> {
 /// the LeRobot pass too). Returns the rows without images.
 fn convert(path: &Path, opts: &BuildOpts, act: Option<&Path>) -> Result<Episode> {
     let p = prepare(path, opts)?;
-    let ep = p.low_dim();
+    let ep = p.low_dim(opts.preprocess.arms);
     match act {
         Some(out) => act_hdf5::write_act(out, &ep, &p, path, opts)?,
         None => p.for_each_block(path, opts.resize.is_some(), |_, _, _| Ok(()))?,
