@@ -226,7 +226,14 @@ fn bench_preset(name: &str, iters: usize, warmup: usize, o: &Opts) -> Result {
             cameras: vec!["left".into(), "right".into()],
             history: vec![],
         };
-        checkpoint::save(&ckpt, &vs, &cfg, &NormStats::identity(14, 6), &state).unwrap();
+        checkpoint::save(
+            &ckpt,
+            &vs,
+            &cfg,
+            &NormStats::identity(schemas::preprocess::Arms::Both),
+            &state,
+        )
+        .unwrap();
     }
     let l = checkpoint::load(&ckpt, Device::Cpu).unwrap();
     let policy = NativePolicy {

@@ -431,8 +431,14 @@ fn bench_config(spec: &str, o: &Opts) -> Vec<Run> {
             cameras: cameras.clone(),
             history: vec![],
         };
-        checkpoint::save(&ckpt, &vs, &cfg, &NormStats::identity(14, 6), &state)
-            .expect("save checkpoint");
+        checkpoint::save(
+            &ckpt,
+            &vs,
+            &cfg,
+            &NormStats::identity(schemas::preprocess::Arms::Both),
+            &state,
+        )
+        .expect("save checkpoint");
         let mut opt = train::optimizer(&vs, &cfg).expect("optimizer");
         eprintln!("  {threads} thread(s), {params} trainable parameters");
         let mut py = PyServer::start(&ckpt, &batch_file, threads, o);

@@ -166,6 +166,18 @@ pub fn load(dir: &Path, device: Device) -> Result<Loaded, CheckpointError> {
     let stats: NormStats =
         serde_json::from_slice(&std::fs::read(dir.join(STATS)).map_err(io(dir, STATS))?)
             .map_err(|e| parse(STATS, e.to_string()))?;
+    stats.check().map_err(|e| parse(STATS, e))?;
+    if stats.arms.dim() as i64 != config.state_dim {
+        return Err(parse(
+            STATS,
+            format!(
+                "arms {} are {} joints, the config's state_dim is {}",
+                stats.arms.as_str(),
+                stats.arms.dim(),
+                config.state_dim
+            ),
+        ));
+    }
     let state = match std::fs::read(dir.join(STATE)) {
         Ok(b) => Some(serde_json::from_slice(&b).map_err(|e| parse(STATE, e.to_string()))?),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,

@@ -4,7 +4,7 @@
 //! the trivial predictor every loss is judged against (copy the current joints).
 
 use crate::stats::{ActionFrame, MeanStd, NormStats};
-use schemas::preprocess::ActionConvention;
+use schemas::preprocess::{ActionConvention, Arms};
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
@@ -35,13 +35,23 @@ pub enum DatasetError {
         a: &'static str,
         b: &'static str,
     },
+    #[error("{file}: arms attribute {found:?} is not both, psm1 or psm2")]
+    Arms { file: PathBuf, found: String },
+    #[error(
+        "{dir}: episodes of two arm selections ({a} and {b}); build the dataset with one --arms"
+    )]
+    MixedArms {
+        dir: PathBuf,
+        a: &'static str,
+        b: &'static str,
+    },
 }
 
 /// One episode: low-dimensional arrays in memory, images read from the file on demand.
 pub struct Episode {
     pub path: PathBuf,
     pub len: usize,
-    /// (len × 14), (len × 14), (len × 6), row-major.
+    /// (len × S), (len × S), (len × 6), row-major; S = `arms.dim()` (14 or 7).
     pub qpos: Vec<f32>,
     pub action: Vec<f32>,
     pub force: Vec<f32>,
@@ -51,6 +61,9 @@ pub struct Episode {
     /// The file's `action` attribute (`host build --action`); files written before it
     /// existed are next-measured, which they were.
     pub convention: ActionConvention,
+    /// The file's `arms` attribute (`host build --arms`); files written before it
+    /// existed hold both arms, which they did.
+    pub arms: Arms,
 }
 
 pub struct ActDataset {
@@ -59,10 +72,23 @@ pub struct ActDataset {
     pub episodes: Vec<Episode>,
     /// What every episode's action is.
     pub convention: ActionConvention,
+    /// Which arms every episode's state and action hold.
+    pub arms: Arms,
 }
 
-const STATE: usize = 14;
 const FORCE: usize = 6;
+
+/// A string attribute of the file's root, `None` when absent.
+fn str_attr(file: &hdf5::File, path: &Path, name: &str) -> Result<Option<String>, DatasetError> {
+    match file.attr(name) {
+        Err(_) => Ok(None),
+        Ok(a) => {
+            let v: hdf5::types::VarLenUnicode =
+                h5(path, &format!("attribute {name}"), a.read_scalar())?;
+            Ok(Some(v.as_str().to_owned()))
+        }
+    }
+}
 
 fn h5<T>(file: &Path, what: &str, r: hdf5::Result<T>) -> Result<T, DatasetError> {
     r.map_err(|source| DatasetError::Hdf5 {
@@ -86,11 +112,19 @@ impl Episode {
             }
             h5(path, name, ds.read_raw::<f32>())
         };
-        let qpos = read("observations/qpos", STATE)?;
-        let action = read("action", STATE)?;
+        let arms = match str_attr(&file, path, "arms")? {
+            None => Arms::Both,
+            Some(v) => Arms::parse(&v).ok_or_else(|| DatasetError::Arms {
+                file: path.to_owned(),
+                found: v,
+            })?,
+        };
+        let state = arms.dim();
+        let qpos = read("observations/qpos", state)?;
+        let action = read("action", state)?;
         let force = read("observations/force", FORCE)?;
-        let len = qpos.len() / STATE;
-        if action.len() / STATE != len || force.len() / FORCE != len {
+        let len = qpos.len() / state;
+        if action.len() / state != len || force.len() / FORCE != len {
             return Err(DatasetError::Shape(
                 "qpos, action and force differ in length".into(),
                 path.to_owned(),
@@ -115,15 +149,12 @@ impl Episode {
             }
             image_hw = Some((s[1], s[2]));
         }
-        let convention = match file.attr("action") {
-            Err(_) => ActionConvention::NextMeasured,
-            Ok(a) => {
-                let v: hdf5::types::VarLenUnicode = h5(path, "attribute action", a.read_scalar())?;
-                ActionConvention::parse(v.as_str()).ok_or_else(|| DatasetError::Convention {
-                    file: path.to_owned(),
-                    found: v.as_str().to_owned(),
-                })?
-            }
+        let convention = match str_attr(&file, path, "action")? {
+            None => ActionConvention::NextMeasured,
+            Some(v) => ActionConvention::parse(&v).ok_or_else(|| DatasetError::Convention {
+                file: path.to_owned(),
+                found: v,
+            })?,
         };
         Ok(Episode {
             path: path.to_owned(),
@@ -134,6 +165,7 @@ impl Episode {
             file,
             image_hw: image_hw.unwrap_or((0, 0)),
             convention,
+            arms,
         })
     }
 
@@ -192,17 +224,27 @@ impl ActDataset {
                 b: e.convention.as_str(),
             });
         }
+        let arms = episodes[0].arms;
+        if let Some(e) = episodes.iter().find(|e| e.arms != arms) {
+            return Err(DatasetError::MixedArms {
+                dir: dir.to_owned(),
+                a: arms.as_str(),
+                b: e.arms.as_str(),
+            });
+        }
         Ok(ActDataset {
             dir: dir.to_owned(),
             cameras: cameras.to_vec(),
             episodes,
             convention,
+            arms,
         })
     }
 
     /// Statistics over every episode and step (ACT computes them over all episodes);
     /// relative actions over every (step, chunk offset) pair a training chunk holds.
     pub fn stats(&self, frame: ActionFrame, chunk: usize) -> NormStats {
+        let state = self.arms.dim();
         let cat = |f: fn(&Episode) -> &Vec<f32>| -> Vec<f32> {
             self.episodes
                 .iter()
@@ -210,13 +252,13 @@ impl ActDataset {
                 .collect()
         };
         let action = match frame {
-            ActionFrame::Absolute => MeanStd::of(&cat(|e| &e.action), STATE),
-            ActionFrame::Relative => MeanStd::of_values(STATE, || {
+            ActionFrame::Absolute => MeanStd::of(&cat(|e| &e.action), state),
+            ActionFrame::Relative => MeanStd::of_values(state, || {
                 self.episodes.iter().flat_map(move |e| {
                     (0..e.len).flat_map(move |t| {
-                        let q = &e.qpos[t * STATE..][..STATE];
+                        let q = &e.qpos[t * state..][..state];
                         (t..e.len.min(t + chunk)).flat_map(move |u| {
-                            e.action[u * STATE..][..STATE]
+                            e.action[u * state..][..state]
                                 .iter()
                                 .zip(q)
                                 .map(|(a, q)| a - q)
@@ -226,11 +268,12 @@ impl ActDataset {
             }),
         };
         NormStats {
-            qpos: MeanStd::of(&cat(|e| &e.qpos), STATE),
+            qpos: MeanStd::of(&cat(|e| &e.qpos), state),
             action,
             force: MeanStd::of(&cat(|e| &e.force), FORCE),
             action_frame: frame,
             convention: self.convention,
+            arms: self.arms,
         }
     }
 }
@@ -254,10 +297,11 @@ pub fn make_batch(
     stats: &NormStats,
     device: Device,
 ) -> Result<Batch, DatasetError> {
+    let state = ds.arms.dim();
     let mut images = Vec::new();
-    let mut qpos = Vec::with_capacity(picks.len() * STATE);
+    let mut qpos = Vec::with_capacity(picks.len() * state);
     let mut force = Vec::with_capacity(picks.len() * FORCE);
-    let mut actions = vec![0f32; picks.len() * chunk * STATE];
+    let mut actions = vec![0f32; picks.len() * chunk * state];
     let mut is_pad = vec![true; picks.len() * chunk];
     for (b, &(e, t)) in picks.iter().enumerate() {
         let ep = &ds.episodes[e];
@@ -271,7 +315,7 @@ pub fn make_batch(
             cams = cams.upsample_bilinear2d([hw.0, hw.1], false, None, None);
         }
         images.push(cams);
-        let q_raw = &ep.qpos[t * STATE..][..STATE];
+        let q_raw = &ep.qpos[t * state..][..state];
         let mut q = q_raw.to_vec();
         stats.qpos.normalize(&mut q);
         qpos.extend(q);
@@ -280,9 +324,9 @@ pub fn make_batch(
         force.extend(f);
         let n = (ep.len - t).min(chunk);
         for k in 0..chunk {
-            let row = &mut actions[(b * chunk + k) * STATE..][..STATE];
+            let row = &mut actions[(b * chunk + k) * state..][..state];
             if k < n {
-                row.copy_from_slice(&ep.action[(t + k) * STATE..][..STATE]);
+                row.copy_from_slice(&ep.action[(t + k) * state..][..state]);
                 is_pad[b * chunk + k] = false;
                 stats.action_in(row, q_raw);
             } else {
@@ -295,13 +339,13 @@ pub fn make_batch(
     Ok(Batch {
         images: Tensor::stack(&images, 0).to_device(device),
         qpos: Tensor::from_slice(&qpos)
-            .view([b, STATE as i64])
+            .view([b, state as i64])
             .to_device(device),
         force: Tensor::from_slice(&force)
             .view([b, FORCE as i64])
             .to_device(device),
         actions: Tensor::from_slice(&actions)
-            .view([b, chunk as i64, STATE as i64])
+            .view([b, chunk as i64, state as i64])
             .to_device(device),
         is_pad: Tensor::from_slice(&is_pad)
             .view([b, chunk as i64])
@@ -319,14 +363,15 @@ pub fn copy_current_l1(
     chunk: usize,
     stats: &NormStats,
 ) -> f64 {
+    let state = ds.arms.dim();
     let mut sum = 0.0f64;
     for &(e, t) in picks {
         let ep = &ds.episodes[e];
-        let q = &ep.qpos[t * STATE..][..STATE];
+        let q = &ep.qpos[t * state..][..state];
         let mut hold = q.to_vec();
         stats.action_in(&mut hold, q);
         for k in 0..(ep.len - t).min(chunk) {
-            let mut a = ep.action[(t + k) * STATE..][..STATE].to_vec();
+            let mut a = ep.action[(t + k) * state..][..state].to_vec();
             stats.action_in(&mut a, q);
             sum += hold
                 .iter()
@@ -335,5 +380,5 @@ pub fn copy_current_l1(
                 .sum::<f64>();
         }
     }
-    sum / (picks.len().max(1) * chunk * STATE) as f64
+    sum / (picks.len().max(1) * chunk * state) as f64
 }

@@ -15,14 +15,16 @@
 //! `normalization_mapping` as it is — with ACT's default mapping, that is the F/T in
 //! `observation.environment_state` (type `ENV`).
 //!
-//! What the runner feeds is fixed (the stereo pair `left`, `right`, 14 joints, 6 F/T
-//! values), so a checkpoint whose features differ is refused with what it has instead.
+//! What the runner feeds is fixed (the stereo pair `left`, `right`, 14 joints or one
+//! arm's 7, 6 F/T values), so a checkpoint whose features differ is refused with what it
+//! has instead. A 7-joint checkpoint runs only when its dataset's `info.json` says which
+//! arm (`forceact.arms`, found through the `train_config.json` saved beside it).
 
 use crate::act::{sinusoid_table, Act};
 use crate::checkpoint::Loaded;
 use crate::config::{ActConfig, BackboneNorm, ImageNorm};
 use crate::stats::{ActionFrame, MeanStd, NormStats};
-use schemas::preprocess::ActionConvention;
+use schemas::preprocess::{ActionConvention, Arms};
 use serde::Deserialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -191,7 +193,8 @@ pub fn load(dir: &Path, device: Device) -> Result<Loaded, LerobotError> {
     );
     let pre: Pipeline = read_json(dir, PREPROCESSOR)?;
     let post: Pipeline = read_json(dir, POSTPROCESSOR)?;
-    let (stats, image_norm) = norm_stats(dir, &pre, &post, config.use_force)?;
+    let arms = arms(dir, config.state_dim)?;
+    let (stats, image_norm) = norm_stats(dir, &pre, &post, config.use_force, arms)?;
     let config = ActConfig {
         image_norm: Some(image_norm),
         ..config
@@ -272,11 +275,16 @@ pub fn act_config(dir: &Path, lr: &LerobotActConfig) -> Result<ActConfig, Lerobo
             )))
         }
     };
-    if feature(STATE, FeatureType::State, inputs) != Some(vec![14]) {
-        return Err(no(format!(
-            "{STATE} must be the 14 joints of both arms (a STATE feature of shape [14])"
-        )));
-    }
+    let state = feature(STATE, FeatureType::State, inputs);
+    let width = match state.as_deref() {
+        Some(&[n]) if n == 14 || n == 7 => n,
+        _ => {
+            return Err(no(format!(
+                "{STATE} is {state:?}; it must be the 14 joints of both arms or the 7 of one \
+                 (a STATE feature of shape [14] or [7])"
+            )))
+        }
+    };
     let env = feature(ENV_STATE, FeatureType::Env, inputs);
     if env.as_ref().is_some_and(|s| s != &[6]) {
         return Err(no(format!("{ENV_STATE} is {env:?}; the F/T is 6 values")));
@@ -288,10 +296,11 @@ pub fn act_config(dir: &Path, lr: &LerobotActConfig) -> Result<ActConfig, Lerobo
         )));
     }
     if lr.output_features.len() != 1
-        || feature(ACTION, FeatureType::Action, &lr.output_features) != Some(vec![14])
+        || feature(ACTION, FeatureType::Action, &lr.output_features) != Some(vec![width])
     {
         return Err(no(format!(
-            "outputs {:?}; the runner commands one {ACTION} of 14 joint goals",
+            "outputs {:?}; the runner commands one {ACTION} of {width} joint goals, as \
+             many as {STATE} has",
             lr.output_features.keys().collect::<Vec<_>>()
         )));
     }
@@ -314,7 +323,7 @@ pub fn act_config(dir: &Path, lr: &LerobotActConfig) -> Result<ActConfig, Lerobo
         image_width: w,
         image_shift: 0,
         force_scale: [1.0, 1.0],
-        state_dim: 14,
+        state_dim: width,
         force_dim: 6,
         lr: lr.optimizer_lr,
         lr_backbone: lr.optimizer_lr_backbone,
@@ -452,7 +461,9 @@ fn norm_stats(
     pre: &Pipeline,
     post: &Pipeline,
     use_force: bool,
+    arms: Arms,
 ) -> Result<(NormStats, Vec<ImageNorm>), LerobotError> {
+    let joints = arms.dim();
     let input = Normalizer::of(dir, pre, "normalizer_processor", PREPROCESSOR)?;
     let output = Normalizer::of(dir, post, "unnormalizer_processor", POSTPROCESSOR)?;
     let eps = input.cfg.eps;
@@ -465,8 +476,8 @@ fn norm_stats(
         ..m
     };
     let qpos = input
-        .mean_std(dir, STATE, FeatureType::State, 14)?
-        .map_or_else(|| identity(14), plus_eps);
+        .mean_std(dir, STATE, FeatureType::State, joints)?
+        .map_or_else(|| identity(joints), plus_eps);
     let force = if use_force {
         input
             .mean_std(dir, ENV_STATE, FeatureType::Env, 6)?
@@ -475,8 +486,8 @@ fn norm_stats(
         identity(6)
     };
     let action = output
-        .mean_std(dir, ACTION, FeatureType::Action, 14)?
-        .unwrap_or_else(|| identity(14));
+        .mean_std(dir, ACTION, FeatureType::Action, joints)?
+        .unwrap_or_else(|| identity(joints));
     let mut images = Vec::new();
     for cam in CAMERAS {
         images.push(match input.mean_std(dir, cam, FeatureType::Visual, 3)? {
@@ -504,6 +515,7 @@ fn norm_stats(
             force,
             action_frame: ActionFrame::Absolute,
             convention: convention(dir),
+            arms,
         },
         images,
     ))
@@ -514,13 +526,8 @@ fn norm_stats(
 /// `dataset.root` is the dataset, whose `meta/info.json` forceact wrote. Either
 /// convention is a joint goal the runner sends as servo_jp; this is for its record.
 fn convention(dir: &Path) -> ActionConvention {
-    let read = |p: PathBuf| -> Option<serde_json::Value> {
-        serde_json::from_slice(&std::fs::read(p).ok()?).ok()
-    };
-    let found = read(dir.join(TRAIN_CONFIG))
-        .and_then(|t| t["dataset"]["root"].as_str().map(PathBuf::from))
-        .and_then(|root| read(root.join("meta/info.json")))
-        .and_then(|i| ActionConvention::parse(i["forceact"]["action"].as_str()?));
+    let found =
+        forceact_block(dir).and_then(|f| ActionConvention::parse(f.get("action")?.as_str()?));
     found.unwrap_or_else(|| {
         tracing::warn!(
             "{}: no train_config.json naming a forceact dataset; its action convention is \
@@ -529,6 +536,48 @@ fn convention(dir: &Path) -> ActionConvention {
         );
         ActionConvention::default()
     })
+}
+
+/// The `forceact` block of the `meta/info.json` of the dataset the checkpoint was trained
+/// on: `lerobot-train` saves its `train_config.json` beside the weights, whose
+/// `dataset.root` is the dataset.
+fn forceact_block(dir: &Path) -> Option<serde_json::Value> {
+    let read = |p: PathBuf| -> Option<serde_json::Value> {
+        serde_json::from_slice(&std::fs::read(p).ok()?).ok()
+    };
+    read(dir.join(TRAIN_CONFIG))
+        .and_then(|t| t["dataset"]["root"].as_str().map(PathBuf::from))
+        .and_then(|root| read(root.join("meta/info.json")))
+        .and_then(|i| i.get("forceact").cloned())
+}
+
+/// Which arms a state of `width` joints is. 14 are both; 7 are one arm, and only the
+/// dataset says which (`host build --arms`, info.json `forceact.arms`): the runner must
+/// not guess which arm to command.
+fn arms(dir: &Path, width: i64) -> Result<Arms, LerobotError> {
+    let named = forceact_block(dir).and_then(|f| f.get("arms")?.as_str().map(str::to_owned));
+    let no = |why: String| LerobotError::Unsupported {
+        dir: dir.to_owned(),
+        why,
+    };
+    let arms = match &named {
+        Some(a) => Arms::parse(a).ok_or_else(|| no(format!("its dataset's arms are {a:?}")))?,
+        None if width == 14 => Arms::Both,
+        None => {
+            return Err(no(format!(
+                "{STATE} has {width} values (one arm), and no train_config.json names a \
+                 forceact dataset whose info.json says which arm (forceact.arms)"
+            )))
+        }
+    };
+    if arms.dim() as i64 != width {
+        return Err(no(format!(
+            "{STATE} has {width} values, but its dataset's arms are {} ({} values)",
+            arms.as_str(),
+            arms.dim()
+        )));
+    }
+    Ok(arms)
 }
 
 /// Our variable names for one LeRobot state-dict entry (its `model.` prefix removed),

@@ -285,6 +285,12 @@ fn load_policy(a: PolicyArgs, session: &str) -> Result<Loaded> {
                     l.stats.convention.as_str(),
                     l.stats.convention.describe()
                 );
+                // A one-arm policy observes and commands that arm only.
+                tracing::info!(
+                    "arms: {} ({} state and action values)",
+                    l.stats.arms.as_str(),
+                    l.stats.arms.dim()
+                );
                 let (c, hw) = (
                     l.config.chunk_size as usize,
                     (l.config.image_width as u32, l.config.image_height as u32),

@@ -3,9 +3,10 @@
 //!
 //! TorchScript contract — `forward(images, qpos, force) -> actions`:
 //! - `images`: float32 (B, n_cam, 3, H, W) in [0, 1], cameras in dataset order;
-//! - `qpos`: float32 (B, 14), normalised with the statistics file;
+//! - `qpos`: float32 (B, S), normalised with the statistics file; S = 14 (both arms) or
+//!   7 (one arm: the statistics' `arms`, `host build --arms`);
 //! - `force`: float32 (B, 6), normalised (a no-force policy ignores it);
-//! - returns float32 (B, chunk, 14), normalised; the runner de-normalises.
+//! - returns float32 (B, chunk, S), normalised; the runner de-normalises.
 //!
 //! The statistics file is this crate's `stats.json` (`{"qpos": {"mean": [...], "std":
 //! [...]}, "action": ..., "force": ...}`). To run original ACT, wrap the trained module
@@ -17,11 +18,13 @@ use crate::act::{Act, ActInput};
 use crate::checkpoint::{CheckpointError, Loaded};
 use crate::lerobot::LerobotError;
 use crate::stats::NormStats;
+use schemas::preprocess::QPOS_DIM;
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
 pub trait ChunkPolicy {
-    /// Normalised inputs → normalised action chunk (B, chunk, 14), without gradients.
+    /// Normalised inputs → normalised action chunk (B, chunk, S), without gradients (S:
+    /// `stats().arms.dim()`).
     fn predict(
         &self,
         images: &Tensor,
@@ -62,23 +65,28 @@ pub fn load_checkpoint(
     }
 }
 
-/// One query as the runner makes it: the raw joints and wrench normalised by the
-/// policy's statistics, `images` (1, cams, 3, H, W) in [0, 1], the chunk denormalised
-/// out: `chunk × 14` joint goals, row-major.
+/// One query as the runner makes it: the raw joints of both arms (`qpos`, PSM1 then
+/// PSM2) and the wrench, of which the policy sees its statistics' `arms`, normalised;
+/// `images` (1, cams, 3, H, W) in [0, 1]; the chunk denormalised out as `chunk × 14`
+/// joint goals, row-major. An arm the policy does not drive gets its current joints (a
+/// goal to stay), which the runner does not send.
 pub fn predict_goals(
     policy: &dyn ChunkPolicy,
     images: &Tensor,
-    qpos: &[f32; 14],
+    qpos: &[f32; QPOS_DIM],
     force: &[f32; 6],
 ) -> Result<Vec<f32>, tch::TchError> {
     let (stats, dev) = (policy.stats(), policy.device());
-    let mut q = *qpos;
+    let cols = stats.arms.columns();
+    let mut q = qpos[cols.clone()].to_vec();
     stats.qpos.normalize(&mut q);
     let mut f = *force;
     stats.force.normalize(&mut f);
     let out = policy.predict(
         &images.to_device(dev),
-        &Tensor::from_slice(&q).view([1, 14]).to_device(dev),
+        &Tensor::from_slice(&q)
+            .view([1, q.len() as i64])
+            .to_device(dev),
         &Tensor::from_slice(&f).view([1, 6]).to_device(dev),
     )?;
     let mut a: Vec<f32> = out
@@ -86,10 +94,21 @@ pub fn predict_goals(
         .to_kind(Kind::Float)
         .flatten(0, -1)
         .try_into()?;
-    for row in a.chunks_exact_mut(14) {
-        stats.action_out(row, qpos);
+    if !a.len().is_multiple_of(cols.len()) {
+        return Err(tch::TchError::Shape(format!(
+            "the policy answered {} values, not rows of {} joint goals",
+            a.len(),
+            cols.len()
+        )));
     }
-    Ok(a)
+    let mut goals = Vec::with_capacity(a.len() / cols.len() * QPOS_DIM);
+    for row in a.chunks_exact_mut(cols.len()) {
+        stats.action_out(row, &qpos[cols.clone()]);
+        let mut full = *qpos;
+        full[cols.clone()].copy_from_slice(row);
+        goals.extend_from_slice(&full);
+    }
+    Ok(goals)
 }
 
 pub struct NativePolicy {
@@ -165,17 +184,10 @@ impl ScriptedPolicy {
             path: stats.to_owned(),
             why: e.to_string(),
         })?;
-        let dims = [
-            (stats_v.qpos.mean.len(), stats_v.qpos.std.len(), 14),
-            (stats_v.action.mean.len(), stats_v.action.std.len(), 14),
-            (stats_v.force.mean.len(), stats_v.force.std.len(), 6),
-        ];
-        if dims.iter().any(|&(m, s, want)| m != want || s != want) {
-            return Err(ScriptError::Stats {
-                path: stats.to_owned(),
-                why: "wrong lengths (qpos and action need 14, force 6)".into(),
-            });
-        }
+        stats_v.check().map_err(|why| ScriptError::Stats {
+            path: stats.to_owned(),
+            why,
+        })?;
         Ok(ScriptedPolicy {
             module,
             stats: stats_v,
@@ -199,9 +211,10 @@ impl ChunkPolicy for ScriptedPolicy {
             ])
         })?;
         let s = out.size();
-        if s.len() != 3 || s[0] != qpos.size()[0] || s[2] != 14 {
+        let joints = self.stats.arms.dim() as i64;
+        if s.len() != 3 || s[0] != qpos.size()[0] || s[2] != joints {
             return Err(tch::TchError::Shape(format!(
-                "TorchScript output has shape {s:?}, the contract is (B, chunk, 14)"
+                "TorchScript output has shape {s:?}, the contract is (B, chunk, {joints})"
             )));
         }
         Ok(out)

@@ -198,6 +198,7 @@ impl<'a> ReplayPolicy<'a> {
                 force: id(6),
                 action_frame: crate::stats::ActionFrame::Absolute,
                 convention: schemas::preprocess::ActionConvention::NextMeasured,
+                arms: schemas::preprocess::Arms::Both,
             },
         }
     }

@@ -18,7 +18,7 @@ use anyhow::{bail, Context, Result};
 use daq::ring::{FrameReader, Producer, ProducerStatus, Reader, ShmAccess, Start};
 use schemas::clock::mono_now_ns;
 use schemas::preprocess::{
-    ArmSlot, FrameIn, JointsIn, Observation, PreprocessConfig, StreamAligner, WrenchIn,
+    ArmSlot, Arms, FrameIn, JointsIn, Observation, PreprocessConfig, StreamAligner, WrenchIn,
 };
 use schemas::rings::Stream;
 use schemas::{Arm, CommandKind, CommandSample, FrameMeta, JointSample, WrenchSample, PSM_JOINTS};
@@ -174,11 +174,20 @@ pub fn run(
     cfg: &RunConfig,
     stop: &AtomicBool,
 ) -> Result<RunSummary> {
-    let mut wrench = open::<WrenchSample>(cfg, streams::WRENCH)?;
-    let mut psm1 = open::<JointSample>(cfg, streams::PSM1_MEASURED)?;
-    let mut psm2 = open::<JointSample>(cfg, streams::PSM2_MEASURED)?;
-    let mut left = open_frames(cfg, streams::LEFT)?;
-    let mut right = open_frames(cfg, streams::RIGHT)?;
+    // The arms observed and commanded are the policy's (its dataset's `--arms`).
+    let cfg = &RunConfig {
+        preprocess: PreprocessConfig {
+            arms: policy.stats().arms,
+            ..cfg.preprocess
+        },
+        ..cfg.clone()
+    };
+    let mut rings = Rings {
+        wrench: open::<WrenchSample>(cfg, streams::WRENCH)?,
+        arms: open_arms(cfg, MEASURED)?,
+        left: open_frames(cfg, streams::LEFT)?,
+        right: open_frames(cfg, streams::RIGHT)?,
+    };
     let commands =
         Producer::<CommandSample>::create(path(cfg, streams::COMMANDS), 1024, ShmAccess::default())
             .context("creating the command ring (is another runner active on this session?)")?;
@@ -214,7 +223,7 @@ pub fn run(
             policy,
             chunk,
             cfg,
-            (&mut wrench, &mut psm1, &mut psm2, &mut left, &mut right),
+            &mut rings,
             targets,
             &last_frame_ns,
             &done,
@@ -238,20 +247,48 @@ pub fn run(
     Ok(summary)
 }
 
+/// The measured and setpoint joint rings of PSM1 and PSM2.
+const MEASURED: [Stream; 2] = [streams::PSM1_MEASURED, streams::PSM2_MEASURED];
+const SETPOINT: [Stream; 2] = [streams::PSM1_SETPOINT, streams::PSM2_SETPOINT];
+
+/// The joint rings of the arms the policy drives (`preprocess.arms`); an arm it does not
+/// drive is not attached to, so a rig with one PSM serves a one-arm policy.
+fn open_arms(cfg: &RunConfig, streams: [Stream; 2]) -> Result<[Option<Reader<JointSample>>; 2]> {
+    let arms = cfg.preprocess.arms;
+    let open_if = |k: usize| -> Result<Option<Reader<JointSample>>> {
+        arms.has(k).then(|| open(cfg, streams[k])).transpose()
+    };
+    Ok([open_if(0)?, open_if(1)?])
+}
+
+/// Where the driven arms are commanded to be now; an arm not driven reads as zeros, which
+/// nothing sends.
 fn wait_start(cfg: &RunConfig) -> Result<[[f64; PSM_JOINTS]; 2]> {
-    let sp1 = open::<JointSample>(cfg, streams::PSM1_SETPOINT)?;
-    let sp2 = open::<JointSample>(cfg, streams::PSM2_SETPOINT)?;
+    let sp = open_arms(cfg, SETPOINT)?;
     let deadline = std::time::Instant::now() + cfg.warmup_timeout;
     loop {
-        if let (Some(a), Some(b)) = (sp1.latest(), sp2.latest()) {
-            let fresh = a.t_mono_ns >= cfg.not_before_ns && b.t_mono_ns >= cfg.not_before_ns;
-            if fresh && a.position.iter().chain(&b.position).all(|v| v.is_finite()) {
-                return Ok([a.position, b.position]);
-            }
+        let now: Vec<Option<[f64; PSM_JOINTS]>> = sp
+            .iter()
+            .map(|r| match r {
+                None => Some([0.0; PSM_JOINTS]),
+                Some(r) => r
+                    .latest()
+                    .filter(|s| s.t_mono_ns >= cfg.not_before_ns)
+                    .filter(|s| s.position.iter().all(|v| v.is_finite()))
+                    .map(|s| s.position),
+            })
+            .collect();
+        if let [Some(a), Some(b)] = now[..] {
+            return Ok([a, b]);
         }
         if std::time::Instant::now() > deadline {
             bail!(
-                "no setpoint_js from both arms within {:?}; are the PSMs enabled and streaming?",
+                "no setpoint_js from {} within {:?}; are the PSMs enabled and streaming?",
+                match cfg.preprocess.arms {
+                    Arms::Both => "both arms",
+                    Arms::Psm1 => "PSM1",
+                    Arms::Psm2 => "PSM2",
+                },
                 cfg.warmup_timeout
             );
         }
@@ -259,13 +296,14 @@ fn wait_start(cfg: &RunConfig) -> Result<[[f64; PSM_JOINTS]; 2]> {
     }
 }
 
-type Rings<'a> = (
-    &'a mut Reader<WrenchSample>,
-    &'a mut Reader<JointSample>,
-    &'a mut Reader<JointSample>,
-    &'a mut FrameReader<FrameMeta>,
-    &'a mut FrameReader<FrameMeta>,
-);
+/// The rings the inference thread reads.
+struct Rings {
+    wrench: Reader<WrenchSample>,
+    /// PSM1, PSM2: `None` for an arm the policy does not drive.
+    arms: [Option<Reader<JointSample>>; 2],
+    left: FrameReader<FrameMeta>,
+    right: FrameReader<FrameMeta>,
+}
 
 /// One sample of any stream, for merging by stamp.
 pub enum Item {
@@ -368,31 +406,19 @@ fn inference_loop(
     policy: &dyn ChunkPolicy,
     chunk: usize,
     cfg: &RunConfig,
-    rings: Rings<'_>,
+    rings: &mut Rings,
     mut targets: Producer<Target>,
     last_frame_ns: &AtomicU64,
     done: &AtomicBool,
     stop: &AtomicBool,
 ) -> Result<(u64, Vec<f64>, u64)> {
-    let (wrench, psm1, psm2, left, right) = rings;
     let mut front = Frontend::new(cfg.preprocess);
     let mut chunker = Chunker::new(chunk, cfg.execution);
     let mut latencies = Vec::new();
     let mut buf = Vec::new();
     let mut skipped = 0u64;
     while !stop.load(Ordering::Relaxed) && !done.load(Ordering::Acquire) {
-        drain_rings(
-            &mut front,
-            (
-                &mut *wrench,
-                &mut *psm1,
-                &mut *psm2,
-                &mut *left,
-                &mut *right,
-            ),
-            &mut buf,
-            last_frame_ns,
-        );
+        drain_rings(&mut front, rings, &mut buf, last_frame_ns);
         front.advance(mono_now_ns().saturating_sub(MERGE_HOLDBACK_NS));
         // Answer only the newest observation: a backlog (inference slower than the
         // camera) is skipped, not queued, so the policy always sees the present. The
@@ -405,8 +431,14 @@ fn inference_loop(
         }
         let Some(obs) = newest else {
             for (name, status) in [
-                ("F/T", wrench.producer_status(mono_now_ns(), 2_000_000_000)),
-                ("camera", left.producer_status(mono_now_ns(), 2_000_000_000)),
+                (
+                    "F/T",
+                    rings.wrench.producer_status(mono_now_ns(), 2_000_000_000),
+                ),
+                (
+                    "camera",
+                    rings.left.producer_status(mono_now_ns(), 2_000_000_000),
+                ),
             ] {
                 match status {
                     ProducerStatus::Closed => {
@@ -449,12 +481,11 @@ fn inference_loop(
 /// Feeds everything new on the rings into the front end.
 fn drain_rings(
     front: &mut Frontend,
-    rings: Rings<'_>,
+    rings: &mut Rings,
     buf: &mut Vec<u8>,
     last_frame_ns: &AtomicU64,
 ) {
-    let (wrench, psm1, psm2, left, right) = rings;
-    while let Some(r) = wrench.try_next() {
+    while let Some(r) = rings.wrench.try_next() {
         let s = r.sample;
         let w = [
             s.force[0],
@@ -469,7 +500,8 @@ fn drain_rings(
             wrench: w,
         }));
     }
-    for (reader, arm) in [(psm1, ArmSlot::Psm1), (psm2, ArmSlot::Psm2)] {
+    for (reader, arm) in rings.arms.iter_mut().zip([ArmSlot::Psm1, ArmSlot::Psm2]) {
+        let Some(reader) = reader else { continue };
         while let Some(r) = reader.try_next() {
             let s = r.sample;
             front.push(Item::Joints(
@@ -482,14 +514,14 @@ fn drain_rings(
             ));
         }
     }
-    while let Some(f) = left.try_next(buf) {
+    while let Some(f) = rings.left.try_next(buf) {
         last_frame_ns.store(f.meta.t_mono_ns, Ordering::Relaxed);
         front.push(Item::Left(FrameIn {
             t_ns: f.meta.t_mono_ns,
             image: Arc::from(buf.as_slice()),
         }));
     }
-    while let Some(f) = right.try_next(buf) {
+    while let Some(f) = rings.right.try_next(buf) {
         front.push(Item::Right(FrameIn {
             t_ns: f.meta.t_mono_ns,
             image: Arc::from(buf.as_slice()),
@@ -598,8 +630,8 @@ fn control_loop(
     stop: &AtomicBool,
 ) -> Result<RunSummary> {
     let wrench = open::<WrenchSample>(cfg, streams::WRENCH)?;
-    let psm1 = open::<JointSample>(cfg, streams::PSM1_MEASURED)?;
-    let psm2 = open::<JointSample>(cfg, streams::PSM2_MEASURED)?;
+    let joints = open_arms(cfg, MEASURED)?;
+    let driven = cfg.preprocess.arms;
     if cfg.rt_priority > 0 {
         // On a loaded machine the 100 Hz tick then preempts inference, image decoding and
         // the recorder.
@@ -650,13 +682,16 @@ fn control_loop(
             continue; // no target yet: nothing to command, the arm holds its setpoint
         };
         let inputs = gate_inputs(
-            (&wrench, &psm1, &psm2),
+            (&wrench, &joints),
             last_frame_ns,
             follow.target_made_ns,
             late_ms,
             now,
         );
         for (k, arm) in [Arm::Psm1, Arm::Psm2].into_iter().enumerate() {
+            if !driven.has(k) {
+                continue; // a one-arm policy commands nothing to the other arm
+            }
             let mut g7 = [0.0; 7];
             g7.copy_from_slice(&goal[k * 7..(k + 1) * 7]);
             match gates[k].check(&g7, &inputs) {
@@ -676,7 +711,8 @@ fn control_loop(
             }
         }
         out.misses_since = 0;
-        if sum.held.is_some() && gates.iter().all(|g| g.held().is_some()) {
+        let all_held = (0..2).all(|k| !driven.has(k) || gates[k].held().is_some());
+        if sum.held.is_some() && all_held {
             break;
         }
     }
@@ -777,11 +813,7 @@ impl TargetFollower {
 
 /// What the safety gate judges a tick by: the age of every input and the force.
 fn gate_inputs(
-    (wrench, psm1, psm2): (
-        &Reader<WrenchSample>,
-        &Reader<JointSample>,
-        &Reader<JointSample>,
-    ),
+    (wrench, joints): (&Reader<WrenchSample>, &[Option<Reader<JointSample>>; 2]),
     last_frame_ns: &AtomicU64,
     target_made_ns: u64,
     late_ms: f64,
@@ -798,10 +830,13 @@ fn gate_inputs(
     let force_n = w.map_or(f64::INFINITY, |w| {
         (w.force[0].powi(2) + w.force[1].powi(2) + w.force[2].powi(2)).sqrt()
     });
-    let joints_t = psm1
-        .latest()
-        .map_or(0, |j| j.t_mono_ns)
-        .min(psm2.latest().map_or(0, |j| j.t_mono_ns));
+    // The oldest of the driven arms' newest samples (0, never, if one has none).
+    let joints_t = joints
+        .iter()
+        .flatten()
+        .map(|r| r.latest().map_or(0, |j| j.t_mono_ns))
+        .min()
+        .unwrap_or(0);
     Inputs {
         joints_age_ms: age_ms(joints_t),
         camera_age_ms: age_ms(last_frame_ns.load(Ordering::Relaxed)),

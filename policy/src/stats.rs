@@ -3,6 +3,7 @@
 //! below at 1e-2), saved beside the weights so the runner normalises exactly as the
 //! training did.
 
+use schemas::preprocess::{Arms, WRENCH_DIM};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -84,23 +85,51 @@ pub struct NormStats {
     /// before it existed: next-measured, which those datasets were.
     #[serde(default)]
     pub convention: schemas::preprocess::ActionConvention,
+    /// Which arms the state and action hold (`host build --arms`): the runner feeds the
+    /// model these arms' joints and commands only them. Missing in statistics written
+    /// before it existed: both, which those datasets were.
+    #[serde(default)]
+    pub arms: Arms,
 }
 
 impl NormStats {
     /// Statistics that leave every value as it is (mean 0, std 1; absolute actions): for
     /// checkpoints of random models in tests and benchmarks.
-    pub fn identity(state_dim: usize, force_dim: usize) -> Self {
+    pub fn identity(arms: Arms) -> Self {
         let ms = |n: usize| MeanStd {
             mean: vec![0.0; n],
             std: vec![1.0; n],
         };
         NormStats {
-            qpos: ms(state_dim),
-            action: ms(state_dim),
-            force: ms(force_dim),
+            qpos: ms(arms.dim()),
+            action: ms(arms.dim()),
+            force: ms(WRENCH_DIM),
             action_frame: ActionFrame::Absolute,
             convention: Default::default(),
+            arms,
         }
+    }
+
+    /// Whether every length agrees with `arms` (7 or 14 joints) and the 6-axis wrench:
+    /// a statistics file from elsewhere may not.
+    pub fn check(&self) -> Result<(), String> {
+        let n = self.arms.dim();
+        let dims = [
+            ("qpos", &self.qpos, n),
+            ("action", &self.action, n),
+            ("force", &self.force, WRENCH_DIM),
+        ];
+        for (name, ms, want) in dims {
+            if ms.mean.len() != want || ms.std.len() != want {
+                return Err(format!(
+                    "{name} statistics have {} means and {} stds; arms {} need {want}",
+                    ms.mean.len(),
+                    ms.std.len(),
+                    self.arms.as_str()
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// A joint goal (`row`, raw) into the model's normalised action space, for a chunk
@@ -152,6 +181,7 @@ mod tests {
             force: ms(0.0, 1.0),
             action_frame: ActionFrame::Absolute,
             convention: Default::default(),
+            arms: Arms::Both,
         };
         let q = [10.0, 20.0];
         let mut a = [13.0, 19.0];
@@ -169,5 +199,8 @@ mod tests {
         let old = r#"{"qpos":{"mean":[0],"std":[1]},"action":{"mean":[0],"std":[1]},"force":{"mean":[0],"std":[1]}}"#;
         let s: NormStats = serde_json::from_str(old).unwrap();
         assert_eq!(s.action_frame, ActionFrame::Absolute);
+        assert_eq!(s.arms, Arms::Both);
+        assert!(s.check().is_err(), "1 joint is not 14");
+        assert!(NormStats::identity(Arms::Psm2).check().is_ok());
     }
 }

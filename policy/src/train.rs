@@ -110,17 +110,22 @@ pub fn step(
 
 /// Trains and writes checkpoints into `opts.out`; returns the final state.
 pub fn train(opts: &TrainOptions) -> Result<TrainState> {
-    let cfg = &opts.config;
+    let ds = ActDataset::open(&opts.data, &opts.cameras)?;
+    // The state and action width is the dataset's (`host build --arms`), not the preset's.
+    let cfg = &ActConfig {
+        state_dim: ds.arms.dim() as i64,
+        ..opts.config.clone()
+    };
     cfg.validate()
         .map_err(anyhow::Error::msg)
         .context("model config")?;
-    let ds = ActDataset::open(&opts.data, &opts.cameras)?;
     let (train_eps, val_eps) = split(ds.episodes.len(), opts.seed);
     tracing::info!(
         episodes = ds.episodes.len(),
         train = train_eps.len(),
         val = val_eps.len(),
         force = cfg.use_force,
+        arms = ds.arms.as_str(),
         "dataset {}",
         opts.data.display()
     );
@@ -171,6 +176,14 @@ pub fn train(opts: &TrainOptions) -> Result<TrainState> {
             anyhow::bail!(
                 "{}: its config differs from this run's; resume with the same preset/config{hint}",
                 opts.out.display()
+            );
+        }
+        if loaded.stats.arms != ds.arms {
+            anyhow::bail!(
+                "{}: trained on arms {}, the dataset holds {}; resume on the same dataset",
+                opts.out.display(),
+                loaded.stats.arms.as_str(),
+                ds.arms.as_str()
             );
         }
         vs.load(opts.out.join(checkpoint::WEIGHTS))?;

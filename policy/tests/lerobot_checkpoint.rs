@@ -19,6 +19,7 @@ use host::build::{build, BuildOpts, Format};
 use host::synth::SynthSpec;
 use policy::model::{predict_goals, ChunkPolicy, NativePolicy};
 use policy::stats::MeanStd;
+use schemas::preprocess::Arms;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -40,8 +41,8 @@ fn run_python(cmd: &mut Command) -> String {
 }
 
 /// A forceact v3.0 dataset of three synthetic 2 s episodes, 64x64 stereo (SVT-AV1's
-/// smallest), built as `host build --format lerobot` builds one.
-fn dataset(dir: &Path) -> PathBuf {
+/// smallest), built as `host build --format lerobot --arms <arms>` builds one.
+fn dataset(dir: &Path, arms: Arms) -> PathBuf {
     let specs: Vec<SynthSpec> = (0..3)
         .map(|i| SynthSpec {
             episode: i,
@@ -55,19 +56,22 @@ fn dataset(dir: &Path) -> PathBuf {
         .collect();
     let sess = host::synth::write_session(dir, "s1", &specs).unwrap();
     let out = dir.join("ds");
-    let s = build(&BuildOpts {
+    let mut opts = BuildOpts {
         format: Format::Lerobot,
         progress: false,
         ..BuildOpts::new(vec![sess], out.clone())
-    })
-    .unwrap();
+    };
+    opts.preprocess.arms = arms;
+    let s = build(&opts).unwrap();
     assert_eq!(s.converted, 3, "{:#?}", s.outcomes);
     out.join("lerobot")
 }
 
 /// The largest |ours - LeRobot's| over every observation and action row (infinite for
-/// a NaN), and the largest |LeRobot's|.
+/// a NaN), and the largest |LeRobot's|. The observations hold the policy's arms; the
+/// runner's rows hold both, with the other arm's joints as the aligner leaves them (0).
 fn worst(policy: &dyn ChunkPolicy, obs: &BTreeMap<String, Tensor>) -> (f64, f64) {
+    let cols = policy.stats().arms.columns();
     let want = &obs["action"];
     let (n, steps) = (want.size()[0], want.size()[1]);
     let (mut diff, mut scale) = (0f64, 0f64);
@@ -81,12 +85,18 @@ fn worst(policy: &dyn ChunkPolicy, obs: &BTreeMap<String, Tensor>) -> (f64, f64)
         )
         .unsqueeze(0);
         let row = |k: &str| -> Vec<f32> { obs[k].get(i).to_kind(Kind::Float).try_into().unwrap() };
-        let qpos: [f32; 14] = row("observation.state").try_into().unwrap();
+        let mut qpos = [0f32; 14];
+        qpos[cols.clone()].copy_from_slice(&row("observation.state"));
         let force: [f32; 6] = row("observation.environment_state").try_into().unwrap();
         let goals = predict_goals(policy, &images, &qpos, &force).unwrap();
+        let ours: Vec<f32> = goals
+            .chunks(14)
+            .flat_map(|r| r[cols.clone()].to_vec())
+            .collect();
         let lerobot: Vec<f32> = want.get(i).flatten(0, -1).try_into().unwrap();
-        assert_eq!(lerobot.len(), steps as usize * 14);
-        for (a, b) in goals.iter().zip(&lerobot) {
+        assert_eq!(lerobot.len(), steps as usize * cols.len());
+        assert_eq!(ours.len(), lerobot.len());
+        for (a, b) in ours.iter().zip(&lerobot) {
             // A NaN is the worst difference there is (f64::max would skip it).
             let d = (a - b).abs() as f64;
             diff = if d.is_nan() {
@@ -100,21 +110,28 @@ fn worst(policy: &dyn ChunkPolicy, obs: &BTreeMap<String, Tensor>) -> (f64, f64)
     (diff, scale)
 }
 
-#[test]
-fn a_lerobot_trained_act_gives_lerobots_actions_in_the_rust_runner() {
+/// LeRobot's Python, or `None` (with the SKIPPED line) when scripts/setup has not made
+/// `.venv-lerobot`.
+fn lerobot_python() -> Option<PathBuf> {
     let py = repo().join(".venv-lerobot/bin/python");
     if !py.exists() {
         eprintln!(
             "SKIPPED: {} is absent (scripts/setup makes it with lerobot from PyPI)",
             py.display()
         );
-        return;
+        return None;
     }
-    let dir = tempfile::tempdir().unwrap();
-    let root = dataset(dir.path());
-    let train = dir.path().join("lerobot-act");
+    Some(py)
+}
+
+/// LeRobot trains its ACT 2 steps on a dataset of `arms` in `dir` and serves 4
+/// observations with `select_action`: the checkpoint folder (`pretrained_model/`) and
+/// the observations with LeRobot's actions.
+fn lerobot_trained(py: &Path, dir: &Path, arms: Arms) -> (PathBuf, BTreeMap<String, Tensor>) {
+    let root = dataset(dir, arms);
+    let train = dir.join("lerobot-act");
     let text = run_python(
-        Command::new(&py)
+        Command::new(py)
             .arg(repo().join("tests/python/lerobot_act_trains.py"))
             .arg(&root)
             .arg(&train)
@@ -122,9 +139,9 @@ fn a_lerobot_trained_act_gives_lerobots_actions_in_the_rust_runner() {
     );
     assert!(text.contains("lerobot_act_trains: ok"), "{text}");
     let ckpt = policy::lerobot::find(&train).expect("lerobot-train's pretrained_model/");
-    let obs_file = dir.path().join("select_action.safetensors");
+    let obs_file = dir.join("select_action.safetensors");
     let text = run_python(
-        Command::new(&py)
+        Command::new(py)
             .arg(repo().join("tests/python/lerobot_select_action.py"))
             .arg(&ckpt)
             .arg(&root)
@@ -132,11 +149,51 @@ fn a_lerobot_trained_act_gives_lerobots_actions_in_the_rust_runner() {
             .arg("4"),
     );
     assert!(text.contains("lerobot_select_action: ok"), "{text}");
-    let obs: BTreeMap<String, Tensor> = Tensor::read_safetensors(&obs_file)
+    let obs = Tensor::read_safetensors(&obs_file)
         .unwrap()
         .into_iter()
         .collect();
+    (ckpt, obs)
+}
 
+/// A LeRobot ACT trained on one arm's state and action (`host build --arms psm2`: 7
+/// values) runs in the Rust runner as that arm's policy, the arm read from the dataset
+/// its train_config.json names, and gives LeRobot's actions. Without that file the arm
+/// is unknown and the checkpoint is refused, not guessed.
+#[test]
+fn a_one_arm_lerobot_act_is_served_for_its_arm() {
+    let Some(py) = lerobot_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (ckpt, obs) = lerobot_trained(&py, dir.path(), Arms::Psm2);
+    let l = policy::lerobot::load(&ckpt, Device::Cpu).unwrap();
+    assert_eq!(l.stats.arms, Arms::Psm2);
+    assert_eq!(l.config.state_dim, 7);
+    let ours = NativePolicy {
+        act: l.act,
+        stats: l.stats,
+        vs: l.vs,
+    };
+    let (diff, scale) = worst(&ours, &obs);
+    println!("one arm (psm2): max |diff| {diff:.2e} over actions up to {scale:.3}");
+    assert!(scale > 0.05, "LeRobot's actions are all near zero: {scale}");
+    assert!(
+        diff <= 1e-4 * scale.max(1.0),
+        "{diff} (actions up to {scale})"
+    );
+
+    std::fs::remove_file(ckpt.join("train_config.json")).unwrap();
+    let e = policy::lerobot::load(&ckpt, Device::Cpu)
+        .err()
+        .expect("a 7-joint checkpoint of no known arm is refused")
+        .to_string();
+    assert!(e.contains("says which arm"), "{e}");
+}
+
+#[test]
+fn a_lerobot_trained_act_gives_lerobots_actions_in_the_rust_runner() {
+    let Some(py) = lerobot_python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (ckpt, obs) = lerobot_trained(&py, dir.path(), Arms::Both);
     let l = policy::lerobot::load(&ckpt, Device::Cpu).unwrap();
     assert!(l.config.use_force, "the F/T is the env-state token");
     assert_eq!((l.config.image_height, l.config.image_width), (64, 64));

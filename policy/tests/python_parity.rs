@@ -91,7 +91,14 @@ fn random_checkpoint(dir: &Path, cfg: &ActConfig, seed: i64) {
         cameras: vec!["left".into(), "right".into()],
         history: vec![],
     };
-    checkpoint::save(dir, &vs, cfg, &NormStats::identity(14, 6), &state).unwrap();
+    checkpoint::save(
+        dir,
+        &vs,
+        cfg,
+        &NormStats::identity(schemas::preprocess::Arms::Both),
+        &state,
+    )
+    .unwrap();
 }
 
 fn python(args: &[&std::ffi::OsStr]) {

@@ -148,6 +148,7 @@ fn policy(action_mean_insertion: f64, poison: bool) -> NativePolicy {
             force: ms(vec![0.0; 6]),
             action_frame: policy::stats::ActionFrame::Absolute,
             convention: Default::default(),
+            arms: Default::default(),
         },
         vs,
     }

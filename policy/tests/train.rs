@@ -183,3 +183,57 @@ fn the_action_convention_travels_from_the_dataset_to_the_checkpoint() {
     let stats = std::fs::read_to_string(out.join("stats.json")).unwrap();
     assert!(stats.contains("\"convention\": \"setpoint\""), "{stats}");
 }
+
+/// A one-arm dataset (`host build --arms psm2`: state and action 7 wide, attribute
+/// `arms`) trains a 7-wide model whose checkpoint says which arm; the runner's query
+/// gives that arm's goals and, for the other arm, exactly its current joints. Datasets
+/// mixing selections or whose width contradicts the attribute are refused.
+#[test]
+fn a_one_arm_dataset_trains_a_policy_of_that_arm() {
+    use policy::model::{predict_goals, NativePolicy};
+    use schemas::preprocess::Arms;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset_of(&data, Arms::Psm2);
+    let out = tmp.path().join("ck");
+    train(&opts(&data, &out, true, 2)).unwrap();
+    let l = checkpoint::load(&out, Device::Cpu).unwrap();
+    assert_eq!(l.stats.arms, Arms::Psm2);
+    assert_eq!(l.config.state_dim, 7);
+    assert_eq!(l.stats.qpos.mean.len(), 7);
+    let stats = std::fs::read_to_string(out.join("stats.json")).unwrap();
+    assert!(stats.contains("\"arms\": \"psm2\""), "{stats}");
+
+    let chunk = l.config.chunk_size as usize;
+    let p = NativePolicy {
+        act: l.act,
+        stats: l.stats,
+        vs: l.vs,
+    };
+    let images = Tensor::rand([1, 2, 3, 32, 32], (Kind::Float, Device::Cpu));
+    let qpos: [f32; 14] = std::array::from_fn(|i| 0.05 * i as f32 - 0.3);
+    let goals = predict_goals(&p, &images, &qpos, &[0.1; 6]).unwrap();
+    assert_eq!(goals.len(), chunk * 14);
+    for row in goals.chunks(14) {
+        assert_eq!(row[..7], qpos[..7], "PSM1, not driven, keeps its joints");
+        assert!(row[7..].iter().all(|v| v.is_finite()));
+        assert_ne!(row[7..], qpos[7..], "PSM2's goals are the model's");
+    }
+
+    // One file of another selection, then one whose width says both arms.
+    let cams = ["left".to_string(), "right".to_string()];
+    write_episode_of(&data.join("episode_0.hdf5"), 12, 0.0, Arms::Psm1);
+    let e = ActDataset::open(&data, &cams).err().unwrap().to_string();
+    assert!(e.contains("two arm selections (psm1 and psm2)"), "{e}");
+    write_episode_of(&data.join("episode_0.hdf5"), 12, 0.0, Arms::Both);
+    let f = hdf5::File::open_rw(data.join("episode_0.hdf5")).unwrap();
+    let v: hdf5::types::VarLenUnicode = "psm2".parse().unwrap();
+    f.new_attr::<hdf5::types::VarLenUnicode>()
+        .create("arms")
+        .unwrap()
+        .write_scalar(&v)
+        .unwrap();
+    drop(f);
+    let e = ActDataset::open(&data, &cams).err().unwrap().to_string();
+    assert!(e.contains("expected (T, 7)"), "{e}");
+}

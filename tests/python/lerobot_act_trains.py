@@ -9,15 +9,19 @@ does (`dataset_to_policy_features`, `make_pre_post_processors` with the dataset'
 weights (no network), and runs STEPS optimiser steps (default 3). Checks that the F/T is
 an input (`observation.environment_state` becomes ACT's env-state token, and its
 projection receives a gradient) and that the loss is finite; saves the checkpoint under
-OUT_DIR as `lerobot-train` does (`pretrained_model/`: config.json, model.safetensors and
-the processors). Prints `lerobot_act_trains: ok` and the losses.
+OUT_DIR as `lerobot-train` does (`pretrained_model/`: config.json, model.safetensors,
+the processors and train_config.json, which names the dataset). Prints `lerobot_act_trains: ok` and the losses.
 """
 import os
 import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from pathlib import Path  # noqa: E402
+
 import torch  # noqa: E402
+from lerobot.configs.default import DatasetConfig  # noqa: E402
+from lerobot.configs.train import TrainPipelineConfig  # noqa: E402
 from lerobot.configs.types import FeatureType  # noqa: E402
 from lerobot.datasets.factory import resolve_delta_timestamps  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata  # noqa: E402
@@ -76,6 +80,11 @@ def main():
     policy.save_pretrained(ckpt)
     pre.save_pretrained(ckpt)
     post.save_pretrained(ckpt)
+    # lerobot-train also saves its own config beside the weights (train_config.json),
+    # which names the dataset: forceact's runner reads the dataset's conventions there.
+    TrainPipelineConfig(dataset=DatasetConfig(repo_id="forceact/check",
+                                              root=os.path.abspath(root)),
+                        policy=cfg)._save_pretrained(Path(ckpt))
     print(f"lerobot ACT on {meta.total_episodes} episodes: inputs {sorted(inputs)}; "
           f"losses {[round(x, 3) for x in losses]}; checkpoint {sorted(os.listdir(ckpt))}")
     print("lerobot_act_trains: ok")

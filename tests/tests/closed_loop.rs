@@ -13,6 +13,7 @@ use policy::config::ActConfig;
 use policy::model::NativePolicy;
 use policy::runner::{default_config, run};
 use policy::stats::{MeanStd, NormStats};
+use schemas::preprocess::Arms;
 use schemas::JointSample;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -44,6 +45,12 @@ fn wait_reader(session: &str, stream: &str) -> Reader<JointSample> {
 }
 
 fn model(start: [f64; 7], start2: [f64; 7]) -> NativePolicy {
+    model_of(Arms::Both, [true, false], start, start2)
+}
+
+/// [`model`] for a dataset of `arms` (state and action 7 wide for one arm): arm k's goal
+/// is 10 mm deeper in insertion where `lift[k]`, else where it starts.
+fn model_of(arms: Arms, lift: [bool; 2], start: [f64; 7], start2: [f64; 7]) -> NativePolicy {
     tch::manual_seed(5);
     let cfg = ActConfig {
         image_height: 48,
@@ -52,24 +59,34 @@ fn model(start: [f64; 7], start2: [f64; 7]) -> NativePolicy {
         hidden_dim: 32,
         dim_feedforward: 64,
         backbone_width: 8,
+        state_dim: arms.dim() as i64,
         ..ActConfig::tiny()
     };
     let vs = nn::VarStore::new(Device::Cpu);
     let act = Act::new(&vs.root(), &cfg).unwrap();
-    let mut goal = [start, start2].concat();
-    goal[2] += 0.01; // PSM1 insertion +10 mm
+    let both = [start, start2].concat();
+    let mut goal = both.clone();
+    for k in 0..2 {
+        if lift[k] {
+            goal[7 * k + 2] += 0.01; // insertion +10 mm
+        }
+    }
     let ms = |m: &[f64]| MeanStd {
-        mean: m.iter().map(|v| *v as f32).collect(),
-        std: vec![1e-3; m.len()],
+        mean: m[arms.columns()].iter().map(|v| *v as f32).collect(),
+        std: vec![1e-3; arms.dim()],
     };
     NativePolicy {
         act,
         stats: NormStats {
-            qpos: ms(&[start, start2].concat()),
+            qpos: ms(&both),
             action: ms(&goal),
-            force: ms(&[0.0; 6]),
+            force: MeanStd {
+                mean: vec![0.0; 6],
+                std: vec![1e-3; 6],
+            },
             action_frame: policy::stats::ActionFrame::Absolute,
             convention: Default::default(),
+            arms,
         },
         vs,
     }
@@ -111,19 +128,34 @@ fn loop_config(session: &str) -> policy::runner::RunConfig {
 
 #[test]
 fn runner_commands_move_the_simulated_arm_and_are_recorded() {
+    commands_move_the_driven_arms(Arms::Both, [true, false]);
+}
+
+/// A policy trained on one arm's state and action (`host build --arms psm2`) moves that
+/// arm, and daq records no command at all, not even a hold, for the other.
+#[test]
+fn a_one_arm_policy_commands_only_its_arm() {
+    commands_move_the_driven_arms(Arms::Psm2, [false, true]);
+}
+
+/// The runner with [`model_of`]`(arms, lift)`: the lifted arms move, the others stay.
+fn commands_move_the_driven_arms(arms: Arms, lift: [bool; 2]) {
     let _rig = ONE_RIG.lock().unwrap_or_else(|e| e.into_inner());
     let out = tempfile::tempdir().unwrap();
-    let session = format!("loop{}", std::process::id());
+    let session = format!("loop{}{}", arms.as_str(), std::process::id());
     let daq = spawn_daq(
         &session,
         out.path(),
         &["--episodes", "1", "--duration", "20", "--pause", "0"],
     );
-    let measured = wait_reader(&session, "psm1.measured");
+    let measured = [
+        wait_reader(&session, "psm1.measured"),
+        wait_reader(&session, "psm2.measured"),
+    ];
     let (sp1, sp2) = start_pose(&session);
-    let before = measured.latest().unwrap().position;
+    let before = measured.each_ref().map(|m| m.latest().unwrap().position);
 
-    let p = model(sp1, sp2);
+    let p = model_of(arms, lift, sp1, sp2);
     let mut cfg = loop_config(&session);
     cfg.max_steps = 30;
     let stop = AtomicBool::new(false);
@@ -134,17 +166,22 @@ fn runner_commands_move_the_simulated_arm_and_are_recorded() {
         "{summary:?}"
     );
 
-    // The emulated PSM1 followed: insertion moved towards +10 mm.
+    // The lifted emulated arms followed: insertion moved towards +10 mm; the others
+    // stayed.
+    let insertion = |k: usize| measured[k].latest().unwrap().position[2] - before[k][2];
     let deadline = Instant::now() + Duration::from_secs(5);
-    let moved = loop {
-        let now = measured.latest().unwrap().position;
-        let d = now[2] - before[2];
-        if d > 0.005 || Instant::now() > deadline {
-            break d;
-        }
+    let lifted: Vec<usize> = (0..2).filter(|&k| lift[k]).collect();
+    while lifted.iter().any(|&k| insertion(k) <= 0.005) && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
-    };
-    assert!(moved > 0.005, "PSM1 insertion moved {:.4} m", moved);
+    }
+    for (k, lifted) in lift.into_iter().enumerate() {
+        let d = insertion(k);
+        if lifted {
+            assert!(d > 0.005, "PSM{} insertion moved {d:.4} m", k + 1);
+        } else {
+            assert!(d.abs() < 1e-3, "PSM{} moved {d:.4} m", k + 1);
+        }
+    }
 
     let o = daq.wait_with_output().unwrap();
     assert!(
@@ -152,21 +189,33 @@ fn runner_commands_move_the_simulated_arm_and_are_recorded() {
         "daq: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-    // daq recorded what it forwarded.
+    // daq recorded what it forwarded, and only to the driven arms.
     let file = out
         .path()
         .join(&session)
         .join(schemas::recording::episode_file_name(&session, 0));
     let bytes = std::fs::read(&file).unwrap();
-    let servo = mcap::MessageStream::new(&bytes)
-        .unwrap()
-        .filter_map(|m| m.ok())
-        .filter(|m| m.channel.topic == "/psm1/servo_jp")
-        .count();
-    assert!(servo > 0, "no /psm1/servo_jp in {}", file.display());
+    let count = |topic: &str| {
+        mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .filter_map(|m| m.ok())
+            .filter(|m| m.channel.topic == topic)
+            .count()
+    };
+    let servo = [count("/psm1/servo_jp"), count("/psm2/servo_jp")];
+    for (k, sent) in servo.into_iter().enumerate() {
+        if arms.has(k) {
+            assert!(sent > 0, "no /psm{}/servo_jp in {}", k + 1, file.display());
+        } else {
+            assert_eq!(sent, 0, "/psm{}/servo_jp was sent", k + 1);
+        }
+    }
     eprintln!(
-        "closed loop: {summary:?}; PSM1 insertion +{:.1} mm; {servo} commands recorded",
-        moved * 1e3
+        "closed loop ({}): {summary:?}; insertion PSM1 +{:.1} mm, PSM2 +{:.1} mm; commands \
+         recorded {servo:?}",
+        arms.as_str(),
+        insertion(0) * 1e3,
+        insertion(1) * 1e3
     );
 }
 

@@ -4,19 +4,35 @@
 use policy::checkpoint;
 use policy::config::ActConfig;
 use policy::train::TrainOptions;
+use schemas::preprocess::Arms;
 use std::path::Path;
 use tch::Device;
 
 pub fn write_episode(path: &Path, t_len: usize, phase: f32) {
+    write_episode_of(path, t_len, phase, Arms::Both)
+}
+
+/// An episode whose state and action hold `arms` (7 or 14 wide), with the `arms`
+/// attribute `host build --arms` writes (none for both, as files before it).
+pub fn write_episode_of(path: &Path, t_len: usize, phase: f32, arms: Arms) {
     let f = hdf5::File::create(path).unwrap();
     f.new_attr::<bool>()
         .create("sim")
         .unwrap()
         .write_scalar(&true)
         .unwrap();
+    if arms != Arms::Both {
+        let v: hdf5::types::VarLenUnicode = arms.as_str().parse().unwrap();
+        f.new_attr::<hdf5::types::VarLenUnicode>()
+            .create("arms")
+            .unwrap()
+            .write_scalar(&v)
+            .unwrap();
+    }
+    let n = arms.dim();
     let row = |t: usize, k: usize| ((t as f32) * 0.1 + phase + k as f32).sin();
-    let qpos: Vec<f32> = (0..t_len * 14).map(|i| row(i / 14, i % 14)).collect();
-    let action: Vec<f32> = (0..t_len * 14).map(|i| row(i / 14 + 1, i % 14)).collect();
+    let qpos: Vec<f32> = (0..t_len * n).map(|i| row(i / n, i % n)).collect();
+    let action: Vec<f32> = (0..t_len * n).map(|i| row(i / n + 1, i % n)).collect();
     let force: Vec<f32> = (0..t_len * 6).map(|i| 0.1 * row(i / 6, i % 6)).collect();
     let put = |name: &str, v: &[f32], dim: usize| {
         f.new_dataset_builder()
@@ -26,10 +42,10 @@ pub fn write_episode(path: &Path, t_len: usize, phase: f32) {
     };
     f.create_group("observations").unwrap();
     f.create_group("observations/images").unwrap();
-    put("observations/qpos", &qpos, 14);
-    put("observations/qvel", &vec![0.0; t_len * 14], 14);
+    put("observations/qpos", &qpos, n);
+    put("observations/qvel", &vec![0.0; t_len * n], n);
     put("observations/force", &force, 6);
-    put("action", &action, 14);
+    put("action", &action, n);
     for (c, cam) in ["left", "right"].iter().enumerate() {
         let img = ndarray::Array4::from_shape_fn((t_len, 24, 32, 3), |(t, y, x, ch)| {
             ((t * 7 + y * 3 + x * 5 + ch * 40 + c * 11) % 256) as u8
@@ -42,9 +58,18 @@ pub fn write_episode(path: &Path, t_len: usize, phase: f32) {
 }
 
 pub fn dataset(dir: &Path) {
+    dataset_of(dir, Arms::Both)
+}
+
+pub fn dataset_of(dir: &Path, arms: Arms) {
     std::fs::create_dir_all(dir).unwrap();
     for e in 0..3 {
-        write_episode(&dir.join(format!("episode_{e}.hdf5")), 12 + e * 3, e as f32);
+        write_episode_of(
+            &dir.join(format!("episode_{e}.hdf5")),
+            12 + e * 3,
+            e as f32,
+            arms,
+        );
     }
 }
 
