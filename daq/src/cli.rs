@@ -157,6 +157,12 @@ struct RecordArgs {
     /// recorder.min_free_mib).
     #[arg(long)]
     min_free_mib: Option<u64>,
+    /// Also record the arms under dvrk_ros2's own topic names and types (/PSM1/measured_js
+    /// and /PSM1/jaw/measured_js, /PSM1/setpoint_js, /PSM1/measured_cp,
+    /// /PSM1/operating_state, /PSM1/servo_jp, ...), beside forceact's, so the lab's tools
+    /// written for bags of a dVRK on ROS 2 find them (sets recorder.dvrk_names).
+    #[arg(long)]
+    dvrk_names: bool,
     /// SCHED_FIFO priority of the driver threads, 1-99, or 0 for the normal scheduler
     /// (overrides session.rt_priority, default 40). Needs CAP_SYS_NICE or LimitRTPRIO;
     /// without, a warning and the drivers run normally.
@@ -431,6 +437,9 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
             );
         }
         cfg.recorder.min_free_mib = m;
+    }
+    if a.dvrk_names {
+        cfg.recorder.dvrk_names = true;
     }
     if let Some(r) = &a.ring_dir {
         cfg.session.ring_dir = r.clone();

@@ -138,6 +138,12 @@ pub struct RecorderConfig {
     pub chunk_size_kib: u64,
     /// Refuse to start, and end, an episode when the output disk has less free, MiB.
     pub min_free_mib: u64,
+    /// Also record the arms' streams under dvrk_ros2's own topic names and types
+    /// (`/PSM1/measured_js` + `/PSM1/jaw/measured_js`, `/PSM1/operating_state` as
+    /// `crtk_msgs/OperatingState`, `/PSM1/servo_jp`, …; `schemas::dvrk_names`) beside
+    /// forceact's, so a lab's tools written for dVRK bags find them. About 2× the arms'
+    /// bytes, small beside the cameras'. `daq record --dvrk-names` sets it too.
+    pub dvrk_names: bool,
 }
 
 impl Default for RecorderConfig {
@@ -149,6 +155,7 @@ impl Default for RecorderConfig {
             compression_threads: 0,
             chunk_size_kib: 1024,
             min_free_mib: 100,
+            dvrk_names: false,
         }
     }
 }

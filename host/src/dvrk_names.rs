@@ -1,31 +1,29 @@
 //! `host rosbag --dvrk-names`: a copy of a session as a rosbag2 bag under the topic names
 //! and types dvrk_ros2 publishes, so a lab's tools written for bags of a dVRK on ROS 2
 //! (jhu-dvrk `data_collection`, the Open-H dVRK recorder) find the arms where they look.
-//!
-//! | forceact | dvrk_ros2 |
-//! |---|---|
-//! | `/psmN/measured_js` (7 joints, jaw last) | `/PSMN/measured_js` (6) + `/PSMN/jaw/measured_js` (1) |
-//! | `/psmN/setpoint_js` | `/PSMN/setpoint_js` + `/PSMN/jaw/setpoint_js` |
-//! | `/psmN/measured_cp` | `/PSMN/measured_cp` (the same `PoseStamped`) |
-//! | `/psmN/operating_state` (`forceact_msgs/ArmState`) | `/PSMN/operating_state` (`crtk_msgs/OperatingState`) |
-//! | `/psmN/servo_jp` (`forceact_msgs/CommandSent`) | `/PSMN/servo_jp` + `/PSMN/jaw/servo_jp` (`JointState`, positions); `move_jp` likewise; `hold` on `/PSMN/hold` (`std_msgs/Empty`) |
+//! The mapping is `schemas::dvrk_names`'s, the one daq uses when it records those names
+//! itself (`daq record --dvrk-names`).
 //!
 //! Every other topic (the F/T, the cameras, `/episode`, `/diagnostics`) and every
-//! metadata record is copied as it is; log and publish times are kept. The copy is a bag,
-//! not a forceact session (no session.json): `host build` reads the original.
+//! metadata record is copied as it is; log and publish times are kept. dvrk_ros2-named
+//! channels a session already has are left out: they are made again from forceact's, so
+//! they are not doubled. The copy is a bag, not a forceact session (no session.json):
+//! `host build` reads the original.
 
 use std::collections::BTreeMap;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use schemas::dvrk_names::{
+    command_into, operating_state_into, split_joints_into, DvrkCommand, DvrkKind, DvrkTopic,
+};
 use schemas::msgs::crtk_msgs::OperatingState;
 use schemas::msgs::forceact_msgs::{ArmState, CommandSent};
 use schemas::msgs::sensor_msgs::JointState;
-use schemas::msgs::std_msgs::{Empty, Header};
-use schemas::msgs::RosMessage;
-use schemas::psm::{PSM_JAW, PSM_JOINT_NAMES};
+use schemas::msgs::std_msgs::Empty;
 use schemas::topics;
+use schemas::Arm;
 
 /// What `export` wrote.
 #[derive(Debug)]
@@ -52,20 +50,22 @@ struct Out {
 /// Messages one recorded message becomes.
 type Mapped = Vec<(Out, Vec<u8>)>;
 
-/// The arm's dvrk_ros2 namespace for a forceact topic prefix (`/psm1/` → `/PSM1/`).
-fn namespace(topic: &str) -> Option<(&'static str, &str)> {
-    for (prefix, ns) in [("/psm1/", "/PSM1/"), ("/psm2/", "/PSM2/")] {
+/// The arm of a forceact topic, and the rest of its name (`/psm1/measured_js` → PSM1,
+/// `measured_js`).
+fn namespace(topic: &str) -> Option<(Arm, &str)> {
+    for (prefix, arm) in [("/psm1/", Arm::Psm1), ("/psm2/", Arm::Psm2)] {
         if let Some(rest) = topic.strip_prefix(prefix) {
-            return Some((ns, rest));
+            return Some((arm, rest));
         }
     }
     None
 }
 
-fn out<T: RosMessage>(topic: String) -> Out {
+fn dvrk(arm: Arm, kind: DvrkKind) -> Out {
+    let t = DvrkTopic::new(arm, kind);
     Out {
-        topic,
-        schema: T::TYPE_NAME.to_owned(),
+        topic: t.name(),
+        schema: t.schema_name().to_owned(),
     }
 }
 
@@ -75,72 +75,25 @@ fn cdr<T: serde::Serialize>(m: &T) -> Result<Vec<u8>> {
     Ok(v)
 }
 
-/// `array[range]` when the array is as long as the joint names, else empty (ROS allows
-/// empty velocity and effort).
-fn part(v: &[f64], n: usize, r: std::ops::Range<usize>) -> Vec<f64> {
-    if v.len() == n {
-        v[r].to_vec()
-    } else {
-        Vec::new()
-    }
-}
-
-/// A 7-joint state as dvrk_ros2's arm (6) and jaw (1) messages.
-fn split_joints(m: &JointState) -> Option<(JointState, JointState)> {
-    let n = m.name.len();
-    if n != PSM_JOINT_NAMES.len() || m.position.len() != n {
-        return None;
-    }
-    let half = |r: std::ops::Range<usize>| JointState {
-        header: m.header.clone(),
-        name: m.name[r.clone()].to_vec(),
-        position: m.position[r.clone()].to_vec(),
-        velocity: part(&m.velocity, n, r.clone()),
-        effort: part(&m.effort, n, r),
-    };
-    Some((half(0..PSM_JAW), half(PSM_JAW..n)))
-}
-
 /// A command as dvrk_ros2's command topics carry it (positions only, as a client sends).
-fn command(ns: &str, m: &CommandSent) -> Result<Option<Mapped>> {
-    if m.command == "hold" {
-        return Ok(Some(vec![(
-            out::<Empty>(format!("{ns}hold")),
-            cdr(&Empty::default())?,
-        )]));
-    }
-    if !matches!(m.command.as_str(), "servo_jp" | "move_jp")
-        || m.position.len() != PSM_JOINT_NAMES.len()
-    {
-        return Ok(None);
-    }
-    let js = |r: std::ops::Range<usize>| JointState {
-        header: Header {
-            stamp: m.header.stamp,
-            frame_id: String::new(),
-        },
-        name: PSM_JOINT_NAMES[r.clone()]
-            .iter()
-            .map(|s| (*s).to_owned())
-            .collect(),
-        position: m.position[r].to_vec(),
-        velocity: Vec::new(),
-        effort: Vec::new(),
-    };
-    let c = &m.command;
-    Ok(Some(vec![
-        (out::<JointState>(format!("{ns}{c}")), cdr(&js(0..PSM_JAW))?),
-        (
-            out::<JointState>(format!("{ns}jaw/{c}")),
-            cdr(&js(PSM_JAW..PSM_JOINT_NAMES.len()))?,
-        ),
-    ]))
+fn command(arm: Arm, m: &CommandSent) -> Result<Option<Mapped>> {
+    let (mut a, mut j) = (JointState::default(), JointState::default());
+    Ok(match command_into(m, &mut a, &mut j) {
+        Some(DvrkCommand::Hold) => Some(vec![(dvrk(arm, DvrkKind::Hold), cdr(&Empty::default())?)]),
+        Some(DvrkCommand::Joints { arm: ka, jaw: kj }) => {
+            Some(vec![(dvrk(arm, ka), cdr(&a)?), (dvrk(arm, kj), cdr(&j)?)])
+        }
+        None => None,
+    })
 }
 
 /// The dvrk_ros2 messages of one recorded message; `None` when it does not decode as its
 /// topic's type (then it is copied as it is, under its own name).
 fn map(topic: &str, schema: &str, data: &[u8]) -> Result<Option<Mapped>> {
-    let Some((ns, rest)) = namespace(topic) else {
+    if DvrkTopic::from_name(topic).is_some() {
+        return Ok(Some(Vec::new())); // recorded by daq --dvrk-names: made again below
+    }
+    let Some((arm, rest)) = namespace(topic) else {
         return Ok(Some(vec![(
             Out {
                 topic: topic.to_owned(),
@@ -149,42 +102,37 @@ fn map(topic: &str, schema: &str, data: &[u8]) -> Result<Option<Mapped>> {
             data.to_vec(),
         )]));
     };
-    let joints = |kind: &str| -> Result<Option<Mapped>> {
+    let joints = |ka: DvrkKind, kj: DvrkKind| -> Result<Option<Mapped>> {
         let Ok(m) = schemas::cdr::decode::<JointState>(data) else {
             return Ok(None);
         };
-        let Some((arm, jaw)) = split_joints(&m) else {
+        let (mut a, mut j) = (JointState::default(), JointState::default());
+        if !split_joints_into(&m, &mut a, &mut j) {
             return Ok(None);
-        };
+        }
         Ok(Some(vec![
-            (out::<JointState>(format!("{ns}{kind}")), cdr(&arm)?),
-            (out::<JointState>(format!("{ns}jaw/{kind}")), cdr(&jaw)?),
+            (dvrk(arm, ka), cdr(&a)?),
+            (dvrk(arm, kj), cdr(&j)?),
         ]))
     };
     match rest {
-        "measured_js" | "setpoint_js" => joints(rest),
+        "measured_js" => joints(DvrkKind::MeasuredJs, DvrkKind::JawMeasuredJs),
+        "setpoint_js" => joints(DvrkKind::SetpointJs, DvrkKind::JawSetpointJs),
         "operating_state" => {
             let Ok(m) = schemas::cdr::decode::<ArmState>(data) else {
                 return Ok(None);
             };
-            let s = OperatingState {
-                header: m.header,
-                state: m.operating_state,
-                is_homed: m.is_homed,
-                is_busy: m.is_busy,
-            };
-            Ok(Some(vec![(
-                out::<OperatingState>(format!("{ns}{rest}")),
-                cdr(&s)?,
-            )]))
+            let mut s = OperatingState::default();
+            operating_state_into(&m, &mut s);
+            Ok(Some(vec![(dvrk(arm, DvrkKind::OperatingState), cdr(&s)?)]))
         }
         "servo_jp" => match schemas::cdr::decode::<CommandSent>(data) {
-            Ok(m) => command(ns, &m),
+            Ok(m) => command(arm, &m),
             Err(_) => Ok(None),
         },
         _ => Ok(Some(vec![(
             Out {
-                topic: format!("{ns}{rest}"),
+                topic: format!("/{}/{rest}", arm.name()),
                 schema: schema.to_owned(),
             },
             data.to_vec(),
@@ -316,6 +264,9 @@ fn new_channel<W: std::io::Write + std::io::Seek>(
 mod tests {
     use super::*;
     use schemas::msgs::builtin_interfaces::Time;
+    use schemas::msgs::std_msgs::Header;
+    use schemas::msgs::RosMessage;
+    use schemas::psm::PSM_JOINT_NAMES;
 
     fn seven() -> JointState {
         JointState {
@@ -378,7 +329,8 @@ mod tests {
         )
         .unwrap()
         .unwrap();
-        assert_eq!(v[0].0, out::<Empty>("/PSM1/hold".into()));
+        assert_eq!(v[0].0, dvrk(Arm::Psm1, DvrkKind::Hold));
+        assert_eq!(v[0].0.schema, "std_msgs/msg/Empty");
         let s = ArmState {
             header: seven().header,
             arm: "PSM1".into(),
@@ -394,10 +346,7 @@ mod tests {
         .unwrap()
         .unwrap();
         let o: OperatingState = schemas::cdr::decode(&v[0].1).unwrap();
-        assert_eq!(
-            v[0].0,
-            out::<OperatingState>("/PSM1/operating_state".into())
-        );
+        assert_eq!(v[0].0, dvrk(Arm::Psm1, DvrkKind::OperatingState));
         assert_eq!(
             (o.state.as_str(), o.is_homed, o.is_busy),
             ("ENABLED", true, false)
@@ -424,5 +373,10 @@ mod tests {
         assert!(map("/psm1/measured_js", JointState::TYPE_NAME, b"xyz")
             .unwrap()
             .is_none());
+        // A channel daq recorded under dvrk_ros2's name is made again, not copied.
+        assert_eq!(
+            map("/PSM1/jaw/measured_js", JointState::TYPE_NAME, b"xyz").unwrap(),
+            Some(Vec::new())
+        );
     }
 }

@@ -9,6 +9,7 @@ pub mod samples;
 pub mod cdr;
 pub mod control;
 pub mod convert;
+pub mod dvrk_names;
 #[cfg(feature = "frames")]
 pub mod frames;
 pub mod latency;

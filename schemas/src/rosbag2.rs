@@ -50,8 +50,9 @@ pub struct BagFile {
 }
 
 impl BagFile {
-    /// From daq's index entry of a closed episode: its topics are forceact's own (their
-    /// types from the topic table; a name outside it is left out) and its span is its
+    /// From daq's index entry of a closed episode: its topics are forceact's own and the
+    /// dvrk_ros2-named ones daq may record beside them (their types from the topic
+    /// tables; a name outside them is left out) and its span is its
     /// messages' (an older index without it: the start and stop events').
     pub fn from_entry(e: &EpisodeEntry) -> BagFile {
         let topics = e
@@ -59,7 +60,10 @@ impl BagFile {
             .iter()
             .filter(|(_, n)| **n > 0)
             .filter_map(|(name, &n)| {
-                Topic::from_name(name).map(|t| (name.clone(), (t.schema_name().to_owned(), n)))
+                let schema = Topic::from_name(name).map(Topic::schema_name).or_else(|| {
+                    crate::dvrk_names::DvrkTopic::from_name(name).map(|t| t.schema_name())
+                });
+                schema.map(|s| (name.clone(), (s.to_owned(), n)))
             })
             .collect();
         let [start, end] = e.log_span_ns.unwrap_or([e.start_ns, e.stop_ns]);

@@ -13,9 +13,11 @@ Checked:
 * with `AnyReader` (types registered from the files' own message definitions, so the
   custom forceact_msgs decode too) one message of every topic deserialises; joint
   states have 7 finite positions and wrenches finite forces.
-* with --dvrk (a `host rosbag --dvrk-names` copy): no forceact arm topic is left, an
-  arm's joint states have its 6 joints, a `jaw/` one the jaw alone, and operating
-  states are crtk_msgs/msg/OperatingState with a CRTK state word.
+* topics under dvrk_ros2's names (`/PSM1/...`: a `host rosbag --dvrk-names` copy, or
+  recorded by `daq record --dvrk-names` beside forceact's): an arm's joint states have
+  its 6 joints, a `jaw/` one the jaw alone, and operating states are
+  crtk_msgs/msg/OperatingState with a CRTK state word;
+* with --dvrk (a `host rosbag --dvrk-names` copy): no forceact arm topic is left.
 Prints one JSON line: {"topics": {topic: count}, "start_ns", "end_ns", "files"}.
 """
 import json
@@ -48,11 +50,13 @@ with AnyReader([bag]) as ar:
         msg = ar.deserialize(raw, conn.msgtype)
         if conn.msgtype == "sensor_msgs/msg/JointState":
             n = 7
-            if dvrk:
+            # dvrk_ros2's names (a --dvrk copy, or recorded by daq --dvrk-names beside
+            # forceact's): the arm's 6 joints, the jaw on its own.
+            if conn.topic.startswith(("/PSM1/", "/PSM2/")):
                 n = 1 if "/jaw/" in conn.topic else 6
                 assert list(msg.name)[-1] == ("jaw" if n == 1 else "wrist_yaw"), (conn.topic, msg)
             assert len(msg.position) == n and all(map(math.isfinite, msg.position)), msg
-        if dvrk and conn.topic.endswith("/operating_state"):
+        if conn.topic.startswith(("/PSM1/", "/PSM2/")) and conn.topic.endswith("/operating_state"):
             assert conn.msgtype == "crtk_msgs/msg/OperatingState", conn.msgtype
             assert msg.state in ("DISABLED", "ENABLED", "PAUSED", "FAULT"), msg
         if conn.msgtype == "geometry_msgs/msg/WrenchStamped":

@@ -133,6 +133,7 @@ fn two_sim_episodes_with_the_scripted_expert() {
         "ci",
         "--tissue",
         "sim seen",
+        "--dvrk-names",
     ])
     .output()
     .unwrap();
@@ -238,6 +239,7 @@ fn two_sim_episodes_with_the_scripted_expert() {
                 assert!((rate - 30.0).abs() < 1.5, "{t}: {rate} fps");
             }
         }
+        recorded_under_dvrk_names(&dir.join(&e.file), &counts);
         assert!(counts["/diagnostics"] >= dur as u64 - 1);
         assert!(counts["/episode"] >= 2, "start and stop events");
         // A real retraction: contact force, and the expert's commands went through daq.
@@ -358,7 +360,6 @@ fn rosbags_check(py: &Path, dir: &Path, args: &[&str], what: &str) -> serde_json
 /// the arm's 6 joints and the jaw, on the same log time, with the same values; each
 /// operating state and servo_jp command once.
 fn dvrk_names_copy(dir: &Path, py: &Path, recorded: &BTreeMap<String, u64>) {
-    use schemas::msgs::sensor_msgs::JointState;
     let out = dir.with_file_name(format!(
         "{}-dvrk",
         dir.file_name().unwrap().to_string_lossy()
@@ -384,23 +385,7 @@ fn dvrk_names_copy(dir: &Path, py: &Path, recorded: &BTreeMap<String, u64>) {
         );
     }
     // The values: the arm and jaw of each log time together are the recorded 7 joints.
-    let joints = |path: &Path, topics: &[&str]| -> BTreeMap<u64, Vec<f64>> {
-        let bytes = std::fs::read(path).unwrap();
-        let mut by_time: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-        for m in mcap::MessageStream::new(&bytes).unwrap() {
-            let m = m.unwrap();
-            if let Some(k) = topics.iter().position(|t| *t == m.channel.topic) {
-                let js: JointState = schemas::cdr::decode(&m.data).unwrap();
-                let v = by_time.entry(m.log_time).or_default();
-                if k == 0 {
-                    v.splice(0..0, js.position);
-                } else {
-                    v.extend(js.position);
-                }
-            }
-        }
-        by_time
-    };
+    let joints = joint_positions;
     for f in &r.files {
         let ours = joints(&dir.join(f), &["/psm1/measured_js"]);
         let theirs = joints(
@@ -411,6 +396,67 @@ fn dvrk_names_copy(dir: &Path, py: &Path, recorded: &BTreeMap<String, u64>) {
         assert_eq!(ours, theirs, "{f}");
     }
     std::fs::remove_dir_all(&out).unwrap();
+}
+
+/// The joint positions on `topics` of the MCAP `path` by log time: the first topic's,
+/// then the others' appended (an arm's 6 joints, then its jaw).
+fn joint_positions(path: &Path, topics: &[&str]) -> BTreeMap<u64, Vec<f64>> {
+    use schemas::msgs::sensor_msgs::JointState;
+    let bytes = std::fs::read(path).unwrap();
+    let mut by_time: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if let Some(k) = topics.iter().position(|t| *t == m.channel.topic) {
+            let js: JointState = schemas::cdr::decode(&m.data).unwrap();
+            let v = by_time.entry(m.log_time).or_default();
+            if k == 0 {
+                v.splice(0..0, js.position);
+            } else {
+                v.extend(js.position);
+            }
+        }
+    }
+    by_time
+}
+
+/// `daq record --dvrk-names`: beside each of forceact's arm messages the episode holds
+/// dvrk_ros2's (the arm's 6 joints and the jaw on their own topics, CRTK's operating
+/// state, the commands), as many, at the same log times, with the same values.
+fn recorded_under_dvrk_names(file: &Path, counts: &BTreeMap<String, u64>) {
+    for (ours, theirs) in [
+        ("/psm1/measured_js", "/PSM1/measured_js"),
+        ("/psm1/measured_js", "/PSM1/jaw/measured_js"),
+        ("/psm2/measured_js", "/PSM2/measured_js"),
+        ("/psm1/setpoint_js", "/PSM1/setpoint_js"),
+        ("/psm2/setpoint_js", "/PSM2/jaw/setpoint_js"),
+        ("/psm1/operating_state", "/PSM1/operating_state"),
+        ("/psm2/operating_state", "/PSM2/operating_state"),
+        ("/psm1/servo_jp", "/PSM1/servo_jp"),
+        ("/psm1/servo_jp", "/PSM1/jaw/servo_jp"),
+    ] {
+        assert_eq!(
+            counts.get(theirs),
+            counts.get(ours),
+            "{theirs} against {ours}"
+        );
+    }
+    assert!(counts["/PSM1/servo_jp"] > 500, "{counts:?}");
+    for (ours, arm, jaw) in [
+        (
+            "/psm1/measured_js",
+            "/PSM1/measured_js",
+            "/PSM1/jaw/measured_js",
+        ),
+        (
+            "/psm2/setpoint_js",
+            "/PSM2/setpoint_js",
+            "/PSM2/jaw/setpoint_js",
+        ),
+    ] {
+        let a = joint_positions(file, &[ours]);
+        assert!(!a.is_empty());
+        assert_eq!(a, joint_positions(file, &[arm, jaw]), "{ours}");
+    }
 }
 
 /// `host build --action setpoint` of a recorded expert episode: every action row's PSM1

@@ -5,6 +5,7 @@
 use crate::config::RecorderConfig;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{McapError, WriteOptions, Writer};
+use schemas::dvrk_names::DvrkTopic;
 use schemas::topics::{Topic, PROFILE};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -91,14 +92,76 @@ pub fn write_options(cfg: &RecorderConfig) -> WriteOptions {
         .chunk_size(Some(cfg.chunk_size_kib.max(1) * 1024))
 }
 
+/// A channel of a recording: one of forceact's topics, or one of the dvrk_ros2-named
+/// copies of the arms' streams (`[recorder] dvrk_names`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Channel {
+    Forceact(Topic),
+    Dvrk(DvrkTopic),
+}
+
+/// Channels of both tables.
+const CHANNELS: usize = Topic::ALL.len() + DvrkTopic::COUNT;
+
+impl From<Topic> for Channel {
+    fn from(t: Topic) -> Channel {
+        Channel::Forceact(t)
+    }
+}
+
+impl From<DvrkTopic> for Channel {
+    fn from(t: DvrkTopic) -> Channel {
+        Channel::Dvrk(t)
+    }
+}
+
+impl Channel {
+    fn index(self) -> usize {
+        match self {
+            Channel::Forceact(t) => t as usize,
+            Channel::Dvrk(t) => Topic::ALL.len() + t.index(),
+        }
+    }
+
+    fn of_index(i: usize) -> Channel {
+        match Topic::ALL.get(i) {
+            Some(t) => Channel::Forceact(*t),
+            None => {
+                let k = i - Topic::ALL.len();
+                let n = schemas::dvrk_names::DvrkKind::ALL.len();
+                let arm = [schemas::Arm::Psm1, schemas::Arm::Psm2][k / n];
+                Channel::Dvrk(DvrkTopic::new(
+                    arm,
+                    schemas::dvrk_names::DvrkKind::ALL[k % n],
+                ))
+            }
+        }
+    }
+
+    fn name(self) -> String {
+        match self {
+            Channel::Forceact(t) => t.name().to_owned(),
+            Channel::Dvrk(t) => t.name(),
+        }
+    }
+
+    /// For error messages (no allocation).
+    fn label(self) -> &'static str {
+        match self {
+            Channel::Forceact(t) => t.name(),
+            Channel::Dvrk(t) => t.kind.suffix(),
+        }
+    }
+}
+
 /// An open episode file over any seekable writer (a file in daq; a failing writer in
 /// the tests).
 pub struct EpisodeWriter<W: Write + Seek> {
     path: PathBuf,
     w: Option<Writer<W>>,
-    channels: [u16; Topic::ALL.len()],
-    seq: [u32; Topic::ALL.len()],
-    pub counts: [u64; Topic::ALL.len()],
+    channels: [u16; CHANNELS],
+    seq: [u32; CHANNELS],
+    pub counts: [u64; CHANNELS],
     /// Smallest and largest `log_time` written (wall ns): the file's span, which the
     /// rings drained after the stop event may extend past it.
     pub log_span: Option<(u64, u64)>,
@@ -150,9 +213,9 @@ impl<W: Write + Seek> EpisodeWriter<W> {
             source,
         };
         let mut writer = write_options(cfg).create(w).map_err(werr)?;
-        let mut channels = [0u16; Topic::ALL.len()];
+        let mut channels = [0u16; CHANNELS];
         for &t in topics {
-            channels[t as usize] = add_channel(&mut writer, t).map_err(werr)?;
+            channels[t as usize] = add_channel(&mut writer, t.into()).map_err(werr)?;
         }
         for m in metadata {
             writer.write_metadata(m).map_err(werr)?;
@@ -161,8 +224,8 @@ impl<W: Write + Seek> EpisodeWriter<W> {
             path: path.to_owned(),
             w: Some(writer),
             channels,
-            seq: [0; Topic::ALL.len()],
-            counts: [0; Topic::ALL.len()],
+            seq: [0; CHANNELS],
+            counts: [0; CHANNELS],
             log_span: None,
             buf: Vec::with_capacity(4096),
             failed: None,
@@ -185,16 +248,17 @@ impl<W: Write + Seek> EpisodeWriter<W> {
     #[inline]
     pub fn write<T: Serialize>(
         &mut self,
-        topic: Topic,
+        topic: impl Into<Channel>,
         log_time: u64,
         msg: &T,
     ) -> Result<(), WriteError> {
         if self.failed.is_some() {
             return Ok(());
         }
-        let i = topic as usize;
+        let topic = topic.into();
+        let i = topic.index();
         if let Err(e) = schemas::cdr::encode(msg, &mut self.buf) {
-            return Err(self.fail(WriteError::Encode(e, topic.name())));
+            return Err(self.fail(WriteError::Encode(e, topic.label())));
         }
         let Some(w) = self.w.as_mut() else {
             return Ok(());
@@ -289,26 +353,38 @@ impl<W: Write + Seek> EpisodeWriter<W> {
 
     /// Messages written per topic name (topics with none are left out).
     pub fn message_counts(&self) -> BTreeMap<String, u64> {
-        Topic::ALL
-            .iter()
-            .filter(|t| self.counts[**t as usize] > 0)
-            .map(|t| (t.name().to_owned(), self.counts[*t as usize]))
+        (0..CHANNELS)
+            .filter(|i| self.counts[*i] > 0)
+            .map(|i| (Channel::of_index(i).name(), self.counts[i]))
             .collect()
     }
 }
 
-/// Adds `topic`'s schema and channel (ids start at 1, so 0 means "not yet").
-fn add_channel<W: Write + Seek>(w: &mut Writer<W>, t: Topic) -> Result<u16, McapError> {
+/// Adds `c`'s schema and channel (ids start at 1, so 0 means "not yet"). A dvrk_ros2
+/// channel has the schema and channel metadata (QoS) of forceact's own.
+fn add_channel<W: Write + Seek>(w: &mut Writer<W>, c: Channel) -> Result<u16, McapError> {
+    let schema_name = match c {
+        Channel::Forceact(t) => t.schema_name(),
+        Channel::Dvrk(t) => t.schema_name(),
+    };
+    let text = schemas::ros2msg::schema_text(schema_name).expect("every topic's type is defined");
     let schema = w.add_schema(
-        t.schema_name(),
-        t.schema_encoding(),
-        t.schema_text().as_bytes(),
+        schema_name,
+        schemas::topics::SCHEMA_ENCODING,
+        text.as_bytes(),
     )?;
+    let metadata = match c {
+        Channel::Forceact(t) => t.channel_metadata(),
+        Channel::Dvrk(_) => BTreeMap::from([(
+            schemas::topics::QOS_METADATA_KEY.to_owned(),
+            schemas::topics::QOS_PROFILES.to_owned(),
+        )]),
+    };
     w.add_channel(
         schema,
-        t.name(),
-        t.message_encoding(),
-        &t.channel_metadata(),
+        &c.name(),
+        schemas::topics::MESSAGE_ENCODING,
+        &metadata,
     )
 }
 

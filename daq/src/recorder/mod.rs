@@ -189,6 +189,7 @@ impl Recorder {
                 last: JointSample::default(),
                 last_state: ArmStateSample::default(),
                 at_start: DriverCounts::default(),
+                dvrk: cfg.dvrk_names.then(DvrkMirror::default),
             });
         }
         let stop_grace_ns = STOP_GRACE_NS + rig.latency.max_ns();
@@ -367,6 +368,62 @@ struct ArmIn {
     last_state: ArmStateSample,
     /// The driver's counts when the episode started.
     at_start: DriverCounts,
+    /// The dvrk_ros2-named copies' messages, when they are recorded
+    /// (`[recorder] dvrk_names`).
+    dvrk: Option<DvrkMirror>,
+}
+
+/// Messages of an arm's dvrk_ros2-named copies, kept so that their buffers are reused.
+#[derive(Default)]
+struct DvrkMirror {
+    arm: JointState,
+    jaw: JointState,
+    state: schemas::msgs::crtk_msgs::OperatingState,
+    hold: schemas::msgs::std_msgs::Empty,
+}
+
+impl DvrkMirror {
+    /// A joint state (measured or setpoint) as the arm's and the jaw's messages.
+    fn joints<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        w: &mut episode::EpisodeWriter<W>,
+        arm: Arm,
+        kind: schemas::JointKind,
+        log_time: u64,
+        js: &JointState,
+    ) {
+        use schemas::dvrk_names::{split_joints_into, DvrkKind, DvrkTopic};
+        if !split_joints_into(js, &mut self.arm, &mut self.jaw) {
+            return;
+        }
+        let (a, j) = match kind {
+            schemas::JointKind::Measured => (DvrkKind::MeasuredJs, DvrkKind::JawMeasuredJs),
+            schemas::JointKind::Setpoint => (DvrkKind::SetpointJs, DvrkKind::JawSetpointJs),
+        };
+        let _ = w.write(DvrkTopic::new(arm, a), log_time, &self.arm);
+        let _ = w.write(DvrkTopic::new(arm, j), log_time, &self.jaw);
+    }
+
+    /// A command as dvrk_ros2's command topics carry it.
+    fn command<W: std::io::Write + std::io::Seek>(
+        &mut self,
+        w: &mut episode::EpisodeWriter<W>,
+        arm: Arm,
+        log_time: u64,
+        c: &CommandSent,
+    ) {
+        use schemas::dvrk_names::{command_into, DvrkCommand, DvrkKind, DvrkTopic};
+        match command_into(c, &mut self.arm, &mut self.jaw) {
+            Some(DvrkCommand::Joints { arm: a, jaw: j }) => {
+                let _ = w.write(DvrkTopic::new(arm, a), log_time, &self.arm);
+                let _ = w.write(DvrkTopic::new(arm, j), log_time, &self.jaw);
+            }
+            Some(DvrkCommand::Hold) => {
+                let _ = w.write(DvrkTopic::new(arm, DvrkKind::Hold), log_time, &self.hold);
+            }
+            None => {}
+        }
+    }
 }
 
 struct CamIn {
@@ -1034,11 +1091,11 @@ fn drain_arm(a: &mut ArmIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
             if rec_on {
                 let o = ep.as_mut().expect("in_episode checked");
                 schemas::convert::joint_state_into(&mut a.js, &s, wall);
-                let _ = o.w.write(
-                    Topic::joints(a.arm, kind),
-                    wall.to_wall_ns(s.t_mono_ns),
-                    &a.js,
-                );
+                let t = wall.to_wall_ns(s.t_mono_ns);
+                let _ = o.w.write(Topic::joints(a.arm, kind), t, &a.js);
+                if let Some(d) = &mut a.dvrk {
+                    d.joints(&mut o.w, a.arm, kind, t, &a.js);
+                }
             }
         }
     }
@@ -1065,11 +1122,16 @@ fn drain_arm(a: &mut ArmIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
             m.is_homed = s.is_homed != 0;
             m.is_busy = s.is_busy != 0;
             let m = &a.state_msg;
-            let _ = o.w.write(
-                Topic::operating_state(a.arm),
-                wall.to_wall_ns(s.t_mono_ns),
-                m,
-            );
+            let t = wall.to_wall_ns(s.t_mono_ns);
+            let _ = o.w.write(Topic::operating_state(a.arm), t, m);
+            if let Some(d) = &mut a.dvrk {
+                schemas::dvrk_names::operating_state_into(m, &mut d.state);
+                let topic = schemas::dvrk_names::DvrkTopic::new(
+                    a.arm,
+                    schemas::dvrk_names::DvrkKind::OperatingState,
+                );
+                let _ = o.w.write(topic, t, &d.state);
+            }
         }
     }
     if let Some(r) = &mut a.pose {
@@ -1087,11 +1149,15 @@ fn drain_arm(a: &mut ArmIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
                 m.pose.position = schemas::msgs::geometry_msgs::Point { x, y, z };
                 let [x, y, z, w] = s.orientation;
                 m.pose.orientation = schemas::msgs::geometry_msgs::Quaternion { x, y, z, w };
-                let _ = o.w.write(
-                    Topic::pose(a.arm),
-                    wall.to_wall_ns(s.t_mono_ns),
-                    &a.pose_msg,
-                );
+                let t = wall.to_wall_ns(s.t_mono_ns);
+                let _ = o.w.write(Topic::pose(a.arm), t, &a.pose_msg);
+                if a.dvrk.is_some() {
+                    let topic = schemas::dvrk_names::DvrkTopic::new(
+                        a.arm,
+                        schemas::dvrk_names::DvrkKind::MeasuredCp,
+                    );
+                    let _ = o.w.write(topic, t, &a.pose_msg);
+                }
             }
         }
     }
@@ -1106,8 +1172,11 @@ fn drain_arm(a: &mut ArmIn, ep: &mut Option<Open>, wall: WallOffset) -> usize {
         if rec_on {
             let o = ep.as_mut().expect("in_episode checked");
             fill_command(&mut a.cmd, &c, wall);
-            let _ =
-                o.w.write(Topic::commands(a.arm), wall.to_wall_ns(t_seen), &a.cmd);
+            let t = wall.to_wall_ns(t_seen);
+            let _ = o.w.write(Topic::commands(a.arm), t, &a.cmd);
+            if let Some(d) = &mut a.dvrk {
+                d.command(&mut o.w, a.arm, t, &a.cmd);
+            }
         }
     }
     n
