@@ -4,7 +4,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
-use schemas::preprocess::{observations_batch, PreprocessConfig};
+use schemas::preprocess::{observations_batch, Arms, PreprocessConfig};
 use schemas::recording as rec;
 use schemas::Topic;
 use serde::Serialize;
@@ -183,8 +183,36 @@ pub fn validate_file(path: &Path, ex: &Expect, index_label: Option<rec::Label>) 
     f
 }
 
+/// The arms of the rig that recorded `s`: the `[[psm]]` tables of the rig file daq keeps
+/// in the file (`forceact.rig`). A rig with one PSM records no topic of the other arm,
+/// which is then not required. Both when the file does not say (another writer's, or a
+/// rig file that cannot be read back).
+pub fn rig_arms(s: &Scan) -> Arms {
+    let Some(text) = s
+        .metadata
+        .get(rec::META_RIG)
+        .and_then(|m| m.get(rec::KEY_RIG_TOML))
+    else {
+        return Arms::Both;
+    };
+    let Ok(rig) = text.parse::<toml::Table>() else {
+        return Arms::Both;
+    };
+    let arms: Vec<&str> = rig
+        .get("psm")
+        .and_then(|p| p.as_array())
+        .map(|a| a.iter().filter_map(|t| t.get("arm")?.as_str()).collect())
+        .unwrap_or_default();
+    match arms[..] {
+        ["PSM1"] => Arms::Psm1,
+        ["PSM2"] => Arms::Psm2,
+        _ => Arms::Both,
+    }
+}
+
 /// Every stream a dataset needs is there, at its rate, without long gaps.
 fn check_streams(f: &mut Findings, s: &Scan, ex: &Expect) {
+    let arms = rig_arms(s);
     let need: [(&str, &[Topic], (f64, f64)); 5] = [
         ("F/T", &[Topic::AtiWrench], ex.ft_hz),
         (
@@ -209,6 +237,14 @@ fn check_streams(f: &mut Findings, s: &Scan, ex: &Expect) {
         ),
     ];
     for (what, topics, (lo, hi)) in need {
+        let arm_of_rig = match topics[0] {
+            Topic::Psm1MeasuredJs => arms.has(0),
+            Topic::Psm2MeasuredJs => arms.has(1),
+            _ => true,
+        };
+        if !arm_of_rig {
+            continue; // a one-PSM rig: the other arm was never there
+        }
         // Either topic of a camera may carry it (a writer may register both).
         let present: Vec<_> = topics.iter().filter_map(|t| s.channel(*t)).collect();
         let Some(c) = present.iter().copied().find(|c| c.count > 0) else {
@@ -268,7 +304,13 @@ pub fn coverage_errors(s: &Scan, st: &read::Streams, slack_s: f64) -> Vec<String
     }
     let slack = (slack_s * 1e9) as u64;
     let span_s = (stop - start) as f64 * 1e-9;
+    let arms = rig_arms(s);
     for topics in REQUIRED {
+        match topics[0] {
+            Topic::Psm1MeasuredJs if !arms.has(0) => continue,
+            Topic::Psm2MeasuredJs if !arms.has(1) => continue,
+            _ => {}
+        }
         // A missing stream is check_streams' error.
         let Some(c) = topics
             .iter()

@@ -69,6 +69,9 @@ pub struct SynthSpec {
     /// Frame `i` shows the picture of frame `i + image_offset` (colour and texture; its
     /// time is unchanged), so that episodes can differ in their images.
     pub image_offset: usize,
+    /// The rig file daq would have kept in the file (`forceact.rig`), e.g. one with a
+    /// single `[[psm]]`; none is written when `None`.
+    pub rig_toml: Option<String>,
 }
 
 impl Default for SynthSpec {
@@ -101,6 +104,7 @@ impl Default for SynthSpec {
             ended_by: rec::EndedBy::Operator,
             latency: Default::default(),
             image_offset: 0,
+            rig_toml: None,
         }
     }
 }
@@ -426,6 +430,12 @@ impl<W: Write + Seek> Out<W> {
             name: schemas::latency::META_LATENCY.into(),
             metadata: spec.latency.to_metadata(),
         })?;
+        if let Some(rig) = &spec.rig_toml {
+            out.write_metadata(&mcap::records::Metadata {
+                name: rec::META_RIG.into(),
+                metadata: BTreeMap::from([(rec::KEY_RIG_TOML.into(), rig.clone())]),
+            })?;
+        }
         Ok(Out {
             mcap: out,
             chans,

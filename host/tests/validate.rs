@@ -376,3 +376,43 @@ fn an_episode_ended_by_low_disk_is_named() {
         "{out}"
     );
 }
+
+/// A rig with one PSM (its rig file, kept in the recording, has one `[[psm]]`) records
+/// no topic of the other arm: validate does not ask for it. The same recording from a
+/// rig with both arms, or from a writer that kept no rig file, lacks PSM2 and fails.
+#[test]
+fn a_one_psm_rig_is_valid_without_the_other_arm() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let rig = |arms: &[&str]| -> String {
+        arms.iter()
+            .map(|a| format!("[[psm]]\narm = \"{a}\"\nlocal = \"127.0.0.1:48051\"\n"))
+            .collect::<String>()
+    };
+    for (name, rig_toml, ok) in [
+        ("one_psm_rig.mcap", Some(rig(&["PSM1"])), true),
+        ("two_psm_rig.mcap", Some(rig(&["PSM1", "PSM2"])), false),
+        ("no_rig.mcap", None, false),
+    ] {
+        synth::write_episode(
+            &d.join(name),
+            &SynthSpec {
+                omit: vec![Topic::Psm2MeasuredJs, Topic::Psm2SetpointJs],
+                rig_toml,
+                ..SynthSpec::default()
+            },
+        )
+        .unwrap();
+        let (code, out) = host(&["validate", p(&d.join(name))]);
+        if ok {
+            assert_eq!(code, 0, "{name}: {out}");
+            assert!(!out.contains("PSM2"), "{name}: {out}");
+        } else {
+            assert_ne!(code, 0, "{name}: {out}");
+            assert!(
+                out.contains("missing stream: PSM2 (/psm2/measured_js)"),
+                "{name}: {out}"
+            );
+        }
+    }
+}
