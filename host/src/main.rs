@@ -4,7 +4,9 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
-use clap::{Args, Parser, Subcommand};
+use clap::parser::ValueSource;
+use clap::{ArgMatches, Args, CommandFactory, FromArgMatches, Subcommand};
+use host::build::video::X264Preset;
 use host::build::{BuildOpts, Format, Vcodec, VideoOpts};
 use host::check::Expect;
 use schemas::latency::Source;
@@ -17,7 +19,7 @@ use schemas::recording::Label;
 /// left unfinished by a crash, `host build SESSION/ --out ds/` for training sets, and
 /// `host report --policy force=ROLLOUTS_A --policy "no force"=ROLLOUTS_B --out report/`
 /// for the paper's tables and figures.
-#[derive(Parser, Debug)]
+#[derive(clap::Parser, Debug)]
 #[command(name = "host", version, about, long_about)]
 struct Cli {
     #[command(subcommand)]
@@ -285,9 +287,16 @@ struct BuildArgs {
     /// Key frame every N frames (LeRobot's 2: any frame decodes quickly).
     #[arg(long, default_value_t = 2)]
     gop: u32,
-    /// SVT-AV1 speed preset, 0 (slowest) to 13 (LeRobot's 12).
+    /// SVT-AV1 speed preset, 0 (slowest) to 13 (LeRobot's 12). AV1 only: refused with
+    /// --vcodec h264 (use --x264-preset).
     #[arg(long, default_value_t = 12)]
     svt_preset: u32,
+    /// x264 speed preset (x264's default, medium, is what LeRobot's encoder gets). A
+    /// faster preset encodes faster and writes larger files at the same --crf (a
+    /// little lower quality per byte); the output is H.264 all the same, read by the
+    /// same decoders. H.264 only: refused with --vcodec av1.
+    #[arg(long, value_enum, default_value_t = X264Preset::Medium)]
+    x264_preset: X264Preset,
     /// Share of the successful episodes in the LeRobot v3.0 `validation` split (the last
     /// ones in input order), e.g. 0.2; failures are always their own `failure` split.
     #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
@@ -340,7 +349,12 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
 }
 
 fn run() -> Result<ExitCode> {
-    let cli = Cli::parse();
+    // Cli::parse(), keeping the matches: whether a flag was given, not only its value.
+    let matches = Cli::command().get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    if let Some(("build", m)) = matches.subcommand() {
+        check_encoder_flags(m);
+    }
     match cli.cmd {
         Cmd::Inspect { files, json } => inspect(&files, json),
         Cmd::Validate(args) => validate(&args),
@@ -517,6 +531,29 @@ fn recover(input: PathBuf, output: Option<PathBuf>, json: bool, force: bool) -> 
     })
 }
 
+/// Refuses one codec's preset flag given with the other codec, as clap refuses a
+/// conflict (its message and usage, exit status 2): it would change nothing, and a
+/// benchmark or script that relies on it would measure the other encoder's default.
+fn check_encoder_flags(m: &ArgMatches) {
+    let given = |id: &str| m.value_source(id) == Some(ValueSource::CommandLine);
+    let codec = m.get_one::<Vcodec>("vcodec").copied();
+    let msg = match codec {
+        Some(Vcodec::Av1) if given("x264_preset") => {
+            "--x264-preset is x264's (--vcodec h264); the AV1 encoder's is --svt-preset"
+        }
+        Some(Vcodec::H264) if given("svt_preset") => {
+            "--svt-preset is SVT-AV1's (--vcodec av1); the H.264 encoder's is --x264-preset"
+        }
+        _ => return,
+    };
+    let mut cmd = Cli::command();
+    cmd.build();
+    cmd.find_subcommand_mut("build")
+        .expect("host has a build subcommand")
+        .error(clap::error::ErrorKind::ArgumentConflict, msg)
+        .exit()
+}
+
 /// `--latency SOURCE=MS`.
 fn parse_latency(s: &str) -> std::result::Result<(Source, u64), String> {
     schemas::latency::parse_override(s).map_err(|e| e.to_string())
@@ -570,6 +607,7 @@ fn build_opts(a: BuildArgs) -> Result<BuildOpts> {
             crf: a.crf,
             gop: a.gop,
             preset: a.svt_preset,
+            x264_preset: a.x264_preset,
         },
         validation: a.validation,
         license: a.license,

@@ -84,13 +84,7 @@ pub(super) struct Settings {
 impl Settings {
     fn from_opts(opts: &BuildOpts, size: (u32, u32)) -> Self {
         let mut prov = provenance(opts);
-        prov["video"] = json!({
-            "codec": opts.video.codec.canonical_name(),
-            "crf": opts.video.crf,
-            "g": opts.video.gop,
-            "preset": opts.video.preset,
-            "pix_fmt": PIX_FMT,
-        });
+        prov["video"] = opts.video.metadata();
         prov["validation_share"] = json!(opts.validation);
         prov["license"] = json!(opts.license);
         Settings {

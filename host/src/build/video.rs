@@ -41,8 +41,44 @@ impl Vcodec {
     }
 }
 
+/// x264's speed presets, fastest first (libx264's `preset` option). A faster preset
+/// spends less search on each frame: it encodes faster and, at the same crf, writes
+/// larger files; the stream is H.264 all the same, for any H.264 decoder.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum X264Preset {
+    Ultrafast,
+    Superfast,
+    Veryfast,
+    Faster,
+    Fast,
+    /// x264's default, and so LeRobot's (its `encode_video_frames` sets no preset for
+    /// H.264).
+    #[default]
+    Medium,
+    Slow,
+    Slower,
+    Veryslow,
+}
+
+impl X264Preset {
+    /// The name libx264 takes (and `info.json` records).
+    pub fn name(self) -> &'static str {
+        match self {
+            X264Preset::Ultrafast => "ultrafast",
+            X264Preset::Superfast => "superfast",
+            X264Preset::Veryfast => "veryfast",
+            X264Preset::Faster => "faster",
+            X264Preset::Fast => "fast",
+            X264Preset::Medium => "medium",
+            X264Preset::Slow => "slow",
+            X264Preset::Slower => "slower",
+            X264Preset::Veryslow => "veryslow",
+        }
+    }
+}
+
 /// Encoder settings; the defaults are LeRobot's (`encode_video_frames`: crf 30, GOP 2,
-/// SVT-AV1 preset 12, yuv420p).
+/// SVT-AV1 preset 12, and for H.264 x264's own preset, medium; yuv420p).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct VideoOpts {
     pub codec: Vcodec,
@@ -50,8 +86,10 @@ pub struct VideoOpts {
     pub crf: u32,
     /// Key-frame interval in frames (2 makes any frame quick to seek to).
     pub gop: u32,
-    /// SVT-AV1 speed preset (0 slowest .. 13 fastest); ignored for H.264.
+    /// SVT-AV1 speed preset (0 slowest .. 13 fastest); AV1 only.
     pub preset: u32,
+    /// x264 speed preset; H.264 only.
+    pub x264_preset: X264Preset,
 }
 
 impl Default for VideoOpts {
@@ -61,7 +99,28 @@ impl Default for VideoOpts {
             crf: 30,
             gop: 2,
             preset: 12,
+            x264_preset: X264Preset::Medium,
         }
+    }
+}
+
+impl VideoOpts {
+    /// `info.json`'s `forceact.video`: the settings the cameras were encoded with.
+    /// `preset` (SVT-AV1's) is written for every codec, as before `x264_preset` existed,
+    /// so that the keys of older datasets keep their meaning; `x264_preset` only for
+    /// H.264, so an AV1 dataset's block is unchanged (and merges with older shards).
+    pub fn metadata(&self) -> serde_json::Value {
+        let mut v = serde_json::json!({
+            "codec": self.codec.canonical_name(),
+            "crf": self.crf,
+            "g": self.gop,
+            "preset": self.preset,
+            "pix_fmt": PIX_FMT,
+        });
+        if self.codec == Vcodec::H264 {
+            v["x264_preset"] = self.x264_preset.name().into();
+        }
+        v
     }
 }
 
@@ -85,6 +144,13 @@ pub struct Clip {
     params: ff::codec::Parameters,
     pub frames: usize,
     pub bytes: usize,
+}
+
+impl Clip {
+    /// Whether each packet, in order, is a key frame (a sync sample in the MP4).
+    pub fn key_frames(&self) -> Vec<bool> {
+        self.packets.iter().map(|p| p.is_key()).collect()
+    }
 }
 
 /// Encodes frames (packed RGB8) of one camera into a [`Clip`].
@@ -169,7 +235,10 @@ impl ClipEncoder {
                 d.set("preset", &o.preset.to_string());
                 d.set("svtav1-params", "lp=1");
             }
-            Vcodec::H264 => d.set("threads", "1"),
+            Vcodec::H264 => {
+                d.set("preset", o.x264_preset.name());
+                d.set("threads", "1");
+            }
         }
         let enc = enc.open_as_with(codec, d).with_context(|| {
             format!(
@@ -492,5 +561,62 @@ mod tests {
         e.push(&frame(64, 64, 0)).unwrap();
         drop(e);
         let _ = std::fs::remove_dir_all(dir);
+    }
+
+    fn h264_clip(x264_preset: X264Preset, n: usize) -> Clip {
+        let o = VideoOpts {
+            codec: Vcodec::H264,
+            x264_preset,
+            ..VideoOpts::default()
+        };
+        let mut e = ClipEncoder::new(64, 64, 30, &o).unwrap();
+        for k in 0..n {
+            e.push(&frame(64, 64, k * 7)).unwrap();
+        }
+        e.finish().unwrap()
+    }
+
+    /// The x264 preset reaches libx264: the same frames come out as other bytes at
+    /// ultrafast than at medium (an option libx264 did not take would leave them
+    /// equal), with a key frame every GOP either way.
+    #[test]
+    fn the_x264_preset_reaches_the_encoder() {
+        let bytes = |c: &Clip| -> Vec<Vec<u8>> {
+            c.packets
+                .iter()
+                .map(|p| p.data().unwrap_or_default().to_vec())
+                .collect()
+        };
+        let (medium, fast) = (
+            h264_clip(X264Preset::Medium, 6),
+            h264_clip(X264Preset::Ultrafast, 6),
+        );
+        for c in [&medium, &fast] {
+            assert_eq!(c.key_frames(), [true, false, true, false, true, false]);
+        }
+        assert_eq!(bytes(&medium), bytes(&h264_clip(X264Preset::Medium, 6)));
+        assert_ne!(bytes(&medium), bytes(&fast), "ultrafast encoded as medium");
+    }
+
+    /// `forceact.video`: an AV1 build's block is what it was before x264 presets
+    /// (merges with older shards), an H.264 one names its x264 preset.
+    #[test]
+    fn metadata_names_the_x264_preset_for_h264_only() {
+        assert_eq!(
+            VideoOpts::default().metadata(),
+            serde_json::json!({"codec": "av1", "crf": 30, "g": 2, "preset": 12, "pix_fmt": "yuv420p"})
+        );
+        let o = VideoOpts {
+            codec: Vcodec::H264,
+            x264_preset: X264Preset::Ultrafast,
+            ..VideoOpts::default()
+        };
+        assert_eq!(o.metadata()["x264_preset"], "ultrafast");
+        assert_eq!(o.metadata()["codec"], "h264");
+        // The names are clap's too (`--x264-preset veryfast`).
+        use clap::ValueEnum;
+        for p in X264Preset::value_variants() {
+            assert_eq!(p.to_possible_value().unwrap().get_name(), p.name());
+        }
     }
 }
