@@ -410,11 +410,22 @@ fn record(a: RecordArgs) -> anyhow::Result<()> {
         }
         None => {
             let cfg = sim_rig_config();
+            // What the simulator serves, said truly (the TOML below has no [[psm]] or
+            // [[camera]]: the simulator sets its devices up in-process).
             let text = format!(
                 "# built-in simulated rig (daq record --sim): sim::rig::Sim in-process on \
-                 ephemeral loopback ports, RDT at {} Hz, PSM1/PSM2 streamers at 100 Hz, no \
-                 camera\n# tissue pose ranges: {}; material {}; episode k seeded {} + k\n{}",
+                 ephemeral loopback ports, RDT at {} Hz, PSM1/PSM2 {} at 100 Hz, {}\n# tissue \
+                 pose ranges: {}; material {}; episode k seeded {} + k\n{}",
                 a.sim_rate,
+                match a.sim_arms {
+                    crate::config::PsmTransport::Streamer => "over sawSocketStreamer",
+                    crate::config::PsmTransport::Ros2 => "over ROS 2 (dvrk_ros2's CRTK topics)",
+                },
+                if a.no_camera {
+                    "no camera"
+                } else {
+                    "stereo MJPEG camera"
+                },
                 describe_ranges(&ranges),
                 a.sim_material,
                 a.seed,

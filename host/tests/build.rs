@@ -557,6 +557,10 @@ fn lerobot_itself_loads_v3_with_video() {
     let card = std::fs::read_to_string(out.join("lerobot/README.md")).unwrap();
     assert!(card.starts_with("---\nlicense: other\n"), "{card}");
     assert!(card.contains("3 train, 1 validation, 1 failure"), "{card}");
+    assert!(
+        card.contains("Cameras: av1 (SVT-AV1 preset 12) video, crf 30, GOP 2"),
+        "{card}"
+    );
     let text = run_python(
         std::process::Command::new(&py)
             .arg(root.join("tests/python/check_lerobot_v3.py"))

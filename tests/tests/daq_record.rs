@@ -177,7 +177,13 @@ fn two_sim_episodes_with_the_scripted_expert() {
         ] {
             assert!(s.contains_key(key), "{key}");
         }
-        assert!(scan.metadata(rec::META_RIG).unwrap()[rec::KEY_RIG_TOML].contains("sim"));
+        let rig = &scan.metadata(rec::META_RIG).unwrap()[rec::KEY_RIG_TOML];
+        assert!(rig.contains("sim"), "{rig}");
+        // It says what the simulator served: the streamer transport and the camera.
+        assert!(
+            rig.contains("over sawSocketStreamer") && rig.contains("stereo MJPEG camera"),
+            "{rig}"
+        );
         // The built-in rig has no latency to take off; the record says so for every device.
         let lat = scan
             .metadata(schemas::latency::META_LATENCY)

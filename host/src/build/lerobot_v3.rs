@@ -864,7 +864,7 @@ This dataset was made with [LeRobot](https://github.com/huggingface/lerobot)'s v
         stereo = st.forceact["stereo_tolerance_ns"].as_f64().unwrap_or(0.0) / 1e6,
         action = st.text("action_convention"),
         arms = arms_text(st.arms),
-        codec = st.forceact["video"]["codec"].as_str().unwrap_or(""),
+        codec = encoder_text(&st.forceact["video"]),
         crf = st.forceact["video"]["crf"],
         gop = st.forceact["video"]["g"],
         pix = PIX_FMT,
@@ -872,9 +872,30 @@ This dataset was made with [LeRobot](https://github.com/huggingface/lerobot)'s v
     )
 }
 
+/// The card's name of the encoder: the codec and its speed preset (SVT-AV1's or x264's,
+/// from `forceact.video`).
+fn encoder_text(video: &serde_json::Value) -> String {
+    let codec = video["codec"].as_str().unwrap_or("");
+    match (codec, &video["x264_preset"], &video["preset"]) {
+        ("h264", serde_json::Value::String(p), _) => format!("{codec} (x264 preset {p})"),
+        ("av1", _, p) if !p.is_null() => format!("{codec} (SVT-AV1 preset {p})"),
+        _ => codec.to_owned(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_card_names_the_encoder_and_its_preset() {
+        use serde_json::json;
+        let av1 = json!({"codec": "av1", "crf": 30, "g": 2, "preset": 12});
+        assert_eq!(encoder_text(&av1), "av1 (SVT-AV1 preset 12)");
+        let h264 = json!({"codec": "h264", "preset": 12, "x264_preset": "ultrafast"});
+        assert_eq!(encoder_text(&h264), "h264 (x264 preset ultrafast)");
+        assert_eq!(encoder_text(&json!({"codec": "h264"})), "h264");
+    }
 
     #[test]
     fn splits_keep_failures_and_take_validation_from_the_last_successes() {
