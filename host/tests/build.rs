@@ -4,6 +4,9 @@
 //! a corrupt and a foreign file are reported by name while the others convert, and the
 //! Python check opens the ACT and LeRobot outputs.
 
+mod common;
+
+use common::tree;
 use std::path::{Path, PathBuf};
 use std::sync::{RwLock, RwLockReadGuard};
 
@@ -361,26 +364,6 @@ fn run_python(cmd: &mut std::process::Command) -> String {
     );
     assert!(o.status.success(), "{text}");
     text
-}
-
-fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_owned()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push((
-                    p.strip_prefix(dir).unwrap().to_owned(),
-                    std::fs::read(&p).unwrap(),
-                ));
-            }
-        }
-    }
-    out.sort();
-    out
 }
 
 fn session(root: &Path) -> PathBuf {

@@ -8,6 +8,9 @@
 //! LeRobot itself reads the dataset, where `.venv-lerobot` exists), and refuses each
 //! codec's preset flag with the other codec.
 
+mod common;
+
+use common::tree;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::RwLock;
@@ -72,25 +75,6 @@ fn mean_diff(a: &[u8], b: &[u8]) -> f64 {
         .map(|(x, y)| x.abs_diff(*y) as f64)
         .sum::<f64>()
         / a.len() as f64
-}
-
-/// Every file under `dir`, relative to it, with its bytes.
-fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_owned()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let rel = p.strip_prefix(dir).unwrap().to_owned();
-                out.push((rel, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    out.sort();
-    out
 }
 
 fn mp4(ds: &Path, cam: &str) -> PathBuf {
